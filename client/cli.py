@@ -1,0 +1,278 @@
+"""`astabscf-track`: track one object through a video file or an image folder, from a first box.
+
+    astabscf-track bag.avi --box 300,120,80,110 --out boxes.csv --video-out annotated.mp4
+    astabscf-track ../shared/data/sequences/Basketball --box 197,213,34,81 --local --preset full
+
+By default the frames go to a running service (REST, or `--ws` for one lossless WebSocket
+stream); `--local` runs the tracker in this process instead, without any server.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+from .frames import Frame, FrameSource
+from .images import encode_array
+
+DEFAULT_SERVER = os.environ.get("ASTABSCF_SERVER", "http://127.0.0.1:8000")
+
+
+class Backend(Protocol):
+    name: str
+
+    def init(self, frame: Frame, box: tuple[float, ...]) -> dict[str, Any]: ...
+    def update(self, frame: Frame) -> dict[str, Any]: ...
+    def close(self) -> None: ...
+
+
+def _row(index: int, box, confidence: float, state: str) -> dict[str, Any]:
+    x, y, w, h = (float(v) for v in box)
+    return {"frame": index, "x": x, "y": y, "w": w, "h": h,
+            "confidence": float(confidence), "state": state}
+
+
+class LocalBackend:
+    """core.Tracker in this process."""
+
+    def __init__(self, config: dict[str, Any]):
+        from core import Tracker, TrackerConfig
+
+        self.name = "local"
+        self.tracker = Tracker(TrackerConfig(**config))
+
+    def _as_row(self, index: int, result) -> dict[str, Any]:
+        data = result.to_dict()
+        b = data["box"]
+        return _row(index, (b["x"], b["y"], b["w"], b["h"]), data["confidence"], data["state"])
+
+    def init(self, frame: Frame, box) -> dict[str, Any]:
+        return self._as_row(frame.index, self.tracker.init(frame.image, tuple(box)))
+
+    def update(self, frame: Frame) -> dict[str, Any]:
+        return self._as_row(frame.index, self.tracker.update(frame.image))
+
+    def close(self) -> None:
+        pass
+
+
+def _jpeg(frame: Frame) -> bytes:
+    return frame.jpeg if frame.jpeg is not None else encode_array(frame.image)
+
+
+class RestBackend:
+    """One session on a service over REST (one request per frame; re-created on 404/410)."""
+
+    def __init__(self, server: str, api_key: str | None, config: dict[str, Any]):
+        from .sync_client import TrackerClient
+
+        self.name = f"rest {server}"
+        self.config = config
+        self.client = TrackerClient(server, api_key)
+
+    def init(self, frame: Frame, box) -> dict[str, Any]:
+        r = self.client.create_session(_jpeg(frame), tuple(box), self.config or None)
+        return _row(frame.index, r.box, r.confidence, r.state)
+
+    def update(self, frame: Frame) -> dict[str, Any]:
+        r = self.client.track(_jpeg(frame))
+        return _row(frame.index, r.box, r.confidence, r.state)
+
+    def close(self) -> None:
+        try:
+            if self.client.session_id:
+                self.client.delete()
+        finally:
+            self.client.close()
+
+
+class StreamBackend:
+    """One lossless WebSocket stream: every frame is tracked, in order."""
+
+    def __init__(self, server: str, api_key: str | None, config: dict[str, Any]):
+        from .stream import TrackerStream
+
+        self.name = f"websocket {server}"
+        self.config = config
+        self.stream = TrackerStream(server, api_key, mode="lossless")
+
+    def init(self, frame: Frame, box) -> dict[str, Any]:
+        r = self.stream.start(_jpeg(frame), tuple(box), self.config or None)
+        return _row(frame.index, r.box, r.confidence, r.state)
+
+    def update(self, frame: Frame) -> dict[str, Any]:
+        r = self.stream.track(_jpeg(frame))
+        return _row(frame.index, r.box, r.confidence, r.state)
+
+    def close(self) -> None:
+        self.stream.close()
+
+
+def parse_box(text: str) -> tuple[float, float, float, float]:
+    parts = [p for p in text.replace(" ", ",").split(",") if p]
+    if len(parts) != 4:
+        raise argparse.ArgumentTypeError("box must be x,y,w,h (four numbers, 0-based pixels)")
+    try:
+        x, y, w, h = (float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"box must be numbers: {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError("box width and height must be positive")
+    return x, y, w, h
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="astabscf-track",
+        description="Track one object through a video or an image folder, starting from a box.")
+    parser.add_argument("source", help="video file, or a folder of images (name order; OTB SEQ/img works)")
+    parser.add_argument("--box", required=True, type=parse_box,
+                        help="first-frame box x,y,w,h in 0-based pixels")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--server", default=None,
+                       help=f"service base URL (default $ASTABSCF_SERVER or {DEFAULT_SERVER})")
+    where.add_argument("--local", action="store_true", help="run the tracker in-process, no server")
+    parser.add_argument("--ws", action="store_true",
+                        help="with a server: stream over one lossless WebSocket instead of REST")
+    parser.add_argument("--api-key", default=os.environ.get("ASTABSCF_API_KEY"),
+                        help="API key for the service (default $ASTABSCF_API_KEY)")
+    parser.add_argument("--preset", default=None, help="tracker preset (baseline, sr, bs, full, deep, full-deep)")
+    parser.add_argument("--config", default=None,
+                        help='more tracker settings as a JSON object, e.g. \'{"learning_rate": 0.02}\'')
+    parser.add_argument("--out", type=Path, default=None, help="write the boxes to this .csv or .json file")
+    parser.add_argument("--video-out", type=Path, default=None, help="write a video with the boxes drawn")
+    parser.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def tracker_config(args: argparse.Namespace) -> dict[str, Any]:
+    config: dict[str, Any] = {}
+    if args.config:
+        loaded = json.loads(args.config)
+        if not isinstance(loaded, dict):
+            raise ValueError("--config must be a JSON object")
+        config.update(loaded)
+    if args.preset:
+        config["preset"] = args.preset
+    return config
+
+
+def make_backend(args: argparse.Namespace) -> Backend:
+    config = tracker_config(args)
+    if args.local:
+        return LocalBackend(config)
+    server = args.server or DEFAULT_SERVER
+    if args.ws:
+        return StreamBackend(server, args.api_key, config)
+    return RestBackend(server, args.api_key, config)
+
+
+def write_boxes(path: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".json":
+        frames = [{"frame": r["frame"], "box": {k: r[k] for k in ("x", "y", "w", "h")},
+                   "confidence": r["confidence"], "state": r["state"]} for r in rows]
+        path.write_text(json.dumps({**meta, "frames": frames}, indent=1))
+        return
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["frame", "x", "y", "w", "h", "confidence", "state"])
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({**r, **{k: f"{r[k]:.2f}" for k in ("x", "y", "w", "h")},
+                             "confidence": f"{r['confidence']:.4f}"})
+
+
+class AnnotatedVideo:
+    """Writes each frame with its box, state and confidence drawn on it."""
+
+    def __init__(self, path: Path, fps: float):
+        self.path = path
+        self.fps = fps
+        self.writer = None
+
+    def write(self, frame: Frame, row: dict[str, Any]) -> None:
+        import cv2
+
+        image = frame.image.copy()
+        if self.writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            h, w = image.shape[:2]
+            self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not self.writer.isOpened():
+                raise RuntimeError(f"OpenCV cannot write the video {self.path}")
+        colour = (0, 0, 255) if row["state"] == "lost" else (0, 200, 255) if row["state"] == "uncertain" else (0, 220, 0)
+        x, y, w, h = (int(round(row[k])) for k in ("x", "y", "w", "h"))
+        cv2.rectangle(image, (x, y), (x + w, y + h), colour, 2)
+        label = f"#{frame.index} {row['state']} {row['confidence']:.2f}"
+        cv2.putText(image, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2, cv2.LINE_AA)
+        self.writer.write(image)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    source = FrameSource(args.source, args.max_frames)
+    backend = make_backend(args)
+    video = AnnotatedVideo(args.video_out, source.fps) if args.video_out else None
+    rows: list[dict[str, Any]] = []
+    started = time.perf_counter()
+    try:
+        with tqdm(total=source.count, unit="frame", disable=args.no_progress, file=sys.stderr,
+                  desc=f"tracking ({backend.name})") as bar:
+            for frame in source:
+                row = backend.init(frame, args.box) if frame.index == 0 else backend.update(frame)
+                rows.append(row)
+                if video is not None:
+                    video.write(frame, row)
+                bar.set_postfix(state=row["state"], conf=f"{row['confidence']:.2f}", refresh=False)
+                bar.update(1)
+    finally:
+        backend.close()
+        if video is not None:
+            video.close()
+    elapsed = time.perf_counter() - started
+    if not rows:
+        print(f"{args.source}: no frames", file=sys.stderr)
+        return 1
+    fps = len(rows) / elapsed if elapsed > 0 else 0.0
+    meta = {"source": str(args.source), "backend": backend.name, "first_box": list(args.box),
+            "frames_tracked": len(rows), "fps": round(fps, 2)}
+    if args.out:
+        write_boxes(args.out, rows, meta)
+    last = rows[-1]
+    print(f"{len(rows)} frames in {elapsed:.1f} s ({fps:.1f} fps) via {backend.name}; last box "
+          f"{last['x']:.1f},{last['y']:.1f},{last['w']:.1f},{last['h']:.1f} ({last['state']})",
+          file=sys.stderr)
+    if not args.out:
+        writer = csv.writer(sys.stdout)
+        writer.writerow(["frame", "x", "y", "w", "h", "confidence", "state"])
+        for r in rows:
+            writer.writerow([r["frame"], *(f"{r[k]:.2f}" for k in ("x", "y", "w", "h")),
+                             f"{r['confidence']:.4f}", r["state"]])
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .errors import TrackerClientError
+
+    try:
+        return run(args)
+    except (TrackerClientError, ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"astabscf-track: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

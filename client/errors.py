@@ -1,0 +1,111 @@
+"""Typed client errors built from the service's problem+json bodies.
+
+Every REST error of the service is RFC 9457 problem+json with a stable `code`; callers branch on
+the exception class (or on `.code`), never on message text.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+
+class TrackerClientError(Exception):
+    """Base of every error this client raises."""
+
+
+class TransportError(TrackerClientError):
+    """The server could not be reached, or the connection broke."""
+
+
+class ProtocolError(TrackerClientError):
+    """The server answered something this client does not understand."""
+
+
+class TrackerAPIError(TrackerClientError):
+    """The service answered with an error; `code` is its stable problem code."""
+
+    def __init__(self, status: int, code: str, detail: str = "", problem: dict[str, Any] | None = None):
+        self.status = status
+        self.code = code
+        self.detail = detail
+        self.problem = problem or {}
+        super().__init__(f"{status} {code}: {detail}" if detail else f"{status} {code}")
+
+
+class BadRequestError(TrackerAPIError):
+    """400, or one of the 422 validation codes: the request itself is wrong."""
+
+
+class AuthError(TrackerAPIError):
+    """401 unauthenticated / 403 forbidden."""
+
+
+class SessionNotFoundError(TrackerAPIError):
+    """404 session_not_found: unknown id, or the store lost the session."""
+
+
+class SessionGoneError(TrackerAPIError):
+    """410 session_expired / session_deleted."""
+
+
+class ConflictError(TrackerAPIError):
+    """409: stale_frame, session_busy, frame_size_mismatch."""
+
+
+class PayloadTooLargeError(TrackerAPIError):
+    """413 payload_too_large."""
+
+
+class UnsupportedMediaTypeError(TrackerAPIError):
+    """415 unsupported_media_type."""
+
+
+class RateLimitedError(TrackerAPIError):
+    """429 too_many_sessions / rate_limited."""
+
+
+class UnavailableError(TrackerAPIError):
+    """503 overloaded / state_store_unavailable; worth a retry later."""
+
+
+_BY_STATUS: dict[int, type[TrackerAPIError]] = {
+    400: BadRequestError,
+    401: AuthError,
+    403: AuthError,
+    404: SessionNotFoundError,
+    409: ConflictError,
+    410: SessionGoneError,
+    413: PayloadTooLargeError,
+    415: UnsupportedMediaTypeError,
+    422: BadRequestError,
+    429: RateLimitedError,
+    503: UnavailableError,
+}
+
+# Codes that mean "this session is no longer on the server": the client re-creates it.
+SESSION_LOST_CODES = frozenset({"session_not_found", "session_expired", "session_deleted"})
+
+
+def error_from_problem(status: int, body: Any) -> TrackerAPIError:
+    """Build the typed error for an HTTP status and its (decoded JSON, if any) body."""
+    problem = body if isinstance(body, dict) else {}
+    code = str(problem.get("code") or f"http_{status}")
+    detail = str(problem.get("detail") or problem.get("title") or "")
+    cls = _BY_STATUS.get(status, TrackerAPIError)
+    return cls(status, code, detail, problem)
+
+
+def error_from_ws_message(message: dict[str, Any]) -> TrackerAPIError:
+    """A WebSocket `{"type": "error", "code", "detail", "seq"}` message as a typed error."""
+    code = str(message.get("code") or "error")
+    status = _STATUS_BY_CODE.get(code, 0)
+    cls = _BY_STATUS.get(status, TrackerAPIError)
+    return cls(status, code, str(message.get("detail") or ""), message)
+
+
+_STATUS_BY_CODE = {
+    "bad_request": 400, "unauthenticated": 401, "forbidden": 403, "session_not_found": 404,
+    "stale_frame": 409, "session_busy": 409, "frame_size_mismatch": 409, "session_expired": 410,
+    "session_deleted": 410, "payload_too_large": 413, "unsupported_media_type": 415,
+    "invalid_image": 422, "image_too_large": 422, "invalid_box": 422, "invalid_config": 422,
+    "too_many_sessions": 429, "rate_limited": 429, "overloaded": 503, "state_store_unavailable": 503,
+}

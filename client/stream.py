@@ -1,0 +1,301 @@
+"""WebSocket streaming of frames into a session (docs/api.md, "WebSocket").
+
+`AsyncTrackerStream` opens either `/v1/stream` (the session is created in-band by an `init`
+message) or `/v1/sessions/{id}/stream` (an existing session). Frames go out as binary messages
+`[u32 BE header length][JSON header][JPEG]`; results, drops and per-frame errors come back as
+text JSON. `TrackerStream` is the blocking twin: it drives the same code on a private event loop.
+
+If the server closes the stream because the session is gone (4404 / 4410, or an error message
+with `session_not_found` / `session_expired`), `track` opens a new stream with an `init` from the
+current frame and the last box, and marks that result `recreated=True`.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
+
+from ._common import SessionBook, auth_headers, websocket_url
+from .errors import (SESSION_LOST_CODES, ProtocolError, SessionGoneError, SessionNotFoundError,
+                     TrackerAPIError, TrackerClientError, TransportError, error_from_problem,
+                     error_from_ws_message)
+from .framing import encode_frame_message
+from .images import ImageLike, to_jpeg
+from .models import Box, FrameResult
+
+# Close codes of docs/api.md that say the session itself is gone.
+CLOSE_SESSION_NOT_FOUND = 4404
+CLOSE_SESSION_EXPIRED = 4410
+
+
+@dataclass(frozen=True)
+class DroppedFrame:
+    """Realtime mode: this frame was superseded by a newer one before it was tracked."""
+    seq: int
+    reason: str = "superseded"
+
+
+@dataclass(frozen=True)
+class FrameError:
+    """A non-fatal error for one frame; the stream goes on."""
+    seq: int | None
+    error: TrackerAPIError
+
+
+StreamEvent = Union[FrameResult, DroppedFrame, FrameError]
+
+
+@dataclass
+class StreamStats:
+    sent: int = 0
+    results: int = 0
+    dropped: int = 0
+    errors: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class AsyncTrackerStream:
+    def __init__(self, base_url: str, api_key: str | None = None, *, mode: str = "realtime",
+                 open_timeout: float = 10.0, receive_timeout: float = 60.0,
+                 auto_recreate: bool = True):
+        if mode not in ("realtime", "lossless"):
+            raise ValueError("mode must be 'realtime' or 'lossless'")
+        self.base_url = base_url.rstrip("/")
+        self.api_key = api_key
+        self.mode = mode
+        self.open_timeout = open_timeout
+        self.receive_timeout = receive_timeout
+        self.auto_recreate = auto_recreate
+        self.session = SessionBook()
+        self.stats = StreamStats()
+        self.hello: dict[str, Any] | None = None
+        self._ws: ClientConnection | None = None
+
+    @property
+    def session_id(self) -> str | None:
+        return self.session.session_id
+
+    # -- connecting -----------------------------------------------------------------------
+    async def _connect(self, path: str) -> None:
+        await self.close()
+        url = websocket_url(self.base_url, path, f"mode={self.mode}")
+        headers = auth_headers(self.api_key)
+        headers.pop("User-Agent")
+        try:
+            self._ws = await connect(url, additional_headers=headers, open_timeout=self.open_timeout,
+                                     compression=None, max_size=2**22)
+        except InvalidStatus as exc:
+            response = exc.response
+            try:
+                body = json.loads(response.body or b"{}")
+            except ValueError:
+                body = {}
+            raise error_from_problem(response.status_code, body) from exc
+        except (OSError, asyncio.TimeoutError, WebSocketException) as exc:
+            raise TransportError(f"cannot open {url}: {exc}") from exc
+
+    async def start(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
+        """Open /v1/stream and create the session in-band; returns the init frame's result."""
+        return await self._start(to_jpeg(image), box, config, recreated=False)
+
+    async def _start(self, jpeg: bytes, box: Box, config, recreated: bool) -> FrameResult:
+        await self._connect("/v1/stream")
+        header: dict[str, Any] = {"type": "init", "box": [float(v) for v in box]}
+        if config:
+            header["config"] = config
+        self.session = SessionBook(config=config, recreations=self.session.recreations)
+        await self._send(encode_frame_message(header, jpeg))
+        result = await self._wait_for_result(seq=None)
+        return FrameResult.from_json(result.raw, recreated=recreated)
+
+    async def attach(self, session_id: str, last_seq: int = -1, last_box: Box | None = None) -> dict[str, Any]:
+        """Stream into an existing session; returns the server's hello."""
+        await self._connect(f"/v1/sessions/{session_id}/stream")
+        self.session = SessionBook(session_id=session_id, last_seq=last_seq, last_box=last_box)
+        while self.hello is None:
+            event = await self.receive()
+            if isinstance(event, FrameError):
+                raise event.error
+        if self.hello.get("last_seq") is not None:
+            self.session.last_seq = max(self.session.last_seq, int(self.hello["last_seq"]))
+        return self.hello
+
+    # -- sending --------------------------------------------------------------------------
+    async def _send(self, message: bytes | str) -> None:
+        if self._ws is None:
+            raise TrackerClientError("stream is not open: call start() or attach() first")
+        try:
+            await self._ws.send(message)
+        except ConnectionClosed as exc:
+            raise _closed_error(exc) from exc
+        self.stats.sent += 1
+
+    async def send_frame(self, frame: ImageLike, ts_ms: float | None = None) -> int:
+        """Send one frame without waiting; returns its seq. Read answers with receive()."""
+        seq = self.session.next_seq()
+        header: dict[str, Any] = {"type": "frame", "seq": seq}
+        if ts_ms is not None:
+            header["ts_ms"] = ts_ms
+        await self._send(encode_frame_message(header, to_jpeg(frame)))
+        self.session.last_seq = seq
+        return seq
+
+    async def send_reinit(self, frame: ImageLike, box: Box) -> int:
+        seq = self.session.next_seq()
+        header = {"type": "reinit", "seq": seq, "box": [float(v) for v in box]}
+        await self._send(encode_frame_message(header, to_jpeg(frame)))
+        self.session.last_seq = seq
+        return seq
+
+    # -- receiving ------------------------------------------------------------------------
+    async def receive(self, timeout: float | None = None) -> StreamEvent:
+        """The next result / drop / per-frame error (the hello is absorbed into self.hello)."""
+        if self._ws is None:
+            raise TrackerClientError("stream is not open")
+        while True:
+            try:
+                raw = await asyncio.wait_for(self._ws.recv(), timeout or self.receive_timeout)
+            except ConnectionClosed as exc:
+                raise _closed_error(exc) from exc
+            except asyncio.TimeoutError as exc:
+                raise TransportError("no message from the server in time") from exc
+            if isinstance(raw, bytes):
+                raise ProtocolError("the server sent a binary message; only text JSON is expected")
+            try:
+                message = json.loads(raw)
+            except ValueError as exc:
+                raise ProtocolError(f"server sent non-JSON text: {raw[:200]!r}") from exc
+            kind = message.get("type")
+            if kind == "hello":
+                self.hello = message
+                if message.get("session_id"):
+                    self.session.session_id = str(message["session_id"])
+                continue
+            if kind == "result":
+                result = FrameResult.from_json(message)
+                self.session.last_box = result.box
+                if result.session_id:
+                    self.session.session_id = result.session_id
+                self.stats.results += 1
+                return result
+            if kind == "dropped":
+                self.stats.dropped += 1
+                return DroppedFrame(int(message.get("seq", -1)), str(message.get("reason", "superseded")))
+            if kind == "error":
+                self.stats.errors += 1
+                seq = message.get("seq")
+                return FrameError(None if seq is None else int(seq), error_from_ws_message(message))
+            # "bye" and message types added later are not results; keep reading.
+
+    async def _wait_for_result(self, seq: int | None) -> FrameResult:
+        """Read until the result for `seq` (None: the first result) or its error / drop."""
+        while True:
+            event = await self.receive()
+            if isinstance(event, FrameResult) and (seq is None or event.seq >= seq):
+                self.session.last_seq = max(self.session.last_seq, event.seq)
+                return event
+            if isinstance(event, FrameError) and (seq is None or event.seq in (None, seq)):
+                raise event.error
+            if isinstance(event, DroppedFrame) and event.seq == seq:
+                raise TrackerAPIError(0, "dropped", f"frame {seq} was dropped by the server")
+
+    async def track(self, frame: ImageLike) -> FrameResult:
+        """Send one frame and wait for its result (request/response use of the stream)."""
+        jpeg = to_jpeg(frame)
+        try:
+            seq = await self.send_frame(jpeg)
+            return await self._wait_for_result(seq)
+        except (SessionNotFoundError, SessionGoneError) as exc:
+            if not (self.auto_recreate and self.session.last_box and exc.code in SESSION_LOST_CODES):
+                raise
+            self.session.recreations += 1
+            return await self._start(jpeg, self.session.last_box, self.session.config, recreated=True)
+
+    async def close(self) -> None:
+        if self._ws is not None:
+            ws, self._ws = self._ws, None
+            try:
+                await ws.send(json.dumps({"type": "close"}))
+            except ConnectionClosed:
+                pass
+            await ws.close()
+
+    async def __aenter__(self) -> "AsyncTrackerStream":
+        return self
+
+    async def __aexit__(self, *exc_info) -> None:
+        await self.close()
+
+
+def _closed_error(exc: ConnectionClosed) -> TrackerClientError:
+    """Map a close frame to the typed error its code means."""
+    close = exc.rcvd
+    code = close.code if close is not None else None
+    reason = close.reason if close is not None else ""
+    if code == CLOSE_SESSION_NOT_FOUND:
+        return SessionNotFoundError(404, "session_not_found", reason)
+    if code == CLOSE_SESSION_EXPIRED:
+        return SessionGoneError(410, "session_expired", reason)
+    if code is not None and code not in (1000, 1001, 1005, 1006):
+        return TrackerAPIError(code, f"ws_close_{code}", reason)
+    return TransportError(f"stream closed ({code}) {reason}".strip())
+
+
+class TrackerStream:
+    """Blocking twin of AsyncTrackerStream: same methods, run on a private event loop."""
+
+    def __init__(self, base_url: str, api_key: str | None = None, **kwargs):
+        self._loop = asyncio.new_event_loop()
+        self._inner = AsyncTrackerStream(base_url, api_key, **kwargs)
+
+    def _run(self, coro):
+        return self._loop.run_until_complete(coro)
+
+    @property
+    def session(self) -> SessionBook:
+        return self._inner.session
+
+    @property
+    def session_id(self) -> str | None:
+        return self._inner.session_id
+
+    @property
+    def stats(self) -> StreamStats:
+        return self._inner.stats
+
+    @property
+    def hello(self) -> dict[str, Any] | None:
+        return self._inner.hello
+
+    def start(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
+        return self._run(self._inner.start(image, box, config))
+
+    def attach(self, session_id: str, last_seq: int = -1, last_box: Box | None = None) -> dict[str, Any]:
+        return self._run(self._inner.attach(session_id, last_seq, last_box))
+
+    def send_frame(self, frame: ImageLike, ts_ms: float | None = None) -> int:
+        return self._run(self._inner.send_frame(frame, ts_ms))
+
+    def send_reinit(self, frame: ImageLike, box: Box) -> int:
+        return self._run(self._inner.send_reinit(frame, box))
+
+    def receive(self, timeout: float | None = None) -> StreamEvent:
+        return self._run(self._inner.receive(timeout))
+
+    def track(self, frame: ImageLike) -> FrameResult:
+        return self._run(self._inner.track(frame))
+
+    def close(self) -> None:
+        if not self._loop.is_closed():
+            self._run(self._inner.close())
+            self._loop.close()
+
+    def __enter__(self) -> "TrackerStream":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
