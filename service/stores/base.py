@@ -1,0 +1,76 @@
+"""The interface every session store implements.
+
+A session is one record: `ver` (rises by one per commit; the fencing token), `seq` (last applied
+client frame counter), `meta` (config, frame size, owner, created), `state` (tracker state blob),
+`last` (last result, for idempotent replay) and counters. Writers follow one protocol:
+
+    token = await store.acquire(sid, lease_ms)        # None: another writer holds the lease
+    rec = await store.read(sid)                       # 404 / 410 raised as ServiceError
+    ... compute ...
+    await store.commit(sid, token=token, ver=rec.ver, ...)   # CAS on lease token AND ver
+    await store.release(sid, token)                   # on failure paths (commit releases itself)
+
+The commit checks the version at the store, so a writer that lost its lease (paused past the
+lease, or crashed and came back) can never overwrite newer state.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+
+@dataclass
+class SessionRecord:
+    session_id: str
+    ver: int
+    seq: int
+    meta: dict
+    state: bytes
+    last: dict | None
+    processed: int
+    dropped: int
+    expires_at_ms: int  # wall clock, milliseconds since the epoch
+
+
+class SessionStore(Protocol):
+    kind: str  # "memory" | "redis"
+
+    async def create(self, sid: str, *, meta: dict, state: bytes, last: dict, seq: int,
+                     ttl_ms: int, max_sessions: int) -> SessionRecord:
+        """Store a new session at ver 1; ServiceError too_many_sessions when full."""
+
+    async def acquire(self, sid: str, lease_ms: int) -> str | None:
+        """Take the per-session lease; return its token, or None when someone else holds it."""
+
+    async def release(self, sid: str, token: str) -> None:
+        """Drop the lease if (and only if) it is still ours."""
+
+    async def read(self, sid: str) -> SessionRecord:
+        """The live record; ServiceError session_not_found / session_expired otherwise."""
+
+    async def commit(self, sid: str, *, token: str, ver: int, seq: int, state: bytes, last: dict,
+                     ttl_ms: int, meta: dict | None = None, dropped: int = 0) -> int:
+        """Compare-and-set write: lease token still ours and ver unchanged -> ver + 1, sliding TTL
+        refreshed, lease released. Otherwise ServiceError session_busy (nothing written)."""
+
+    async def delete(self, sid: str) -> None:
+        """Remove the session and leave a tombstone (later calls answer 410)."""
+
+    async def count(self) -> int:
+        """Number of live (not expired, not deleted) sessions."""
+
+    async def ping(self) -> bool:
+        """True when the store answers."""
+
+    async def close(self) -> None: ...
+
+
+def expired_error(sid: str, reason: str):
+    from service.errors import ServiceError
+    what = "was deleted" if reason == "deleted" else "expired (idle longer than its TTL)"
+    return ServiceError("session_expired", f"session {sid} {what}", session_id=sid, reason=reason)
+
+
+def not_found_error(sid: str):
+    from service.errors import ServiceError
+    return ServiceError("session_not_found", f"no session {sid}", session_id=sid)

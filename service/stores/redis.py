@@ -1,0 +1,205 @@
+"""Redis session store: shared by all replicas, so any replica can serve any session.
+
+Keys (hash-tagged on the session id so the per-session Lua scripts stay in one cluster slot):
+
+    {p}:{sid}:s       hash   ver, seq, meta (JSON), state (blob), last (JSON), processed, dropped
+    {p}:{sid}:lock    string lease token, PX = lease
+    {p}:{sid}:known   string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
+    {p}:sessions      zset   sid -> expiry (ms); counts live sessions for max_sessions
+
+The commit is a Lua compare-and-set on the lease token and `ver` (the fencing token), which also
+slides the TTL of every key. Connection errors become 503 state_store_unavailable; the client is
+configured with retries, timeouts and health checks so it reconnects by itself after a restart.
+"""
+from __future__ import annotations
+
+import json
+import secrets
+import time
+
+import redis.asyncio as aioredis
+from redis.asyncio.retry import Retry
+from redis.backoff import ExponentialBackoff
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import RedisError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+
+from service.errors import ServiceError
+from service.stores.base import SessionRecord, expired_error, not_found_error
+
+TOMBSTONE_GRACE_MS = 3_600_000
+
+# KEYS: s, known, index   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, ver, seq, meta,
+# state, last
+_CREATE = """
+redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[2])
+if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[5]) then return 0 end
+redis.call('HSET', KEYS[1], 'ver', ARGV[6], 'seq', ARGV[7], 'meta', ARGV[8], 'state', ARGV[9],
+           'last', ARGV[10], 'processed', 1, 'dropped', 0)
+redis.call('PEXPIRE', KEYS[1], ARGV[3])
+redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[3]) + tonumber(ARGV[4]))
+redis.call('ZADD', KEYS[3], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
+return 1
+"""
+
+# KEYS: s, lock, known, index   ARGV: token, ver, seq, state, last, meta ('' = keep), dropped,
+# ttl_ms, grace_ms, sid, now_ms
+_COMMIT = """
+if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
+local ver = redis.call('HGET', KEYS[1], 'ver')
+if not ver then return -2 end
+if tonumber(ver) ~= tonumber(ARGV[2]) then return -3 end
+local new_ver = tonumber(ver) + 1
+redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'state', ARGV[4], 'last', ARGV[5])
+if ARGV[6] ~= '' then redis.call('HSET', KEYS[1], 'meta', ARGV[6]) end
+redis.call('HINCRBY', KEYS[1], 'processed', 1)
+redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[7])
+redis.call('PEXPIRE', KEYS[1], ARGV[8])
+redis.call('SET', KEYS[3], 'created', 'PX', tonumber(ARGV[8]) + tonumber(ARGV[9]))
+redis.call('ZADD', KEYS[4], tonumber(ARGV[11]) + tonumber(ARGV[8]), ARGV[10])
+redis.call('DEL', KEYS[2])
+return new_ver
+"""
+
+# KEYS: lock   ARGV: token
+_RELEASE = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+
+# KEYS: s, lock, known, index   ARGV: sid, grace_ms
+_DELETE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+redis.call('DEL', KEYS[1], KEYS[2])
+redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[2])
+redis.call('ZREM', KEYS[4], ARGV[1])
+return 1
+"""
+
+
+def _now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+class RedisStore:
+    kind = "redis"
+
+    def __init__(self, url: str, *, prefix: str = "trk", socket_timeout_s: float = 2.0,
+                 connect_timeout_s: float = 1.0, health_check_interval_s: float = 5.0,
+                 tombstone_grace_ms: int = TOMBSTONE_GRACE_MS):
+        self.prefix = prefix
+        self._grace_ms = tombstone_grace_ms
+        # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
+        # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
+        self.redis = aioredis.Redis.from_url(
+            url,
+            retry=Retry(ExponentialBackoff(cap=0.2, base=0.02), retries=2),
+            retry_on_error=[RedisConnectionError, RedisTimeoutError, ConnectionResetError],
+            socket_timeout=socket_timeout_s,
+            socket_connect_timeout=connect_timeout_s,
+            health_check_interval=health_check_interval_s,
+        )
+        self._create = self.redis.register_script(_CREATE)
+        self._commit = self.redis.register_script(_COMMIT)
+        self._release = self.redis.register_script(_RELEASE)
+        self._delete = self.redis.register_script(_DELETE)
+
+    def _keys(self, sid: str) -> tuple[str, str, str]:
+        base = f"{self.prefix}:{{{sid}}}"
+        return f"{base}:s", f"{base}:lock", f"{base}:known"
+
+    @property
+    def _index(self) -> str:
+        return f"{self.prefix}:sessions"
+
+    async def _call(self, coro):
+        """Run one Redis operation; turn every transport failure into a 503."""
+        try:
+            return await coro
+        except (RedisConnectionError, RedisTimeoutError, OSError) as exc:
+            raise ServiceError("state_store_unavailable", f"Redis unreachable: {exc}",
+                               retry_after_s=1) from None
+        except RedisError as exc:
+            raise ServiceError("state_store_unavailable", f"Redis error: {exc}",
+                               retry_after_s=1) from None
+
+    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
+        s, _lock, known = self._keys(sid)
+        now = _now_ms()
+        ok = await self._call(self._create(
+            keys=[s, known, self._index],
+            args=[sid, now, ttl_ms, self._grace_ms, max_sessions, 1, seq, json.dumps(meta),
+                  bytes(state), json.dumps(last)]))
+        if not ok:
+            raise ServiceError("too_many_sessions", f"{max_sessions} sessions are open",
+                               retry_after_s=max(1.0, ttl_ms / 1000))
+        return SessionRecord(session_id=sid, ver=1, seq=seq, meta=meta, state=bytes(state),
+                             last=last, processed=1, dropped=0, expires_at_ms=now + ttl_ms)
+
+    async def acquire(self, sid, lease_ms):
+        _s, lock, _known = self._keys(sid)
+        token = secrets.token_hex(16)
+        got = await self._call(self.redis.set(lock, token, nx=True, px=lease_ms))
+        return token if got else None
+
+    async def release(self, sid, token):
+        _s, lock, _known = self._keys(sid)
+        await self._call(self._release(keys=[lock], args=[token]))
+
+    async def read(self, sid):
+        s, _lock, known = self._keys(sid)
+        async with self.redis.pipeline(transaction=False) as pipe:
+            pipe.hmget(s, "ver", "seq", "meta", "state", "last", "processed", "dropped")
+            pipe.pttl(s)
+            pipe.get(known)
+            (ver, seq, meta, state, last, processed, dropped), pttl, marker = \
+                await self._call(pipe.execute())
+        if ver is None:
+            if marker == b"deleted":
+                raise expired_error(sid, "deleted")
+            if marker == b"created":
+                raise expired_error(sid, "expired")
+            raise not_found_error(sid)
+        return SessionRecord(
+            session_id=sid, ver=int(ver), seq=int(seq), meta=json.loads(meta), state=state,
+            last=json.loads(last) if last else None, processed=int(processed or 0),
+            dropped=int(dropped or 0), expires_at_ms=_now_ms() + max(int(pttl), 0))
+
+    async def commit(self, sid, *, token, ver, seq, state, last, ttl_ms, meta=None, dropped=0):
+        s, lock, known = self._keys(sid)
+        result = await self._call(self._commit(
+            keys=[s, lock, known, self._index],
+            args=[token, ver, seq, bytes(state), json.dumps(last),
+                  json.dumps(meta) if meta is not None else "", int(dropped), ttl_ms,
+                  self._grace_ms, sid, _now_ms()]))
+        if result == -1:
+            raise ServiceError("session_busy", "lease lost before commit; result discarded",
+                               session_id=sid)
+        if result == -2:
+            await self.read(sid)  # raises the right 404 / 410
+            raise not_found_error(sid)
+        if result == -3:
+            raise ServiceError("session_busy", "session changed during this frame; discarded",
+                               session_id=sid)
+        return int(result)
+
+    async def delete(self, sid):
+        s, lock, known = self._keys(sid)
+        removed = await self._call(self._delete(keys=[s, lock, known, self._index],
+                                                args=[sid, self._grace_ms]))
+        if not removed:
+            await self.read(sid)  # raises the right 404 / 410
+            raise not_found_error(sid)
+
+    async def count(self):
+        await self._call(self.redis.zremrangebyscore(self._index, "-inf", _now_ms()))
+        return int(await self._call(self.redis.zcard(self._index)))
+
+    async def ping(self):
+        try:
+            return bool(await self.redis.ping())
+        except (RedisError, OSError):
+            return False
+
+    async def close(self):
+        await self.redis.aclose()

@@ -1,0 +1,143 @@
+"""One contract, two stores: the memory store and the Redis store (real redis-server) must agree on
+lease, compare-and-set commit, sliding TTL, tombstones and the session cap."""
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from service.errors import ServiceError
+from service.stores.memory import MemoryStore
+from service.stores.redis import RedisStore
+
+TTL_MS = 60_000
+
+
+@pytest.fixture(params=["memory", "redis"])
+async def store(request):
+    if request.param == "memory":
+        s = MemoryStore()
+    else:
+        url = request.getfixturevalue("redis_url")
+        prefix = request.getfixturevalue("redis_prefix")
+        s = RedisStore(url, prefix=prefix)
+    yield s
+    await s.close()
+
+
+async def _create(store, sid="s1", ttl_ms=TTL_MS, max_sessions=100):
+    return await store.create(sid, meta={"frame_size": {"w": 4, "h": 3}}, state=b"\x00state-0",
+                              last={"seq": 0}, seq=0, ttl_ms=ttl_ms, max_sessions=max_sessions)
+
+
+async def test_create_read_roundtrip(store):
+    rec = await _create(store)
+    assert rec.ver == 1
+    got = await store.read("s1")
+    assert (got.ver, got.seq, got.state, got.last, got.meta) == \
+        (1, 0, b"\x00state-0", {"seq": 0}, {"frame_size": {"w": 4, "h": 3}})
+    assert got.expires_at_ms > 0 and got.processed == 1
+
+
+async def test_commit_bumps_version_and_releases_lease(store):
+    await _create(store)
+    token = await store.acquire("s1", 2000)
+    assert token
+    assert await store.acquire("s1", 2000) is None  # lease held
+    new_ver = await store.commit("s1", token=token, ver=1, seq=1, state=b"state-1",
+                                 last={"seq": 1}, ttl_ms=TTL_MS, dropped=2)
+    assert new_ver == 2
+    rec = await store.read("s1")
+    assert (rec.ver, rec.seq, rec.state, rec.dropped, rec.processed) == (2, 1, b"state-1", 2, 2)
+    assert await store.acquire("s1", 2000) is not None  # commit released the lease
+
+
+async def test_commit_with_stale_version_is_refused(store):
+    await _create(store)
+    token = await store.acquire("s1", 2000)
+    with pytest.raises(ServiceError) as err:
+        await store.commit("s1", token=token, ver=7, seq=1, state=b"x", last={}, ttl_ms=TTL_MS)
+    assert err.value.code == "session_busy"
+    assert (await store.read("s1")).state == b"\x00state-0"
+
+
+async def test_commit_after_lease_expired_is_refused(store):
+    """A writer paused past its lease cannot overwrite what a newer writer committed."""
+    await _create(store)
+    slow = await store.acquire("s1", 50)
+    await asyncio.sleep(0.12)
+    fast = await store.acquire("s1", 2000)
+    assert fast is not None
+    assert await store.commit("s1", token=fast, ver=1, seq=1, state=b"fast", last={},
+                              ttl_ms=TTL_MS) == 2
+    with pytest.raises(ServiceError) as err:
+        await store.commit("s1", token=slow, ver=1, seq=1, state=b"slow", last={}, ttl_ms=TTL_MS)
+    assert err.value.code == "session_busy"
+    assert (await store.read("s1")).state == b"fast"
+
+
+async def test_release_only_own_lease(store):
+    await _create(store)
+    token = await store.acquire("s1", 2000)
+    await store.release("s1", "not-my-token")
+    assert await store.acquire("s1", 2000) is None
+    await store.release("s1", token)
+    assert await store.acquire("s1", 2000) is not None
+
+
+async def test_unknown_session_is_404(store):
+    with pytest.raises(ServiceError) as err:
+        await store.read("nope")
+    assert err.value.code == "session_not_found"
+
+
+async def test_deleted_session_leaves_410_tombstone(store):
+    await _create(store)
+    await store.delete("s1")
+    for op in (store.read("s1"), store.delete("s1")):
+        with pytest.raises(ServiceError) as err:
+            await op
+        assert (err.value.code, err.value.extra["reason"]) == ("session_expired", "deleted")
+
+
+async def test_idle_session_expires_to_410_and_traffic_slides_ttl(store):
+    await _create(store, ttl_ms=300)
+    for seq in (1, 2, 3):  # a commit every 150 ms keeps a 300 ms TTL alive
+        await asyncio.sleep(0.15)
+        token = await store.acquire("s1", 1000)
+        rec = await store.read("s1")
+        await store.commit("s1", token=token, ver=rec.ver, seq=seq, state=b"s", last={},
+                           ttl_ms=300)
+    await asyncio.sleep(0.4)
+    with pytest.raises(ServiceError) as err:
+        await store.read("s1")
+    assert (err.value.code, err.value.extra["reason"]) == ("session_expired", "expired")
+
+
+async def test_max_sessions_counts_live_sessions_only(store):
+    await _create(store, "a", max_sessions=2)
+    await _create(store, "b", ttl_ms=100, max_sessions=2)
+    with pytest.raises(ServiceError) as err:
+        await _create(store, "c", max_sessions=2)
+    assert err.value.code == "too_many_sessions"
+    await asyncio.sleep(0.15)  # "b" expires, freeing a slot
+    await _create(store, "c", max_sessions=2)
+    assert await store.count() == 2
+    await store.delete("a")
+    assert await store.count() == 1
+
+
+async def test_ping(store):
+    assert await store.ping() is True
+
+
+async def test_redis_down_is_state_store_unavailable():
+    """A Redis that does not answer surfaces as 503 state_store_unavailable, never a crash."""
+    store = RedisStore("redis://127.0.0.1:1/0", connect_timeout_s=0.2, socket_timeout_s=0.2)
+    try:
+        assert await store.ping() is False
+        with pytest.raises(ServiceError) as err:
+            await store.read("s1")
+        assert err.value.code == "state_store_unavailable" and err.value.status == 503
+    finally:
+        await store.close()
