@@ -1,0 +1,45 @@
+# syntax=docker/dockerfile:1
+# ASTABSCF tracking service image. Build from the repository root:
+#   docker build -f docker/Dockerfile -t astabscf-tracking .
+# The deep-feature models are built here, at image build time, by the same command CI and
+# `make models` run (python -m core.deep.build); nothing is fetched when the container starts.
+
+# ---- build stage: install the project, build the models ----------------------------------------
+FROM python:3.11-slim AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONDONTWRITEBYTECODE=1
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY core ./core
+COPY service ./service
+COPY api ./api
+COPY client ./client
+# onnx (the "models" extra) is only needed to write the model files; it is removed afterwards.
+RUN pip install --upgrade pip \
+ && pip install '.[models]' \
+ && OMP_NUM_THREADS=1 python -m core.deep.build --out /app/models \
+ && pip uninstall -y onnx
+
+# ---- runtime stage ---------------------------------------------------------------------------
+FROM python:3.11-slim
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    OMP_NUM_THREADS=1 \
+    MKL_NUM_THREADS=1 \
+    OPENBLAS_NUM_THREADS=1 \
+    # numba caches compiled kernels; site-packages is read-only for the service user.
+    NUMBA_CACHE_DIR=/tmp/numba-cache \
+    TRACKER_MODELS_DIR=/app/models
+RUN groupadd --system --gid 10001 tracker \
+ && useradd --system --uid 10001 --gid tracker --home-dir /app --shell /usr/sbin/nologin tracker
+COPY --from=build /opt/venv /opt/venv
+COPY --from=build --chown=tracker:tracker /app/models /app/models
+WORKDIR /app
+USER tracker
+EXPOSE 8000
+# Liveness only (never touches Redis); readiness is /readyz.
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+  CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
+CMD ["python", "-m", "api", "--host", "0.0.0.0", "--port", "8000"]

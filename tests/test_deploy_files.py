@@ -1,0 +1,308 @@
+"""The deploy files (Dockerfile, docker-compose.yml, docker/nginx.conf) are valid and say what
+the deployment needs. No Docker engine runs here: `docker compose config` and `nginx -t` are
+used where those tools are installed, and a structural parse checks the rest everywhere."""
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from fnmatch import fnmatch
+from pathlib import Path
+
+import pytest
+
+yaml = pytest.importorskip("yaml", reason="PyYAML (dev extra) parses docker-compose.yml")
+
+REPO = Path(__file__).resolve().parents[1]
+COMPOSE = REPO / "docker-compose.yml"
+DOCKERFILE = REPO / "docker" / "Dockerfile"
+NGINX_CONF = REPO / "docker" / "nginx.conf"
+DOCKERIGNORE = REPO / ".dockerignore"
+
+# docs: the service's uvicorn WebSocket ping interval (SERVICE.md §2.4); proxy timeouts must exceed it.
+WS_PING_INTERVAL_S = 20
+DOCUMENTED_MAX_IMAGE_BYTES = 4 * 1024 * 1024
+
+
+def service_max_image_bytes() -> int:
+    """The service's default image cap, from its settings when they import, else the documented one."""
+    try:
+        from api.settings import Settings
+    except ImportError:
+        return DOCUMENTED_MAX_IMAGE_BYTES
+    field = Settings.model_fields.get("max_image_bytes")
+    return int(field.default) if field is not None else DOCUMENTED_MAX_IMAGE_BYTES
+
+
+# ------------------------------------------------------------------ docker-compose.yml
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())
+
+
+def _command_list(service: dict) -> list[str]:
+    command = service.get("command", [])
+    return command.split() if isinstance(command, str) else [str(c) for c in command]
+
+
+def _option(command: list[str], flag: str) -> str | None:
+    return command[command.index(flag) + 1] if flag in command[:-1] else None
+
+
+def test_compose_has_redis_api_nginx(compose):
+    assert set(compose["services"]) >= {"redis", "api", "nginx"}
+
+
+def test_compose_redis_is_a_capped_cache_without_persistence(compose):
+    redis = compose["services"]["redis"]
+    command = _command_list(redis)
+    assert command[0] == "redis-server"
+    assert _option(command, "--save") == ""
+    assert _option(command, "--appendonly") == "no"
+    assert _option(command, "--maxmemory-policy") == "noeviction"
+    cap = _option(command, "--maxmemory")
+    assert cap and re.fullmatch(r"\d+(kb|mb|gb)?", cap.lower()) and not cap.startswith("0")
+    assert "redis-cli" in " ".join(redis["healthcheck"]["test"])
+    assert "ports" not in redis, "Redis must not be published on the host"
+
+
+def test_compose_api_replicas_env_and_dependencies(compose):
+    api = compose["services"]["api"]
+    assert api["deploy"]["replicas"] == 2
+    env = api["environment"]
+    env = dict(e.split("=", 1) for e in env) if isinstance(env, list) else env
+    assert env["TRACKER_REDIS_URL"] == "redis://redis:6379/0"
+    assert str(env["OMP_NUM_THREADS"]) == "1"
+    assert api["depends_on"]["redis"]["condition"] == "service_healthy"
+    assert "ports" not in api, "replicas are reached through nginx only (a fixed port would clash)"
+    assert "/healthz" in " ".join(api["healthcheck"]["test"])
+    build = api["build"]
+    assert (REPO / build["context"] / build["dockerfile"]).resolve() == DOCKERFILE.resolve()
+
+
+def test_compose_nginx_mounts_our_config(compose):
+    nginx = compose["services"]["nginx"]
+    mounts = [v.split(":") for v in nginx["volumes"]]
+    sources = {(REPO / m[0]).resolve(): m[1] for m in mounts}
+    assert sources.get(NGINX_CONF.resolve()) == "/etc/nginx/nginx.conf"
+    assert nginx["ports"], "nginx is the published entry point"
+    assert nginx["depends_on"]["api"]["condition"] == "service_healthy"
+
+
+def _docker_compose_works() -> bool:
+    if shutil.which("docker") is None:
+        return False
+    probe = subprocess.run(["docker", "compose", "version"], capture_output=True, text=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.skipif(not _docker_compose_works(), reason="docker client with the compose plugin not installed")
+def test_docker_compose_config_accepts_the_file():
+    done = subprocess.run(["docker", "compose", "-f", str(COMPOSE), "config", "--quiet"],
+                          capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert done.returncode == 0, done.stderr
+
+
+# ------------------------------------------------------------------ Dockerfile
+def _dockerfile_instructions() -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) with line continuations joined and comments dropped."""
+    joined = re.sub(r"\\\n", " ", DOCKERFILE.read_text())
+    out = []
+    for line in joined.splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            word, _, rest = line.partition(" ")
+            out.append((word.upper(), rest.strip()))
+    return out
+
+
+def test_dockerfile_base_user_healthcheck_and_command():
+    instructions = _dockerfile_instructions()
+    froms = [args for word, args in instructions if word == "FROM"]
+    assert froms and all(f.split()[0] == "python:3.11-slim" for f in froms)
+    users = [args for word, args in instructions if word == "USER"]
+    assert users and users[-1] not in ("root", "0"), "the service must not run as root"
+    health = [args for word, args in instructions if word == "HEALTHCHECK"]
+    assert health and "/healthz" in health[-1]
+    cmd = [args for word, args in instructions if word == "CMD"][-1]
+    assert '"-m", "api"' in cmd and '"0.0.0.0"' in cmd
+
+
+def test_dockerfile_installs_the_project_and_builds_models_like_ci():
+    runs = " ".join(args for word, args in _dockerfile_instructions() if word == "RUN")
+    assert re.search(r"pip install '?\.(\[[a-z,]+\])?'?( |$)", runs), "the image installs this project"
+    assert "python -m core.deep.build --out /app/models" in runs
+    # CI builds the models through `make models`; the image must use the same module.
+    makefile = (REPO / "Makefile").read_text()
+    assert "-m core.deep.build --out" in makefile
+
+
+def _ignored(relative: str, patterns: list[str]) -> bool:
+    ignored = False
+    for pattern in patterns:
+        negate = pattern.startswith("!")
+        pattern = pattern.lstrip("!").rstrip("/")
+        if fnmatch(relative, pattern) or fnmatch(relative, pattern + "/*") or fnmatch(relative.split("/")[0], pattern):
+            ignored = not negate
+    return ignored
+
+
+def test_dockerfile_copies_only_what_exists_and_is_not_dockerignored():
+    patterns = [line.strip() for line in DOCKERIGNORE.read_text().splitlines()
+                if line.strip() and not line.startswith("#")]
+    for word, args in _dockerfile_instructions():
+        if word != "COPY" or "--from=" in args:
+            continue
+        sources = [a for a in args.split() if not a.startswith("--")][:-1]
+        for source in sources:
+            assert (REPO / source).exists(), f"COPY {source}: not in the repository"
+            assert not _ignored(source, patterns), f"COPY {source}: excluded by .dockerignore"
+
+
+# ------------------------------------------------------------------ docker/nginx.conf
+def _nginx_tokens(text: str) -> list[str]:
+    tokens, i = [], 0
+    while i < len(text):
+        c = text[i]
+        if c.isspace():
+            i += 1
+        elif c == "#":
+            i = text.find("\n", i) if "\n" in text[i:] else len(text)
+        elif c in "{};":
+            tokens.append(c)
+            i += 1
+        elif c in "'\"":
+            end = text.index(c, i + 1)
+            tokens.append(text[i + 1:end])
+            i = end + 1
+        else:
+            j = i
+            while j < len(text) and not text[j].isspace() and text[j] not in "{};":
+                j += 1
+            tokens.append(text[i:j])
+            i = j
+    return tokens
+
+
+def parse_nginx(text: str) -> list:
+    """Nested [(directive, args, children)]; raises ValueError on unbalanced blocks."""
+    stack: list[list] = [[]]
+    words: list[str] = []
+    for token in _nginx_tokens(text):
+        if token == ";":
+            if not words:
+                raise ValueError("empty directive")
+            stack[-1].append((words[0], words[1:], None))
+            words = []
+        elif token == "{":
+            block: list = []
+            stack[-1].append((words[0], words[1:], block))
+            stack.append(block)
+            words = []
+        elif token == "}":
+            if words or len(stack) == 1:
+                raise ValueError("unbalanced '}' or unterminated directive")
+            stack.pop()
+        else:
+            words.append(token)
+    if len(stack) != 1 or words:
+        raise ValueError("unbalanced braces or unterminated directive at end of file")
+    return stack[0]
+
+
+def _find(tree: list, name: str) -> list:
+    found = []
+    for directive, args, children in tree:
+        if directive == name:
+            found.append((directive, args, children))
+        if children:
+            found.extend(_find(children, name))
+    return found
+
+
+def _seconds(value: str) -> float:
+    number, unit = re.fullmatch(r"(\d+)(ms|s|m|h)?", value).groups()
+    return int(number) * {"ms": 0.001, None: 1, "s": 1, "m": 60, "h": 3600}[unit]
+
+
+def _bytes(value: str) -> int:
+    number, unit = re.fullmatch(r"(\d+)([kKmMgG])?", value).groups()
+    return int(number) * {None: 1, "k": 1024, "m": 1024**2, "g": 1024**3}[unit.lower() if unit else None]
+
+
+@pytest.fixture(scope="module")
+def nginx_tree() -> list:
+    return parse_nginx(NGINX_CONF.read_text())
+
+
+def test_nginx_parser_rejects_unbalanced_blocks():
+    with pytest.raises(ValueError):
+        parse_nginx("http { server { listen 80; }")
+    with pytest.raises(ValueError):
+        parse_nginx("http { listen 80 }")
+
+
+def _location_for(tree: list, path: str):
+    """The location block nginx picks for `path`: exact, then regex (first match), then prefix."""
+    locations = _find(tree, "location")
+    for _, args, block in locations:
+        if args[0] == "=" and args[1] == path:
+            return block
+    for _, args, block in locations:
+        if args[0] in ("~", "~*") and re.search(args[1], path, re.I if args[0] == "~*" else 0):
+            return block
+    prefixes = [(args[0], block) for _, args, block in locations if not args[0].startswith(("=", "~", "@"))]
+    matching = [(p, b) for p, b in prefixes if path.startswith(p)]
+    return max(matching, key=lambda pb: len(pb[0]))[1] if matching else None
+
+
+def _headers(block: list) -> dict[str, str]:
+    return {args[0].lower(): args[1] for d, args, _ in block if d == "proxy_set_header"}
+
+
+@pytest.mark.parametrize("path", ["/v1/stream", "/v1/sessions/s_1f3a9c/stream"])
+def test_nginx_upgrades_websocket_paths(nginx_tree, path):
+    block = _location_for(nginx_tree, path)
+    assert block is not None, f"no location serves {path}"
+    headers = _headers(block)
+    assert headers.get("upgrade") == "$http_upgrade"
+    connection = headers.get("connection", "")
+    if connection.startswith("$"):
+        maps = [children for _, args, children in _find(nginx_tree, "map") if args[1] == connection]
+        assert maps and any(d == "default" and a == ["upgrade"] for d, a, _ in maps[0])
+    else:
+        assert connection.lower() == "upgrade"
+    assert any(d == "proxy_pass" for d, _, _ in block)
+    read_timeouts = [_seconds(a[0]) for d, a, _ in block if d == "proxy_read_timeout"]
+    assert read_timeouts and min(read_timeouts) > WS_PING_INTERVAL_S
+
+
+def test_nginx_rest_paths_are_proxied_without_upgrade(nginx_tree):
+    block = _location_for(nginx_tree, "/v1/sessions/s_1/frames")
+    assert block is not None and any(d == "proxy_pass" for d, _, _ in block)
+    assert "upgrade" not in _headers(block)
+
+
+def test_nginx_body_limit_is_the_service_image_cap(nginx_tree):
+    sizes = [_bytes(args[0]) for _, args, _ in _find(nginx_tree, "client_max_body_size")]
+    assert sizes and set(sizes) == {service_max_image_bytes()}
+
+
+def test_nginx_upstream_points_at_the_api_service(nginx_tree, compose):
+    servers = [args[0] for _, args, _ in _find(nginx_tree, "server") if args]
+    host, port = next(s for s in servers if ":" in s).split(":")
+    assert host in compose["services"]
+    api_port = compose["services"][host]["expose"][0]
+    assert str(api_port) == port
+
+
+@pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead")
+def test_nginx_t_accepts_the_config(tmp_path):
+    # `api` resolves only inside compose's network; the one change for this offline check is
+    # to point the upstream at a loopback address nginx can resolve.
+    conf = NGINX_CONF.read_text().replace("server api:8000;", "server 127.0.0.1:8000;")
+    assert conf != NGINX_CONF.read_text()
+    (tmp_path / "nginx.conf").write_text(conf)
+    done = subprocess.run(["nginx", "-t", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path)],
+                          capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
