@@ -1,0 +1,222 @@
+"""The run's records: a JSON report (machine, versions, every number) and a markdown summary."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+from .runner import ALL_SEQUENCES, SequenceRun, TrackerSummary
+
+REPORT_VERSION = 1
+CSRT = "cv-CSRT"
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+_PACKAGES = ("numpy", "scipy", "numba", "opencv-contrib-python-headless", "onnxruntime", "matplotlib", "astabscf-tracking")
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _git_commit() -> str | None:
+    repo = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty else "")
+
+
+def machine_info(threads: int) -> dict:
+    versions = {"python": platform.python_version()}
+    for package in _PACKAGES:
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    try:
+        import cv2
+
+        versions["cv2"] = cv2.__version__
+        cv2_threads = cv2.getNumThreads()
+    except ImportError:
+        cv2_threads = None
+    return {
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "threads": threads,
+        "thread_environment": {name: os.environ.get(name) for name in THREAD_VARIABLES},
+        "cv2_num_threads": cv2_threads,
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "versions": versions,
+        "git_commit": _git_commit(),
+    }
+
+
+def _run_record(run: SequenceRun) -> dict:
+    return {
+        **run.scores.to_dict(with_curves=True),
+        "frames": run.frames,
+        "seconds": run.seconds,
+        "fps": run.fps,
+        **run.stats,
+    }
+
+
+def build_report(
+    summaries: list[TrackerSummary],
+    runs: dict[str, list[SequenceRun]],
+    *,
+    threads: int,
+    command: list[str],
+    sequences_dir: str,
+    manifest: str | None,
+    max_frames: int | None,
+    started: datetime,
+    load_average_start: list[float] | None,
+) -> dict:
+    machine = machine_info(threads)
+    machine["load_average_start"] = load_average_start
+    return {
+        "report_version": REPORT_VERSION,
+        "started_utc": started.isoformat(),
+        "finished_utc": datetime.now(timezone.utc).isoformat(),
+        "command": command,
+        "sequences_dir": sequences_dir,
+        "manifest": manifest,
+        "max_frames": max_frames,
+        "protocol": "OTB one-pass evaluation (ALGORITHM.md §5): DP at 20 px, AUC = mean of 21 "
+        "success values (IoU > t, t = 0:0.05:1), OP = success at 0.5, curves averaged over sequences; "
+        "FPS = frames / wall clock inside init + update (decoding excluded)",
+        "machine": machine,
+        "trackers": {
+            summary.name: {
+                "overall": summary.groups[ALL_SEQUENCES].to_dict(),
+                "fps_median": summary.fps_median,
+                "fps_total": summary.fps_total,
+                "frames": summary.frames,
+                "seconds": summary.seconds,
+                "attributes": {g: s.to_dict() for g, s in summary.groups.items() if g != ALL_SEQUENCES},
+                "sequences": {run.sequence: _run_record(run) for run in runs[summary.name]},
+            }
+            for summary in summaries
+        },
+    }
+
+
+def write_report(report: dict, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
+    return path
+
+
+def _pct(value: float) -> str:
+    return f"{100.0 * value:.1f}"
+
+
+def _ratio(value: float, reference: float | None) -> str:
+    if reference is None or reference <= 0:
+        return "—"
+    return f"{value / reference:.2f}×"
+
+
+def summary_table(summaries: list[TrackerSummary]) -> str:
+    """tracker | DP | AUC | OP | FPS | FPS ratio vs cv-CSRT, best AUC first (percentages)."""
+    csrt = next((s for s in summaries if s.name == CSRT), None)
+    lines = [
+        "| tracker | DP@20 | AUC | OP@0.5 | FPS (median of sequences) | FPS (all frames) | FPS ratio vs cv-CSRT (median / all) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in sorted(summaries, key=lambda s: s.groups[ALL_SEQUENCES].auc, reverse=True):
+        overall = s.groups[ALL_SEQUENCES]
+        ratio = (
+            f"{_ratio(s.fps_median, csrt.fps_median)} / {_ratio(s.fps_total, csrt.fps_total)}" if csrt else "—"
+        )
+        lines.append(
+            f"| {s.name} | {_pct(overall.dp)} | {_pct(overall.auc)} | {_pct(overall.op)} | "
+            f"{s.fps_median:.1f} | {s.fps_total:.1f} | {ratio} |"
+        )
+    return "\n".join(lines)
+
+
+def attribute_table(summaries: list[TrackerSummary]) -> str:
+    """AUC / DP per attribute (rows) and tracker (columns)."""
+    groups = sorted({g for s in summaries for g in s.groups} - {ALL_SEQUENCES})
+    header = "| attribute (sequences) | " + " | ".join(f"{s.name} AUC / DP" for s in summaries) + " |"
+    lines = [header, "|---|" + "---|" * len(summaries)]
+    for group in groups:
+        count = max(s.groups[group].sequences for s in summaries if group in s.groups)
+        cells = [
+            f"{_pct(s.groups[group].auc)} / {_pct(s.groups[group].dp)}" if group in s.groups else "—"
+            for s in summaries
+        ]
+        lines.append(f"| {group} ({count}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def sequence_table(summaries: list[TrackerSummary], runs: dict[str, list[SequenceRun]]) -> str:
+    """AUC / DP / FPS per sequence (rows) and tracker (columns)."""
+    names = sorted({r.sequence for rs in runs.values() for r in rs}, key=str.lower)
+    by_key = {(r.tracker, r.sequence): r for rs in runs.values() for r in rs}
+    header = "| sequence (frames) | " + " | ".join(f"{s.name} AUC / DP / FPS" for s in summaries) + " |"
+    lines = [header, "|---|" + "---|" * len(summaries)]
+    for name in names:
+        frames = next(r.frames for (t, q), r in by_key.items() if q == name)
+        cells = []
+        for s in summaries:
+            run = by_key.get((s.name, name))
+            cells.append(
+                f"{_pct(run.scores.auc)} / {_pct(run.scores.dp)} / {run.fps:.0f}" if run else "—"
+            )
+        lines.append(f"| {name} ({frames}) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def summary_markdown(summaries: list[TrackerSummary], runs: dict[str, list[SequenceRun]], report: dict) -> str:
+    machine = report["machine"]
+    parts = [
+        "# OTB one-pass evaluation",
+        "",
+        f"Command: `{' '.join(report['command'])}`  ",
+        f"Machine: {machine['cpu_model']}, {machine['cpu_count']} CPUs, {machine['threads']} thread(s); "
+        f"load average at start {_load(machine.get('load_average_start'))}, at end {_load(machine.get('load_average'))}  ",
+        "Versions: " + ", ".join(f"{k} {v}" for k, v in machine["versions"].items() if v) + "  ",
+        f"Commit: {machine.get('git_commit')}",
+        "",
+        "DP, AUC and OP in percent; FPS is update-only (init + updates, decoding excluded).",
+        "",
+        summary_table(summaries),
+        "",
+        "## Per attribute",
+        "",
+        attribute_table(summaries),
+        "",
+        "## Per sequence",
+        "",
+        sequence_table(summaries, runs),
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def _load(values) -> str:
+    return "/".join(f"{v:.2f}" for v in values) if values else "n/a"

@@ -1,0 +1,165 @@
+"""One-pass evaluation: run every tracker on every sequence, time it, score it.
+
+Each sequence is decoded once and kept in memory; every tracker then sees the same decoded
+frames, so the timings cover ``init`` + ``update`` calls only (ALGORITHM.md §5.6: decoding and
+drawing excluded, frame 1 included). Trackers run one after another on a sequence, so load from
+other work on the machine hits all of them at about the same time.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .metrics import Scores, average_scores, evaluate_boxes
+from .otb import Sequence, decode_frames, to_one_based
+
+ALL_SEQUENCES = "ALL"  # the pseudo-attribute under which the overall numbers are stored
+
+
+@dataclass(frozen=True)
+class TrackerSpec:
+    """Which tracker to run: one of our presets or an OpenCV peer; ``name`` names its results."""
+
+    kind: str  # "preset" or "peer"
+    name: str
+
+    def build(self):
+        if self.kind == "preset":
+            from .ours import PresetTracker
+
+            return PresetTracker(self.name)
+        if self.kind == "peer":
+            from .peers import OpenCVPeer
+
+            return OpenCVPeer(self.name)
+        raise ValueError(f"unknown tracker kind {self.kind!r}")
+
+
+@dataclass
+class SequenceRun:
+    """One tracker on one sequence: its 1-based boxes, time and scores."""
+
+    tracker: str
+    sequence: str
+    boxes: np.ndarray  # (N, 4) 1-based x, y, w, h; row 0 is the initial box
+    seconds: float  # wall clock spent inside init + update
+    scores: Scores
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return len(self.boxes)
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else float("inf")
+
+
+def track_sequence(tracker, frames: list[np.ndarray], init_box, on_frame: Callable[[], None] | None = None):
+    """Run one pass; returns (0-based boxes (N, 4), seconds inside the tracker calls).
+
+    Row 0 is the initial box itself, as the OTB toolkit records it. Only the tracker calls are
+    timed; converting boxes and advancing the progress bar are not.
+    """
+    boxes = np.empty((len(frames), 4), dtype=np.float64)
+    clock = time.perf_counter
+    start = clock()
+    tracker.init(frames[0], init_box)
+    seconds = clock() - start
+    boxes[0] = init_box
+    if on_frame:
+        on_frame()
+    for index in range(1, len(frames)):
+        start = clock()
+        box = tracker.update(frames[index])
+        seconds += clock() - start
+        boxes[index] = box
+        if on_frame:
+            on_frame()
+    return boxes, seconds
+
+
+def run_on_sequence(spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray], on_frame=None) -> SequenceRun:
+    tracker = spec.build()
+    boxes0, seconds = track_sequence(tracker, frames, sequence.init_box, on_frame)
+    boxes = to_one_based(boxes0)
+    return SequenceRun(
+        tracker=spec.name,
+        sequence=sequence.name,
+        boxes=boxes,
+        seconds=seconds,
+        scores=evaluate_boxes(boxes, sequence.groundtruth),
+        stats=tracker.stats() if hasattr(tracker, "stats") else {},
+    )
+
+
+def run_all(
+    specs: list[TrackerSpec],
+    sequences: Iterable[Sequence],
+    progress=None,
+) -> dict[str, list[SequenceRun]]:
+    """Every tracker on every sequence; ``progress`` is a tqdm-like bar advanced once per frame."""
+    runs: dict[str, list[SequenceRun]] = {spec.name: [] for spec in specs}
+    on_frame = (lambda: progress.update(1)) if progress is not None else None
+    for sequence in sequences:
+        if progress is not None:
+            progress.set_description(f"{sequence.name}: decoding")
+        frames = decode_frames(sequence)
+        for spec in specs:
+            if progress is not None:
+                progress.set_description(f"{sequence.name} / {spec.name}")
+            try:
+                run = run_on_sequence(spec, sequence, frames, on_frame)
+            except Exception as exc:
+                # A crash is a tracker bug, not a tracking failure: stop, saying where it was.
+                raise RuntimeError(f"{spec.name} crashed on {sequence.name}: {type(exc).__name__}: {exc}") from exc
+            runs[spec.name].append(run)
+        del frames
+    return runs
+
+
+@dataclass
+class TrackerSummary:
+    """Overall and per-attribute scores plus speed of one tracker over all its sequences."""
+
+    name: str
+    groups: dict[str, Scores]  # ALL_SEQUENCES and each attribute -> averaged curves
+    fps_median: float  # median over sequences of per-sequence FPS
+    fps_total: float  # all frames / all seconds
+    frames: int
+    seconds: float
+
+
+def summarise(runs: list[SequenceRun], attributes: dict[str, list[str]]) -> TrackerSummary:
+    """Average a tracker's per-sequence curves overall and per attribute."""
+    if not runs:
+        raise ValueError("no runs to summarise")
+    groups = {ALL_SEQUENCES: average_scores([r.scores for r in runs])}
+    for attribute in sorted({a for r in runs for a in attributes.get(r.sequence, [])}):
+        members = [r.scores for r in runs if attribute in attributes.get(r.sequence, [])]
+        groups[attribute] = average_scores(members)
+    frames = sum(r.frames for r in runs)
+    seconds = sum(r.seconds for r in runs)
+    return TrackerSummary(
+        name=runs[0].tracker,
+        groups=groups,
+        fps_median=float(statistics.median(r.fps for r in runs)),
+        fps_total=frames / seconds if seconds > 0 else float("inf"),
+        frames=frames,
+        seconds=seconds,
+    )
+
+
+def write_result_files(out_dir: str | Path, runs: dict[str, list[SequenceRun]]) -> None:
+    """OTB-style ``<out>/<tracker>/<sequence>.txt`` files, 1-based x, y, w, h."""
+    from .otb import write_results
+
+    for tracker, tracker_runs in runs.items():
+        for run in tracker_runs:
+            write_results(Path(out_dir) / tracker / f"{run.sequence}.txt", run.boxes)
