@@ -1,0 +1,140 @@
+"""Colour and intensity features on the cell grid (ALGORITHM.md §1.4, P15, P18, P19).
+
+* ColorNames: the 32768 x 10 `CNnorm` table indexed by R//8 + 32*(G//8) + 1024*(B//8) in RGB order
+  (our frames are BGR, as OpenCV decodes them), averaged over cells. Colour sequences only.
+* Intensity channels: the 256 x 5 table (`intensityChannelNorm6`) indexed by the grey value,
+  averaged over cells. Grey sequences only (P19: CN and IC are exclusive by colour mode).
+* Grey cells: gray / 255 - 0.5 averaged over cells.
+
+"Averaged over cells" means the mean over each cell x cell block of the floor(H/cell) x
+floor(W/cell) grid, which is what the MATLAB integral-image averaging computes on that grid.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numba import njit
+
+_DATA = Path(__file__).resolve().parent / "data"
+CN_TABLE = np.load(_DATA / "colornames_cnnorm_32768x10.npy", allow_pickle=False)
+IC_TABLE = np.load(_DATA / "intensity_channels_256x5.npy", allow_pickle=False)
+if CN_TABLE.shape != (32768, 10) or IC_TABLE.shape != (256, 5) or CN_TABLE.dtype != np.float32 \
+        or IC_TABLE.dtype != np.float32:
+    raise RuntimeError(f"lookup tables in {_DATA} are damaged: {CN_TABLE.shape}, {IC_TABLE.shape}")
+
+# Pixels compared by is_grey_frame: about this many along each axis.
+_GREY_SAMPLES_PER_AXIS = 64
+
+
+def is_grey_frame(frame: np.ndarray) -> bool:
+    """True for HxW frames and for HxWx3 frames whose three channels are equal (grey video stored
+    as colour, P19). Compares a regular grid of about 64 x 64 pixels, which is enough to catch any
+    colour region larger than a few pixels and keeps the check in the tens of microseconds."""
+    if frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] == 1):
+        return True
+    if frame.ndim != 3 or frame.shape[2] < 3:
+        raise ValueError(f"frame must be HxW or HxWx3, got shape {frame.shape}")
+    step_y = max(1, frame.shape[0] // _GREY_SAMPLES_PER_AXIS)
+    step_x = max(1, frame.shape[1] // _GREY_SAMPLES_PER_AXIS)
+    grid = frame[::step_y, ::step_x]
+    return bool(np.array_equal(grid[..., 0], grid[..., 1]) and np.array_equal(grid[..., 1], grid[..., 2]))
+
+
+def to_gray(patch: np.ndarray) -> np.ndarray:
+    """HxW uint8 grey version of an HxW or HxWx3 (BGR) uint8 patch."""
+    if patch.ndim == 2:
+        return patch
+    if patch.ndim == 3 and patch.shape[2] == 1:
+        return patch[:, :, 0]
+    return cv2.cvtColor(patch, cv2.COLOR_BGR2GRAY)
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _colornames_cells(patch_bgr, cell, table):
+    H, W, _ = patch_bgr.shape
+    hb, wb = H // cell, W // cell
+    k = table.shape[1]
+    out = np.zeros((hb, wb, k), np.float32)
+    scale = np.float32(1.0 / (cell * cell))
+    for cy in range(hb):
+        for cx in range(wb):
+            acc = out[cy, cx]
+            for y in range(cy * cell, cy * cell + cell):
+                for x in range(cx * cell, cx * cell + cell):
+                    # int arithmetic on the shifted values: the uint8 product 32*g overflows (P15)
+                    b = np.int64(patch_bgr[y, x, 0]) >> 3
+                    g = np.int64(patch_bgr[y, x, 1]) >> 3
+                    r = np.int64(patch_bgr[y, x, 2]) >> 3
+                    row = table[r + 32 * g + 1024 * b]
+                    for c in range(k):
+                        acc[c] += row[c]
+            for c in range(k):
+                acc[c] *= scale
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _gray_table_cells(gray, cell, table):
+    H, W = gray.shape
+    hb, wb = H // cell, W // cell
+    k = table.shape[1]
+    out = np.zeros((hb, wb, k), np.float32)
+    scale = np.float32(1.0 / (cell * cell))
+    for cy in range(hb):
+        for cx in range(wb):
+            acc = out[cy, cx]
+            for y in range(cy * cell, cy * cell + cell):
+                for x in range(cx * cell, cx * cell + cell):
+                    row = table[gray[y, x]]
+                    for c in range(k):
+                        acc[c] += row[c]
+            for c in range(k):
+                acc[c] *= scale
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _gray_mean_cells(gray, cell):
+    H, W = gray.shape
+    hb, wb = H // cell, W // cell
+    out = np.empty((hb, wb, 1), np.float32)
+    scale = 1.0 / (cell * cell * 255.0)
+    for cy in range(hb):
+        for cx in range(wb):
+            total = 0
+            for y in range(cy * cell, cy * cell + cell):
+                for x in range(cx * cell, cx * cell + cell):
+                    total += np.int64(gray[y, x])
+            out[cy, cx, 0] = total * scale - 0.5
+    return out
+
+
+def _check(patch: np.ndarray, ndim: int, cell: int, what: str) -> np.ndarray:
+    if patch.dtype != np.uint8:
+        raise TypeError(f"{what}: patch must be uint8, got {patch.dtype}")
+    if patch.ndim != ndim or (ndim == 3 and patch.shape[2] != 3):
+        want = "HxWx3 (BGR)" if ndim == 3 else "HxW"
+        raise ValueError(f"{what}: patch must be {want}, got shape {patch.shape}")
+    if int(cell) < 1:
+        raise ValueError(f"{what}: cell must be >= 1, got {cell}")
+    return np.ascontiguousarray(patch)
+
+
+def colornames(patch_bgr: np.ndarray, cell: int) -> np.ndarray:
+    """ColorNames of an HxWx3 BGR uint8 patch: (H//cell, W//cell, 10) float32."""
+    patch = _check(patch_bgr, 3, cell, "colornames")
+    return _colornames_cells(patch, int(cell), CN_TABLE)
+
+
+def intensity_channels(patch_gray: np.ndarray, cell: int) -> np.ndarray:
+    """Intensity channels of an HxW uint8 patch: (H//cell, W//cell, 5) float32."""
+    gray = _check(patch_gray, 2, cell, "intensity_channels")
+    return _gray_table_cells(gray, int(cell), IC_TABLE)
+
+
+def gray_cells(patch_gray: np.ndarray, cell: int) -> np.ndarray:
+    """gray / 255 - 0.5 averaged over cells of an HxW uint8 patch: (H//cell, W//cell, 1) float32."""
+    gray = _check(patch_gray, 2, cell, "gray_cells")
+    return _gray_mean_cells(gray, int(cell))

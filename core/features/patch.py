@@ -1,0 +1,63 @@
+"""The one patch-sampling rule used for both training and detection (ALGORITHM.md §1.3, P20).
+
+BACF's `get_pixels`: a window of `window_hw` pixels around the target centre, taken by index
+clamping (pixels outside the frame repeat the nearest border pixel), then resized to the
+feature-grid size with OpenCV: INTER_AREA when shrinking, INTER_LINEAR when enlarging
+(`mexResize(..., 'auto')`).
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+
+def window_origin(center: float, size: int) -> int:
+    """0-based index of the first row (or column) of a window of `size` pixels centred at `center`.
+
+    MATLAB: idx = floor(pos1) + (1:size) - floor(size/2) with 1-based pos1 = center + 1; back in
+    0-based indices that is floor(center) - floor(size/2) + 1 + i for i = 0..size-1.
+    """
+    return math.floor(center) - size // 2 + 1
+
+
+def _crop_clamped(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int) -> np.ndarray:
+    """frame[clip(r0 + i), clip(c0 + j)] for i < wh, j < ww: a view when the window is inside."""
+    H, W = frame.shape[:2]
+    r1, c1 = r0 + wh, c0 + ww  # exclusive ends
+    if r0 >= 0 and c0 >= 0 and r1 <= H and c1 <= W:
+        return frame[r0:r1, c0:c1]
+    # Part of the window lies outside the frame. When it still overlaps the frame, replicate the
+    # overlap's border (copyMakeBorder is much faster than fancy indexing); otherwise every pixel
+    # clamps onto one border row/column and plain index clamping is simplest.
+    rs, re = max(r0, 0), min(r1, H)
+    cs, ce = max(c0, 0), min(c1, W)
+    if rs < re and cs < ce:
+        inner = frame[rs:re, cs:ce]
+        return cv2.copyMakeBorder(inner, rs - r0, r1 - re, cs - c0, c1 - ce, cv2.BORDER_REPLICATE)
+    rows = np.clip(np.arange(r0, r1), 0, H - 1)
+    cols = np.clip(np.arange(c0, c1), 0, W - 1)
+    return frame[rows][:, cols]
+
+
+def sample_patch(frame: np.ndarray, center_yx: tuple[float, float], window_hw: tuple[int, int],
+                 out_hw: tuple[int, int]) -> np.ndarray:
+    """The window of `window_hw` pixels centred at `center_yx` (0-based image coordinates), with
+    replicated borders, resized to `out_hw`. Works for HxW and HxWx3 uint8; returns a new uint8
+    array of shape `out_hw` (+ channels)."""
+    if frame.ndim not in (2, 3):
+        raise ValueError(f"frame must be HxW or HxWxC, got shape {frame.shape}")
+    wh, ww = max(1, int(window_hw[0])), max(1, int(window_hw[1]))  # get_pixels: sz(sz < 1) = 1
+    oh, ow = int(out_hw[0]), int(out_hw[1])
+    if oh < 1 or ow < 1:
+        raise ValueError(f"out_hw must be positive, got {out_hw}")
+    r0 = window_origin(center_yx[0], wh)
+    c0 = window_origin(center_yx[1], ww)
+    window = _crop_clamped(frame, r0, c0, wh, ww)
+    if (wh, ww) == (oh, ow):
+        return window.copy()  # never hand out a view into the caller's frame
+    # Square windows scale both sides alike; for the general case decide by area, which is what
+    # "shrinking" means for the anti-aliasing INTER_AREA provides.
+    interp = cv2.INTER_AREA if oh * ow < wh * ww else cv2.INTER_LINEAR
+    return cv2.resize(window, (ow, oh), interpolation=interp)
