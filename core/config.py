@@ -1,0 +1,144 @@
+"""Tracker configuration: one validated pydantic model, presets that fill the defaults.
+
+A preset mirrors the paper's ablation: ``baseline`` (BACF, ALGORITHM.md §1), ``sr`` (+ adaptive
+spatial weight, §2/§3.6), ``bs`` (+ background suppression: saliency mask, target filter, coupled
+global filter, response fusion, §3.1-3.4/§3.7), ``full`` (+ channel-wise binary attention, §3.5).
+The preset only supplies defaults; any field given explicitly wins. ``model_dump()`` contains every
+field, so ``TrackerConfig(**cfg.model_dump()) == cfg``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+FeatureKind = Literal["hog", "cn", "gray", "ic"]
+PresetName = Literal["baseline", "sr", "bs", "full"]
+
+# Values of the official BACF code (ALGORITHM.md §1.1).
+_BACF = {
+    "features": ["hog"],
+    "learning_rate": 0.013,
+    "search_area_scale": 5.0,
+    "num_scales": 5,
+    "scale_step": 1.01,
+    "output_sigma_factor": 1.0 / 16.0,
+    "cell_size": 4,
+    "cell_selection_thresh": 0.75**2,
+    "filter_max_area": 2500,
+    "admm_iterations": 2,
+    "admm_iterations_early": 2,
+    "early_frames": 32,
+    "admm_lambda": 0.01,
+    "mu_init": 1.0,
+    "mu_beta": 10.0,
+    "mu_max": 1e4,
+    "newton_iterations": 5,
+    "fourier_shift_training": False,
+    "adaptive_weight": False,
+    "background_suppression": False,
+    "attention": False,
+    "scale_filter": False,
+}
+
+# ASTABSCF defaults (ALGORITHM.md §3.8): used by sr/bs/full, switched on cumulatively.
+_ASTABSCF = {
+    **_BACF,
+    "features": ["hog", "cn", "gray"],
+    "learning_rate": 0.01,
+    "admm_iterations_early": 3,
+}
+
+PRESETS: dict[str, dict] = {
+    "baseline": _BACF,
+    "sr": {**_ASTABSCF, "adaptive_weight": True},
+    "bs": {**_ASTABSCF, "adaptive_weight": True, "background_suppression": True},
+    "full": {**_ASTABSCF, "adaptive_weight": True, "background_suppression": True, "attention": True},
+}
+
+
+class TrackerConfig(BaseModel):
+    """Every knob of the tracker. Unknown keys are an error."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    preset: PresetName = "full"
+
+    # features and geometry (§1.2, §1.4)
+    features: list[FeatureKind] = Field(min_length=1)
+    cell_size: int = Field(ge=1, le=8)
+    cell_selection_thresh: float = Field(gt=0, le=1)
+    filter_max_area: int = Field(ge=64, le=10000)
+    search_area_scale: float = Field(gt=1.0, le=10.0)
+    output_sigma_factor: float = Field(gt=0, le=1)
+
+    # learning (§1.7, §1.8)
+    learning_rate: float = Field(ge=0, le=1)
+    admm_iterations: int = Field(ge=1, le=10)
+    admm_iterations_early: int = Field(ge=1, le=10)
+    early_frames: int = Field(ge=0)
+    admm_lambda: float = Field(ge=0)
+    mu_init: float = Field(gt=0)
+    mu_beta: float = Field(ge=1)
+    mu_max: float = Field(gt=0)
+    fourier_shift_training: bool
+
+    # detection (§1.9)
+    num_scales: int = Field(ge=1, le=33)
+    scale_step: float = Field(ge=1.0, le=1.5)
+    newton_iterations: int = Field(ge=0, le=100)
+
+    # ASTABSCF switches (§3)
+    adaptive_weight: bool
+    background_suppression: bool
+    attention: bool
+    scale_filter: bool
+
+    # adaptive spatial weight (§2, §3.6)
+    lambda_w: float = Field(default=1.2, ge=0)
+    lambda_ref: float = Field(default=0.001, gt=0)
+    w_init: float = Field(default=7.0, ge=0)
+    w_mode: Literal["asrcf", "exact"] = "asrcf"
+
+    # background suppression (§3.1-3.4, §3.7)
+    gamma: float = Field(default=0.71, ge=0)
+    kappa: float = Field(default=0.5, ge=0)
+    saliency_threshold: float = Field(default=0.10, ge=0, le=1)
+
+    # attention (§3.5)
+    attention_rate: float = Field(default=0.05, gt=0, le=1)
+    lambda_j: float = Field(default=1.0, gt=0)
+    eta_j: float = Field(default=0.05, ge=0, le=1)
+    attention_every_iter: bool = True
+    detect_with: Literal["g", "h"] = "g"
+
+    # confidence and state machine (see core/tracker.py for the mapping)
+    psr_floor: float = Field(default=3.0, ge=0)
+    psr_full: float = Field(default=12.0, gt=0)
+    min_confidence: float = Field(default=0.15, ge=0, le=1)
+    recover_confidence: float = Field(default=0.3, ge=0, le=1)
+    max_uncertain_frames: int = Field(default=10, ge=1)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_from_preset(cls, data):
+        if not isinstance(data, dict):
+            return data
+        preset = data.get("preset", "full")
+        defaults = PRESETS.get(preset)
+        if defaults is None:
+            return data  # the Literal check reports the bad preset name
+        return {**defaults, **data}
+
+    @model_validator(mode="after")
+    def _check_consistency(self):
+        if self.psr_full <= self.psr_floor:
+            raise ValueError("psr_full must be greater than psr_floor")
+        if self.recover_confidence < self.min_confidence:
+            raise ValueError("recover_confidence must be >= min_confidence (hysteresis)")
+        if self.num_scales % 2 == 0:
+            raise ValueError("num_scales must be odd (scales are symmetric around 1)")
+        if len(set(self.features)) != len(self.features):
+            raise ValueError("features must not repeat")
+        return self

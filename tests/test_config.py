@@ -1,0 +1,59 @@
+"""TrackerConfig: presets, overrides, validation, round trip."""
+
+import pytest
+from pydantic import ValidationError
+
+from core.config import PRESETS, TrackerConfig
+
+
+def test_presets_are_cumulative_ablation():
+    base, sr, bs, full = (TrackerConfig(preset=p) for p in ("baseline", "sr", "bs", "full"))
+    assert base.features == ["hog"] and base.learning_rate == 0.013 and base.newton_iterations >= 1
+    assert not (base.adaptive_weight or base.background_suppression or base.attention)
+    assert sr.adaptive_weight and not sr.background_suppression and not sr.attention
+    assert bs.adaptive_weight and bs.background_suppression and not bs.attention
+    assert full.adaptive_weight and full.background_suppression and full.attention
+    assert TrackerConfig().preset == "full"
+
+
+def test_explicit_fields_override_preset():
+    cfg = TrackerConfig(preset="baseline", learning_rate=0.02, num_scales=3, features=["hog", "cn"])
+    assert cfg.learning_rate == 0.02 and cfg.num_scales == 3 and cfg.features == ["hog", "cn"]
+    assert cfg.scale_step == PRESETS["baseline"]["scale_step"]
+
+
+@pytest.mark.parametrize("preset", ["baseline", "sr", "bs", "full"])
+def test_model_dump_roundtrips(preset):
+    cfg = TrackerConfig(preset=preset, kappa=0.25)
+    assert TrackerConfig(**cfg.model_dump()) == cfg
+    assert TrackerConfig.model_validate_json(cfg.model_dump_json()) == cfg
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"preset": "nope"},
+        {"unknown_knob": 1},
+        {"learning_rate": -0.1},
+        {"learning_rate": 2.0},
+        {"num_scales": 4},
+        {"num_scales": 0},
+        {"features": []},
+        {"features": ["hog", "sift"]},
+        {"features": ["hog", "hog"]},
+        {"scale_step": 0.9},
+        {"w_mode": "fast"},
+        {"detect_with": "x"},
+        {"min_confidence": 0.5, "recover_confidence": 0.2},
+        {"psr_floor": 10.0, "psr_full": 5.0},
+    ],
+)
+def test_invalid_values_raise_validation_error(kwargs):
+    with pytest.raises(ValidationError):
+        TrackerConfig(**kwargs)
+
+
+def test_config_is_immutable():
+    cfg = TrackerConfig(preset="baseline")
+    with pytest.raises(ValidationError):
+        cfg.learning_rate = 0.5
