@@ -19,19 +19,26 @@ DOCKERFILE = REPO / "docker" / "Dockerfile"
 NGINX_CONF = REPO / "docker" / "nginx.conf"
 DOCKERIGNORE = REPO / ".dockerignore"
 
-# docs: the service's uvicorn WebSocket ping interval (SERVICE.md §2.4); proxy timeouts must exceed it.
-WS_PING_INTERVAL_S = 20
-DOCUMENTED_MAX_IMAGE_BYTES = 4 * 1024 * 1024
+# The documented defaults (SERVICE.md §2.4, docs/api.md), used when api.settings cannot be imported.
+DOCUMENTED = {"max_image_bytes": 4 * 1024 * 1024, "ws_ping_interval_s": 20.0}
 
 
-def service_max_image_bytes() -> int:
-    """The service's default image cap, from its settings when they import, else the documented one."""
+def service_default(name: str) -> float:
+    """A default of the service's settings, read from api.settings when it imports."""
     try:
         from api.settings import Settings
     except ImportError:
-        return DOCUMENTED_MAX_IMAGE_BYTES
-    field = Settings.model_fields.get("max_image_bytes")
-    return int(field.default) if field is not None else DOCUMENTED_MAX_IMAGE_BYTES
+        return DOCUMENTED[name]
+    field = Settings.model_fields.get(name)
+    return field.default if field is not None else DOCUMENTED[name]
+
+
+def models_dir_env() -> str:
+    try:
+        from core.deep.registry import MODELS_ENV
+    except ImportError:
+        return "ASTABSCF_MODELS_DIR"
+    return MODELS_ENV
 
 
 # ------------------------------------------------------------------ docker-compose.yml
@@ -132,6 +139,8 @@ def test_dockerfile_installs_the_project_and_builds_models_like_ci():
     runs = " ".join(args for word, args in _dockerfile_instructions() if word == "RUN")
     assert re.search(r"pip install '?\.(\[[a-z,]+\])?'?( |$)", runs), "the image installs this project"
     assert "python -m core.deep.build --out /app/models" in runs
+    envs = " ".join(args for word, args in _dockerfile_instructions() if word == "ENV")
+    assert f"{models_dir_env()}=/app/models" in envs, "the service must look for the models where they were built"
     # CI builds the models through `make models`; the image must use the same module.
     makefile = (REPO / "Makefile").read_text()
     assert "-m core.deep.build --out" in makefile
@@ -274,7 +283,7 @@ def test_nginx_upgrades_websocket_paths(nginx_tree, path):
         assert connection.lower() == "upgrade"
     assert any(d == "proxy_pass" for d, _, _ in block)
     read_timeouts = [_seconds(a[0]) for d, a, _ in block if d == "proxy_read_timeout"]
-    assert read_timeouts and min(read_timeouts) > WS_PING_INTERVAL_S
+    assert read_timeouts and min(read_timeouts) > service_default("ws_ping_interval_s")
 
 
 def test_nginx_rest_paths_are_proxied_without_upgrade(nginx_tree):
@@ -285,7 +294,7 @@ def test_nginx_rest_paths_are_proxied_without_upgrade(nginx_tree):
 
 def test_nginx_body_limit_is_the_service_image_cap(nginx_tree):
     sizes = [_bytes(args[0]) for _, args, _ in _find(nginx_tree, "client_max_body_size")]
-    assert sizes and set(sizes) == {service_max_image_bytes()}
+    assert sizes and set(sizes) == {int(service_default("max_image_bytes"))}
 
 
 def test_nginx_upstream_points_at_the_api_service(nginx_tree, compose):
