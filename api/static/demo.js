@@ -1,0 +1,384 @@
+// Live demo: a local video (or the webcam) -> canvas -> JPEG -> one WebSocket to /v1/stream
+// (session created in-band by an `init` message, realtime mode) -> boxes drawn on the canvas.
+// Wire format (docs/api.md): binary [u32 big-endian header length][UTF-8 JSON header][JPEG].
+
+const MAX_SEND_WIDTH = 640;   // frames wider than this are scaled down before encoding
+const JPEG_QUALITY = 0.85;
+const MAX_IN_FLIGHT = 2;      // one being tracked, one waiting: keeps the server busy, latency low
+const MIN_BOX_SIDE = 8;       // video pixels; smaller drags are treated as clicks
+
+const $ = (id) => document.getElementById(id);
+const video = $("video");
+const view = $("view");
+const ctx = view.getContext("2d");
+const capture = document.createElement("canvas");
+const captureCtx = capture.getContext("2d");
+
+// Everything the page knows; exposed as window.trackerDemo for debugging and the browser test.
+const demo = {
+  phase: "empty",         // empty -> select -> starting -> tracking -> finished | stopped | error
+  source: null,           // "file" | "webcam"
+  box: null,              // selected box, video pixels [x, y, w, h]
+  sendScale: 1,
+  sessionId: null,
+  ws: null,
+  seq: 0,
+  inFlight: new Map(),    // seq -> {sentAt, tsMs}
+  lastSentTime: -1,
+  results: [],            // {seq, tsMs, box: [x, y, w, h] in video pixels, confidence, state, rttMs, serverMs}
+  last: null,
+  dropped: 0,
+  errors: [],
+  resultTimes: [],        // performance.now() of recent results, for the FPS readout
+};
+window.trackerDemo = demo;
+
+function setPhase(phase) {
+  demo.phase = phase;
+  document.body.dataset.phase = phase;
+  $("start-button").disabled = !(phase === "select" && demo.box);
+  $("stop-button").disabled = !(phase === "starting" || phase === "tracking");
+  $("file-input").disabled = phase === "starting" || phase === "tracking";
+  $("webcam-button").disabled = phase === "starting" || phase === "tracking";
+}
+
+function hint(text, isError = false) {
+  const el = $("hint");
+  el.textContent = text;
+  el.classList.toggle("error", isError);
+}
+
+// ---------------------------------------------------------------- sources
+
+function resetTracking() {
+  closeSocket();
+  demo.box = null;
+  demo.seq = 0;
+  demo.inFlight.clear();
+  demo.lastSentTime = -1;
+  demo.results = [];
+  demo.last = null;
+  demo.dropped = 0;
+  demo.errors = [];
+  demo.resultTimes = [];
+  demo.sessionId = null;
+  updateStats();
+}
+
+function stopWebcam() {
+  if (video.srcObject) {
+    for (const track of video.srcObject.getTracks()) track.stop();
+    video.srcObject = null;
+  }
+}
+
+function sizeCanvases() {
+  view.width = video.videoWidth;
+  view.height = video.videoHeight;
+  demo.sendScale = Math.min(1, MAX_SEND_WIDTH / video.videoWidth);
+  capture.width = Math.round(video.videoWidth * demo.sendScale);
+  capture.height = Math.round(video.videoHeight * demo.sendScale);
+}
+
+$("file-input").addEventListener("change", (event) => {
+  const file = event.target.files[0];
+  if (!file) return;
+  resetTracking();
+  stopWebcam();
+  demo.source = "file";
+  if (video.src) URL.revokeObjectURL(video.src);
+  video.src = URL.createObjectURL(file);
+  video.load();
+  hint(`Loading ${file.name}…`);
+});
+
+video.addEventListener("loadeddata", () => {
+  if (demo.source !== "file") return;
+  sizeCanvases();
+  video.pause();
+  video.currentTime = 0;
+  setPhase("select");
+  hint("Drag a box around the object on this first frame, then press Start tracking.");
+});
+
+video.addEventListener("error", () => {
+  if (demo.source === "file") {
+    hint("This browser cannot decode that video; try an .mp4 (H.264) or .webm file.", true);
+    setPhase("error");
+  }
+});
+
+$("webcam-button").addEventListener("click", async () => {
+  resetTracking();
+  if (video.src) { URL.revokeObjectURL(video.src); video.removeAttribute("src"); }
+  try {
+    video.srcObject = await navigator.mediaDevices.getUserMedia({ video: true, audio: false });
+  } catch (err) {
+    hint(`No webcam: ${err.message}`, true);
+    return;
+  }
+  demo.source = "webcam";
+  await video.play();
+  sizeCanvases();
+  setPhase("select");
+  hint("Drag a box around the object (the box is taken on the frame shown when you press Start).");
+});
+
+$("speed").addEventListener("change", () => {
+  if (demo.source === "file") video.playbackRate = Number($("speed").value);
+});
+
+// ---------------------------------------------------------------- drawing the box
+
+function canvasPoint(event) {
+  const rect = view.getBoundingClientRect();
+  const x = (event.clientX - rect.left) * (view.width / rect.width);
+  const y = (event.clientY - rect.top) * (view.height / rect.height);
+  return [Math.max(0, Math.min(view.width, x)), Math.max(0, Math.min(view.height, y))];
+}
+
+let dragStart = null;
+view.addEventListener("mousedown", (event) => {
+  if (demo.phase !== "select") return;
+  dragStart = canvasPoint(event);
+  demo.box = null;
+});
+view.addEventListener("mousemove", (event) => {
+  if (!dragStart) return;
+  const [x, y] = canvasPoint(event);
+  demo.box = [Math.min(x, dragStart[0]), Math.min(y, dragStart[1]),
+              Math.abs(x - dragStart[0]), Math.abs(y - dragStart[1])];
+});
+window.addEventListener("mouseup", () => {
+  if (!dragStart) return;
+  dragStart = null;
+  if (demo.box && (demo.box[2] < MIN_BOX_SIDE || demo.box[3] < MIN_BOX_SIDE)) demo.box = null;
+  setPhase("select");
+  if (demo.box) {
+    const [x, y, w, h] = demo.box.map(Math.round);
+    hint(`Box ${x},${y},${w},${h}. Press Start tracking (or drag again).`);
+  }
+});
+
+// ---------------------------------------------------------------- render loop
+
+const STATE_COLOURS = { tracking: "#3fb950", initialized: "#3fb950", reinitialized: "#3fb950",
+                        uncertain: "#e3b341", lost: "#f85149" };
+
+function drawBox(box, colour, label) {
+  const [x, y, w, h] = box;
+  const line = Math.max(2, view.width / 320);
+  ctx.lineWidth = line;
+  ctx.strokeStyle = colour;
+  ctx.strokeRect(x, y, w, h);
+  if (!label) return;
+  ctx.font = `${Math.max(12, Math.round(view.width / 45))}px system-ui, sans-serif`;
+  const textWidth = ctx.measureText(label).width;
+  const textHeight = parseInt(ctx.font, 10) + 6;
+  const top = y - textHeight >= 0 ? y - textHeight : y + h;
+  ctx.fillStyle = colour;
+  ctx.fillRect(x - line / 2, top, textWidth + 10, textHeight);
+  ctx.fillStyle = "#000";
+  ctx.fillText(label, x + 5, top + textHeight - 6);
+}
+
+function render() {
+  if (video.readyState >= 2 && view.width > 0) {
+    ctx.drawImage(video, 0, 0, view.width, view.height);
+    if (demo.last && demo.phase !== "select") {
+      const r = demo.last;
+      drawBox(r.box, STATE_COLOURS[r.state] || "#ffffff", `${r.state} ${r.confidence.toFixed(2)}`);
+    } else if (demo.box) {
+      ctx.setLineDash([8, 6]);
+      drawBox(demo.box, "#58a6ff", "");
+      ctx.setLineDash([]);
+    }
+  }
+  pump();
+  requestAnimationFrame(render);
+}
+requestAnimationFrame(render);
+
+// ---------------------------------------------------------------- the WebSocket
+
+function streamUrl() {
+  const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+  return `${scheme}//${location.host}/v1/stream?mode=realtime`;
+}
+
+// Encode what the video shows now as JPEG, scaled to the send size.
+function grabJpeg() {
+  captureCtx.drawImage(video, 0, 0, capture.width, capture.height);
+  return new Promise((resolve, reject) => {
+    capture.toBlob((blob) => (blob ? resolve(blob) : reject(new Error("JPEG encoding failed"))),
+                   "image/jpeg", JPEG_QUALITY);
+  });
+}
+
+async function frameMessage(header, jpegBlob) {
+  const headerBytes = new TextEncoder().encode(JSON.stringify(header));
+  const jpegBytes = new Uint8Array(await jpegBlob.arrayBuffer());
+  const message = new Uint8Array(4 + headerBytes.length + jpegBytes.length);
+  new DataView(message.buffer).setUint32(0, headerBytes.length, false);  // big-endian
+  message.set(headerBytes, 4);
+  message.set(jpegBytes, 4 + headerBytes.length);
+  return message.buffer;
+}
+
+function closeSocket() {
+  if (demo.ws) {
+    const ws = demo.ws;
+    demo.ws = null;
+    if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ type: "close" }));
+    ws.close(1000);
+  }
+}
+
+$("start-button").addEventListener("click", async () => {
+  if (!demo.box) return;
+  setPhase("starting");
+  hint("Opening the stream…");
+  const key = $("api-key").value.trim();
+  // Browsers cannot set headers on a WebSocket: the key travels as a subprotocol.
+  const ws = key ? new WebSocket(streamUrl(), ["tracker.v1", `bearer.${key}`])
+                 : new WebSocket(streamUrl());
+  ws.binaryType = "arraybuffer";
+  demo.ws = ws;
+  ws.addEventListener("open", async () => {
+    const s = demo.sendScale;
+    const header = { type: "init", box: demo.box.map((v) => v * s) };
+    const preset = $("preset").value;
+    if (preset) header.config = { preset };
+    const tsMs = demo.source === "file" ? video.currentTime * 1000 : performance.now();
+    demo.inFlight.set(0, { sentAt: performance.now(), tsMs });
+    demo.lastSentTime = video.currentTime;
+    ws.send(await frameMessage(header, await grabJpeg()));
+  });
+  ws.addEventListener("message", (event) => onMessage(ws, event));
+  ws.addEventListener("close", (event) => {
+    if (demo.ws !== ws && demo.phase !== "starting" && demo.phase !== "tracking") return;
+    demo.ws = null;
+    if (demo.phase === "tracking" || demo.phase === "starting") {
+      const why = event.reason ? `: ${event.reason}` : "";
+      hint(`The stream closed (${event.code}${why}).`, event.code !== 1000);
+      setPhase(event.code === 1000 ? "stopped" : "error");
+    }
+  });
+});
+
+$("stop-button").addEventListener("click", () => {
+  closeSocket();
+  if (demo.source === "file") video.pause();
+  setPhase("stopped");
+  hint("Stopped. Choose a video again or draw a new box after reloading it.");
+});
+
+video.addEventListener("ended", () => {
+  if (demo.phase === "tracking") {
+    setPhase("finished");
+    hint(`Done: ${demo.results.length} frames tracked, ${demo.dropped} dropped.`);
+    // Let the answers still in flight arrive, then close.
+    setTimeout(closeSocket, 1500);
+  }
+});
+
+function onMessage(ws, event) {
+  if (typeof event.data !== "string") return;
+  const message = JSON.parse(event.data);
+  switch (message.type) {
+    case "hello":
+      demo.sessionId = message.session_id || demo.sessionId;
+      break;
+    case "result":
+      onResult(message);
+      break;
+    case "dropped":
+      demo.dropped += 1;
+      demo.inFlight.delete(message.seq);
+      break;
+    case "error":
+      demo.errors.push(message);
+      demo.inFlight.delete(message.seq);
+      hint(`Server: ${message.code}${message.detail ? ` (${message.detail})` : ""}`, true);
+      if (demo.phase === "starting") {  // the init frame itself was refused: nothing to track
+        setPhase("error");
+        closeSocket();
+      }
+      break;
+    default:
+      break;  // "bye" and later additions carry nothing to draw
+  }
+  updateStats();
+}
+
+function onResult(message) {
+  const sent = demo.inFlight.get(message.seq);
+  demo.inFlight.delete(message.seq);
+  const now = performance.now();
+  const s = demo.sendScale;
+  const b = message.box;
+  const result = {
+    seq: message.seq,
+    tsMs: sent ? sent.tsMs : null,
+    box: [b.x / s, b.y / s, b.w / s, b.h / s],
+    confidence: Number(message.confidence),
+    state: message.state,
+    rttMs: sent ? now - sent.sentAt : null,
+    serverMs: message.latency_ms ? message.latency_ms.total : null,
+  };
+  demo.sessionId = message.session_id || demo.sessionId;
+  demo.results.push(result);
+  demo.last = result;
+  demo.resultTimes.push(now);
+  while (demo.resultTimes.length && now - demo.resultTimes[0] > 2000) demo.resultTimes.shift();
+  if (demo.phase === "starting") {
+    setPhase("tracking");
+    hint("Tracking. Press Stop to end the stream.");
+    if (demo.source === "file") {
+      video.playbackRate = Number($("speed").value);
+      video.play();
+    }
+  }
+}
+
+// Send the current frame when the pipeline has room and the video has moved on.
+let encoding = false;
+async function pump() {
+  const ws = demo.ws;
+  if (demo.phase !== "tracking" || !ws || ws.readyState !== WebSocket.OPEN || encoding) return;
+  if (demo.inFlight.size >= MAX_IN_FLIGHT) return;
+  if (demo.source === "file" && (video.paused || video.currentTime === demo.lastSentTime)) return;
+  encoding = true;
+  try {
+    const seq = ++demo.seq;
+    const tsMs = demo.source === "file" ? video.currentTime * 1000 : performance.now();
+    demo.lastSentTime = video.currentTime;
+    const message = await frameMessage({ type: "frame", seq, ts_ms: tsMs }, await grabJpeg());
+    if (ws.readyState !== WebSocket.OPEN) return;
+    demo.inFlight.set(seq, { sentAt: performance.now(), tsMs });
+    ws.send(message);
+  } finally {
+    encoding = false;
+  }
+}
+
+// ---------------------------------------------------------------- readouts
+
+function updateStats() {
+  const r = demo.last;
+  const state = $("stat-state");
+  state.textContent = r ? r.state : "–";
+  state.className = `value ${r ? r.state : ""}`;
+  $("stat-confidence").textContent = r ? r.confidence.toFixed(2) : "–";
+  const times = demo.resultTimes;
+  const fps = times.length > 1 ? (times.length - 1) / ((times[times.length - 1] - times[0]) / 1000) : 0;
+  $("stat-fps").textContent = times.length > 1 ? fps.toFixed(1) : "–";
+  $("stat-latency").textContent = r && r.rttMs !== null ? `${r.rttMs.toFixed(0)} ms` : "–";
+  $("stat-server").textContent = r && r.serverMs !== null && r.serverMs !== undefined
+    ? `${Number(r.serverMs).toFixed(0)} ms` : "–";
+  $("stat-frames").textContent = `${demo.results.length} / ${demo.dropped}`;
+  $("stat-session").textContent = demo.sessionId || "–";
+}
+
+setPhase("empty");
+updateStats();
