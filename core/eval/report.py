@@ -161,6 +161,8 @@ def summary_table(summaries: list[TrackerSummary]) -> str:
 def attribute_table(summaries: list[TrackerSummary]) -> str:
     """AUC / DP per attribute (rows) and tracker (columns)."""
     groups = sorted({g for s in summaries for g in s.groups} - {ALL_SEQUENCES})
+    if not groups:
+        return "(no attributes: no manifest entry names any)"
     header = "| attribute (sequences) | " + " | ".join(f"{s.name} AUC / DP" for s in summaries) + " |"
     lines = [header, "|---|" + "---|" * len(summaries)]
     for group in groups:
