@@ -1,0 +1,193 @@
+"""End-to-end tracker tests on a synthetic clip generated here, plus input validation and the
+bit-for-bit state round trip."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from core import (
+    FrameSizeMismatchError,
+    InvalidBoxError,
+    InvalidFrameError,
+    NotInitializedError,
+    StateFormatError,
+    Tracker,
+    TrackerConfig,
+    TrackerError,
+    TrackResult,
+)
+
+H, W = 180, 240
+OBJ = (30, 26)  # object height, width in pixels
+
+
+def _texture(rng, shape, blur):
+    noise = rng.uniform(0, 255, shape).astype(np.float32)
+    return cv2.GaussianBlur(noise, (0, 0), blur)
+
+
+def _clip(n_frames=40, seed=0, grey=False):
+    """A textured object moving on a smooth path over a textured background (BGR uint8)."""
+    rng = np.random.default_rng(seed)
+    background = _texture(rng, (H, W, 3), 3.0)
+    background = cv2.normalize(background, None, 40, 200, cv2.NORM_MINMAX)
+    obj = _texture(rng, (*OBJ, 3), 1.0)
+    obj = cv2.normalize(obj, None, 0, 255, cv2.NORM_MINMAX)
+    obj[..., 2] = np.clip(obj[..., 2] + 60, 0, 255)  # reddish, so colour features see it too
+    frames, boxes = [], []
+    for t in range(n_frames):
+        cx = 70 + 90 * t / n_frames + 6 * math.sin(t / 4)
+        cy = 80 + 25 * math.sin(t / 7)
+        x0, y0 = int(round(cx - OBJ[1] / 2)), int(round(cy - OBJ[0] / 2))
+        frame = background.copy()
+        frame[y0 : y0 + OBJ[0], x0 : x0 + OBJ[1]] = obj
+        frame = np.clip(frame + rng.normal(0, 4, frame.shape), 0, 255).astype(np.uint8)
+        if grey:
+            frame = cv2.cvtColor(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
+        frames.append(frame)
+        boxes.append((float(x0), float(y0), float(OBJ[1]), float(OBJ[0])))
+    return frames, boxes
+
+
+def _iou(a, b):
+    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return _clip()
+
+
+@pytest.mark.parametrize("preset", ["baseline", "sr", "bs", "full"])
+def test_tracks_synthetic_object(clip, preset):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset=preset))
+    first = tracker.init(frames[0], boxes[0])
+    assert first.state == "initialized" and first.box == boxes[0] and first.age == 0
+    ious = []
+    for frame, truth in zip(frames[1:], boxes[1:]):
+        r = tracker.update(frame)
+        assert isinstance(r, TrackResult)
+        assert 0.0 <= r.confidence <= 1.0 and r.state in ("tracking", "uncertain", "lost")
+        ious.append(_iou(r.box, truth))
+    assert min(ious) > 0.5, f"{preset}: IoU fell to {min(ious):.2f}"
+    assert np.mean(ious) > 0.7
+    assert r.age == len(frames) - 1 and r.state == "tracking" and r.confidence > 0.3
+    assert 0.9 < r.scale < 1.1
+
+
+def test_grey_clip_and_hw_frames():
+    frames, boxes = _clip(n_frames=15, seed=3, grey=True)
+    tracker = Tracker(TrackerConfig(preset="full"))
+    tracker.init(frames[0][:, :, 0], boxes[0])  # an HxW frame is accepted
+    for frame, truth in zip(frames[1:], boxes[1:]):
+        r = tracker.update(frame)  # and HxWx3 grey frames afterwards
+    assert _iou(r.box, truth) > 0.5
+
+
+def test_result_to_dict_is_json_ready(clip):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="baseline"))
+    tracker.init(frames[0], boxes[0])
+    d = tracker.update(frames[1]).to_dict()
+    assert set(d["box"]) == {"x", "y", "w", "h"} and all(type(v) is float for v in d["box"].values())
+    assert set(d) >= {"box", "confidence", "psr", "state", "scale", "model_updated", "age", "frames_since_confident"}
+    import json
+
+    json.dumps(d)
+
+
+@pytest.mark.parametrize("preset", ["baseline", "full"])
+def test_state_roundtrip_continues_bit_for_bit(clip, preset):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset=preset))
+    tracker.init(frames[0], boxes[0])
+    for frame in frames[1:6]:
+        tracker.update(frame)
+    blob = tracker.state_bytes()
+    clone = Tracker.from_state(blob)
+    assert clone.state_bytes() == blob
+    for frame in frames[6:26]:
+        a, b = tracker.update(frame), clone.update(frame)
+        assert a == b  # identical boxes, confidences, states (==, not approx)
+    assert tracker.state_bytes() == clone.state_bytes()
+
+
+def test_state_size_is_reported_small(clip):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="full"))
+    tracker.init(frames[0], boxes[0])
+    assert len(tracker.state_bytes()) < 1_000_000
+
+
+def test_corrupt_state_raises_typed_error(clip):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="baseline"))
+    tracker.init(frames[0], boxes[0])
+    blob = tracker.state_bytes()
+    for bad in (blob[:100], b"\x00" * 16, blob[: len(blob) // 2]):
+        with pytest.raises(StateFormatError):
+            Tracker.from_state(bad)
+
+
+def test_reinit_resets_age_and_reports_state(clip):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="baseline"))
+    tracker.init(frames[0], boxes[0])
+    for frame in frames[1:4]:
+        tracker.update(frame)
+    r = tracker.reinit(frames[4], boxes[4])
+    assert r.state == "reinitialized" and r.age == 0
+    assert tracker.update(frames[5]).age == 1
+
+
+def test_lost_target_goes_uncertain_then_lost_and_stops_learning(clip):
+    frames, boxes = clip
+    cfg = TrackerConfig(preset="baseline", max_uncertain_frames=3)
+    tracker = Tracker(cfg)
+    tracker.init(frames[0], boxes[0])
+    tracker.update(frames[1])
+    blank = np.full_like(frames[0], 128)  # the target vanished: flat frame, no peak
+    states = [tracker.update(blank) for _ in range(5)]
+    assert [s.state for s in states] == ["uncertain", "uncertain", "uncertain", "lost", "lost"]
+    assert not any(s.model_updated for s in states)
+    assert states[-1].frames_since_confident == 5
+
+
+def test_bad_frames_raise_typed_errors(clip):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="baseline"))
+    for bad in (np.zeros((0, 0, 3), np.uint8), frames[0].astype(np.float32), np.zeros((4, 4, 4, 3), np.uint8),
+                np.zeros((10, 10, 2), np.uint8), [[1, 2], [3, 4]]):
+        with pytest.raises(InvalidFrameError):
+            tracker.init(bad, boxes[0])
+    with pytest.raises(NotInitializedError):
+        tracker.update(frames[0])
+    tracker.init(frames[0], boxes[0])
+    with pytest.raises(FrameSizeMismatchError):
+        tracker.update(frames[1][:100])
+    with pytest.raises(InvalidFrameError):
+        tracker.update(frames[1].astype(np.int16))
+    assert issubclass(InvalidFrameError, TrackerError)
+
+
+@pytest.mark.parametrize(
+    "box",
+    [(10, 10, 0, 20), (10, 10, 20, -5), (float("nan"), 10, 20, 20), (10, 10, float("inf"), 20),
+     (W + 5, 10, 20, 20), (-50, 10, 20, 20), (10, H, 20, 20), (1, 2, 3), "abcd", (10, 10, 0.5, 20)],
+)
+def test_bad_boxes_raise_typed_errors(clip, box):
+    frames, _ = clip
+    with pytest.raises(InvalidBoxError):
+        Tracker(TrackerConfig(preset="baseline")).init(frames[0], box)
+
+
+def test_box_partly_outside_the_frame_is_accepted(clip):
+    frames, _ = clip
+    r = Tracker(TrackerConfig(preset="baseline")).init(frames[0], (-10.0, -5.0, 30.0, 30.0))
+    assert r.state == "initialized"
