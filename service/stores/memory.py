@@ -6,6 +6,7 @@ access, against the wall clock, like Redis' own key expiry.
 """
 from __future__ import annotations
 
+import copy
 import secrets
 import time
 from dataclasses import dataclass, replace
@@ -36,6 +37,11 @@ class MemoryStore:
         self._known: dict[str, tuple[str, int]] = {}
         self._grace_ms = tombstone_grace_ms
 
+    @staticmethod
+    def _copy(rec: SessionRecord) -> SessionRecord:
+        """Callers get their own copy, as they would from Redis: no aliasing of stored dicts."""
+        return replace(rec, meta=copy.deepcopy(rec.meta), last=copy.deepcopy(rec.last))
+
     def _live(self, sid: str) -> SessionRecord | None:
         rec = self._records.get(sid)
         if rec is not None and rec.expires_at_ms <= _now_ms():
@@ -56,11 +62,12 @@ class MemoryStore:
             raise ServiceError("too_many_sessions", f"{max_sessions} sessions are open",
                                retry_after_s=max(1.0, ttl_ms / 1000))
         now = _now_ms()
-        rec = SessionRecord(session_id=sid, ver=1, seq=seq, meta=meta, state=bytes(state),
-                            last=last, processed=1, dropped=0, expires_at_ms=now + ttl_ms)
+        rec = SessionRecord(session_id=sid, ver=1, seq=seq, meta=copy.deepcopy(meta),
+                            state=bytes(state), last=copy.deepcopy(last), processed=1, dropped=0,
+                            expires_at_ms=now + ttl_ms)
         self._records[sid] = rec
         self._known[sid] = ("created", now + ttl_ms + self._grace_ms)
-        return replace(rec)
+        return self._copy(rec)
 
     async def acquire(self, sid, lease_ms):
         now = _now_ms()
@@ -80,7 +87,7 @@ class MemoryStore:
         rec = self._live(sid)
         if rec is None:
             raise self._missing(sid)
-        return replace(rec)
+        return self._copy(rec)
 
     async def commit(self, sid, *, token, ver, seq, state, last, ttl_ms, meta=None, dropped=0):
         now = _now_ms()
@@ -97,9 +104,9 @@ class MemoryStore:
         rec.ver += 1
         rec.seq = seq
         rec.state = bytes(state)
-        rec.last = last
+        rec.last = copy.deepcopy(last)
         if meta is not None:
-            rec.meta = meta
+            rec.meta = copy.deepcopy(meta)
         rec.processed += 1
         rec.dropped += dropped
         rec.expires_at_ms = now + ttl_ms

@@ -1,0 +1,75 @@
+"""The FastAPI app factory: routes, WebSocket, problem+json errors, lifespan of store and pool."""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+
+from api import __version__, routes_ops, routes_sessions, ws
+from api.auth import ApiKeyAuth
+from api.context import AppContext
+from api.metrics import ServiceMetrics
+from api.problems import install_problem_handlers
+from api.settings import Settings
+from service.pool import WorkerPool
+from service.sessions import SessionManager
+from service.stores import open_store
+
+log = logging.getLogger(__name__)
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = ServiceMetrics()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        import core  # noqa: F401 - import the tracker once now, not inside the first request
+        store = open_store(settings.redis_url, prefix=settings.redis_prefix,
+                           socket_timeout_s=settings.redis_timeout_s,
+                           tombstone_grace_ms=int(settings.tombstone_grace_s * 1000)) \
+            if settings.redis_url else open_store("")
+        pool = WorkerPool(settings.pool_size, max_inflight=settings.effective_max_inflight,
+                          max_pixels=settings.max_pixels,
+                          max_tasks_per_child=settings.max_tasks_per_child or None,
+                          step_timeout_s=settings.step_timeout_s)
+        await pool.start()
+        manager = SessionManager(store, pool, settings.session_limits())
+        ctx = AppContext(settings=settings, store=store, pool=pool, manager=manager,
+                         auth=ApiKeyAuth(settings.api_key_list), metrics=metrics)
+        app.state.ctx = ctx
+        log.info("tracker service %s: store=%s pool=%d auth=%s", __version__, store.kind,
+                 settings.pool_size, ctx.auth.enabled)
+        try:
+            yield
+        finally:
+            ctx.draining = True
+            for conn in list(ctx.streams.values()):
+                await conn.stop(ws.CLOSE_GOING_AWAY, "server shutting down")
+            await asyncio.sleep(0)
+            await pool.close()
+            await store.close()
+
+    app = FastAPI(
+        title="ASTABSCF tracking service", version=__version__, lifespan=lifespan,
+        description="Single-object tracking sessions over REST and WebSocket. Wire contract: "
+                    "docs/api.md. Errors are application/problem+json with a stable `code`.")
+    install_problem_handlers(app, on_error=lambda code: metrics.errors.labels(code).inc())
+    app.include_router(routes_ops.router)
+    app.include_router(routes_sessions.router)
+    app.include_router(ws.router)
+
+    index = STATIC_DIR / "index.html"
+    if index.is_file():
+        @app.get("/", include_in_schema=False)
+        async def demo_page():
+            return FileResponse(index)
+
+        app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    return app

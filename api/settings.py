@@ -1,0 +1,70 @@
+"""Service settings from the environment (prefix TRACKER_), e.g. TRACKER_REDIS_URL."""
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from service.sessions import SessionLimits
+
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TRACKER_", extra="ignore")
+
+    # state store: empty = embedded in-process memory store (one machine, one process)
+    redis_url: str = ""
+    redis_prefix: str = "trk"
+    redis_timeout_s: float = Field(2.0, gt=0)
+
+    # worker pool
+    pool_size: int = Field(2, ge=1, le=64)
+    max_inflight: int = Field(0, ge=0, description="frames submitted at once; 0 = 2 x pool_size")
+    max_tasks_per_child: int = Field(0, ge=0, description="recycle workers after N frames; 0 = never")
+    step_timeout_s: float = Field(30.0, gt=0)
+
+    # sessions
+    max_sessions: int = Field(64, ge=1)
+    session_ttl_s: float = Field(300.0, gt=0)
+    tombstone_grace_s: float = Field(3600.0, ge=0)
+    lease_ms: int = Field(5000, ge=10)
+    lease_wait_ms: int = Field(1000, ge=0)
+
+    # limits
+    max_image_bytes: int = Field(4 * MiB, ge=1024)
+    max_pixels: int = Field(3840 * 2160, ge=64)
+    max_batch_frames: int = Field(64, ge=1)
+    ws_max_message_bytes: int = Field(4 * MiB + 64 * 1024, ge=1024)
+    ws_ping_interval_s: float = Field(20.0, gt=0)
+    ws_send_timeout_s: float = Field(10.0, gt=0)
+    ws_outbound_queue: int = Field(8, ge=2)
+    ws_init_timeout_s: float = Field(10.0, gt=0)
+
+    # auth: comma-separated API keys; empty = auth off (embedded single-machine mode only)
+    api_keys: str = ""
+
+    # test-only fault injection (SERVICE.md §3.6): sleep this long inside every step
+    step_delay_ms: int = Field(0, ge=0)
+
+    @property
+    def api_key_list(self) -> list[str]:
+        return [k.strip() for k in self.api_keys.split(",") if k.strip()]
+
+    @property
+    def effective_max_inflight(self) -> int:
+        return self.max_inflight or 2 * self.pool_size
+
+    def session_limits(self) -> SessionLimits:
+        return SessionLimits(
+            max_sessions=self.max_sessions, session_ttl_s=self.session_ttl_s,
+            max_image_bytes=self.max_image_bytes, max_pixels=self.max_pixels,
+            lease_ms=self.lease_ms, lease_wait_ms=self.lease_wait_ms,
+            step_delay_ms=self.step_delay_ms)
+
+    def public_limits(self) -> dict:
+        return {
+            "max_image_bytes": self.max_image_bytes, "max_pixels": self.max_pixels,
+            "ws_max_message_bytes": self.ws_max_message_bytes,
+            "max_batch_frames": self.max_batch_frames, "max_sessions": self.max_sessions,
+            "session_ttl_s": self.session_ttl_s,
+        }

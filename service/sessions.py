@@ -1,0 +1,266 @@
+"""The session manager: one per-frame algorithm for REST and WebSocket, on any replica.
+
+Per frame (SERVICE.md §3.3): cheap checks (JPEG header, pixel cap) -> lease -> read record ->
+`seq` rules (same seq = stored result again, smaller = 409 stale_frame) -> frame size check ->
+compute in the worker pool -> compare-and-set commit (ver + 1) -> reply. The lease is released on
+every failure path; the commit's version check makes correctness independent of lease timing.
+"""
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import math
+import secrets
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+
+from service.errors import ServiceError
+from service.jpeg import JpegInfo, check_frame_size, check_jpeg
+from service.pool import WorkerPool
+from service.step import validate_config
+from service.stores.base import SessionRecord, SessionStore
+
+CONFIDENT_STATES = {"initialized", "reinitialized", "tracking"}
+
+
+@dataclass(frozen=True)
+class SessionLimits:
+    max_sessions: int = 64
+    session_ttl_s: float = 300.0
+    max_image_bytes: int = 4 * 1024 * 1024
+    max_pixels: int = 1920 * 1080 * 2
+    lease_ms: int = 5000
+    lease_wait_ms: int = 1000
+    step_delay_ms: int = 0  # test-only fault injection
+
+    @property
+    def ttl_ms(self) -> int:
+        return int(self.session_ttl_s * 1000)
+
+
+def owner_fingerprint(api_key: str | None) -> str | None:
+    """Sessions record who created them by a hash of the key, never the key itself."""
+    if not api_key:
+        return None
+    return hashlib.sha256(api_key.encode()).hexdigest()[:32]
+
+
+def iso_ms(ms: int) -> str:
+    return datetime.fromtimestamp(ms / 1000, tz=timezone.utc).isoformat(timespec="milliseconds") \
+        .replace("+00:00", "Z")
+
+
+def parse_box(box) -> tuple[float, float, float, float]:
+    """Box from "x,y,w,h" or a 4-list; 422 invalid_box unless 4 finite numbers with w, h > 0."""
+    if isinstance(box, str):
+        parts = box.split(",")
+    elif isinstance(box, (list, tuple)):
+        parts = list(box)
+    else:
+        raise ServiceError("invalid_box", "box must be 'x,y,w,h' or [x, y, w, h]")
+    if len(parts) != 4:
+        raise ServiceError("invalid_box", f"box needs 4 numbers, got {len(parts)}")
+    try:
+        x, y, w, h = (float(v) for v in parts)
+    except (TypeError, ValueError):
+        raise ServiceError("invalid_box", f"box values must be numbers: {box!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, w, h)):
+        raise ServiceError("invalid_box", "box values must be finite")
+    if w <= 0 or h <= 0:
+        raise ServiceError("invalid_box", f"box has no area (w={w}, h={h})")
+    return x, y, w, h
+
+
+def check_box_in_frame(box, info: JpegInfo) -> None:
+    x, y, w, h = box
+    if x >= info.width or y >= info.height or x + w <= 0 or y + h <= 0:
+        raise ServiceError("invalid_box",
+                           f"box {box} lies outside the {info.width}x{info.height} frame")
+
+
+class SessionManager:
+    def __init__(self, store: SessionStore, pool: WorkerPool, limits: SessionLimits):
+        self.store = store
+        self.pool = pool
+        self.limits = limits
+
+    # ------------------------------------------------------------------ helpers
+
+    def _check_jpeg(self, jpeg: bytes) -> JpegInfo:
+        return check_jpeg(jpeg, max_bytes=self.limits.max_image_bytes,
+                          max_pixels=self.limits.max_pixels)
+
+    @staticmethod
+    def _check_owner(rec: SessionRecord, owner: str | None) -> None:
+        expected = rec.meta.get("owner")
+        if expected is not None and not secrets.compare_digest(expected, owner or ""):
+            raise ServiceError("forbidden", "this session belongs to another API key",
+                               session_id=rec.session_id)
+
+    async def _acquire(self, sid: str) -> tuple[str, float]:
+        """The session's lease, waiting up to lease_wait_ms; 409 session_busy otherwise."""
+        t0 = time.perf_counter()
+        deadline = t0 + self.limits.lease_wait_ms / 1000.0
+        pause = 0.002
+        while True:
+            token = await self.store.acquire(sid, self.limits.lease_ms)
+            if token is not None:
+                return token, (time.perf_counter() - t0) * 1000.0
+            if time.perf_counter() >= deadline:
+                raise ServiceError("session_busy", "another request holds this session",
+                                   session_id=sid, retry_after_s=1)
+            await asyncio.sleep(pause)
+            pause = min(pause * 2, 0.05)
+
+    async def _compute(self, state, jpeg, params, *, wait: bool) -> tuple[bytes, dict]:
+        if self.limits.step_delay_ms:
+            params = {**params, "delay_ms": self.limits.step_delay_ms}
+        new_state, out = await self.pool.step(state, jpeg, params, wait=wait)
+        if "error" in out:
+            raise ServiceError(out["error"]["code"], out["error"]["detail"])
+        return new_state, out
+
+    @staticmethod
+    def _result(sid: str, seq: int, out: dict, *, previous: dict | None, dropped: int,
+                lease_ms: float, io_ms: float, t_start: float) -> dict:
+        state = out["state"]
+        if "frames_since_confident" in out:  # the tracker counts it itself
+            since_confident = int(out["frames_since_confident"])
+        elif state in CONFIDENT_STATES:
+            since_confident = 0
+        else:
+            since_confident = int((previous or {}).get("frames_since_confident", 0)) + 1
+        worker = out["latency_ms"]
+        result = {
+            "session_id": sid, "seq": seq,
+            **{k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes")},
+            "lost": state == "lost",
+            "frames_since_confident": since_confident,
+            "dropped_since_last": dropped,
+        }
+        result["latency_ms"] = {
+            "queue": round(worker["queue"], 3), "decode": round(worker["decode"], 3),
+            "track": round(worker["track"], 3), "state_codec": round(worker["state_codec"], 3),
+            "lease_wait": round(lease_ms, 3), "state_io": round(io_ms, 3),
+            "total": round((time.perf_counter() - t_start) * 1000.0, 3),
+        }
+        return result
+
+    def session_view(self, rec: SessionRecord) -> dict:
+        meta = rec.meta
+        return {
+            "session_id": rec.session_id, "config": meta["config"],
+            "frame_size": meta["frame_size"], "init_box": meta.get("init_box"),
+            "last_seq": rec.seq, "version": rec.ver, "last_result": rec.last,
+            "counters": {"processed": rec.processed, "dropped": rec.dropped},
+            "created_at": iso_ms(meta["created_at_ms"]), "expires_at": iso_ms(rec.expires_at_ms),
+            "stream_url": f"/v1/sessions/{rec.session_id}/stream",
+        }
+
+    # ------------------------------------------------------------------ operations
+
+    async def create(self, jpeg: bytes, box, config: dict | None, *, owner: str | None,
+                     seq: int = 0) -> tuple[SessionRecord, dict]:
+        t_start = time.perf_counter()
+        info = self._check_jpeg(jpeg)
+        box = parse_box(box)
+        check_box_in_frame(box, info)
+        effective = validate_config(config)
+        if await self.store.count() >= self.limits.max_sessions:  # fail before computing
+            raise ServiceError("too_many_sessions",
+                               f"{self.limits.max_sessions} sessions are open",
+                               retry_after_s=max(1.0, self.limits.session_ttl_s))
+        state, out = await self._compute(None, jpeg, {"op": "init", "box": list(box),
+                                                      "config": effective}, wait=False)
+        sid = "s_" + secrets.token_hex(12)
+        now_ms = int(time.time() * 1000)
+        meta = {"config": out.get("config", effective), "frame_size": out["frame_size"],
+                "init_box": list(box), "created_at_ms": now_ms, "owner": owner}
+        t_io = time.perf_counter()
+        result = self._result(sid, seq, out, previous=None, dropped=0, lease_ms=0.0, io_ms=0.0,
+                              t_start=t_start)
+        rec = await self.store.create(sid, meta=meta, state=state, last=result, seq=seq,
+                                      ttl_ms=self.limits.ttl_ms,
+                                      max_sessions=self.limits.max_sessions)
+        result["latency_ms"]["state_io"] = round((time.perf_counter() - t_io) * 1000.0, 3)
+        result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
+        return rec, result
+
+    async def push_frame(self, sid: str, seq: int, jpeg: bytes, *, owner: str | None,
+                         wait_for_pool: bool = False, dropped: int = 0,
+                         t_start: float | None = None) -> tuple[dict, bool]:
+        """Track one frame; returns (result, replayed) where replayed means `seq` was the last
+        applied one and the stored result came back (every field but latency_ms identical)."""
+        return await self._apply(sid, seq, jpeg, owner=owner, box=None, wait=wait_for_pool,
+                                 dropped=dropped, t_start=t_start)
+
+    async def reinit(self, sid: str, seq: int, jpeg: bytes, box, *, owner: str | None,
+                     wait_for_pool: bool = False,
+                     t_start: float | None = None) -> tuple[dict, bool]:
+        return await self._apply(sid, seq, jpeg, owner=owner, box=box, wait=wait_for_pool,
+                                 dropped=0, t_start=t_start)
+
+    async def _apply(self, sid, seq, jpeg, *, owner, box, wait, dropped, t_start):
+        t_start = t_start if t_start is not None else time.perf_counter()
+        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+            raise ServiceError("bad_request", f"seq must be a non-negative integer, got {seq!r}")
+        info = self._check_jpeg(jpeg)
+        if box is not None:
+            box = parse_box(box)
+            check_box_in_frame(box, info)
+        token, lease_ms = await self._acquire(sid)
+        committed = False
+        try:
+            t_io = time.perf_counter()
+            rec = await self.store.read(sid)
+            io_ms = (time.perf_counter() - t_io) * 1000.0
+            self._check_owner(rec, owner)
+            if seq == rec.seq and rec.last is not None:
+                return rec.last, True  # idempotent replay: the stored result, not tracked twice
+            if seq < rec.seq:
+                raise ServiceError("stale_frame", f"seq {seq} <= last applied seq {rec.seq}",
+                                   session_id=sid, seq=seq, last_seq=rec.seq)
+            meta = rec.meta
+            if box is None:
+                check_frame_size(info, meta["frame_size"])
+                params = {"op": "update"}
+            else:
+                params = {"op": "reinit", "box": list(box), "config": meta["config"]}
+            state, out = await self._compute(rec.state, jpeg, params, wait=wait)
+            new_meta = None
+            if box is not None:
+                new_meta = {**meta, "frame_size": out["frame_size"], "init_box": list(box)}
+            result = self._result(sid, seq, out, previous=rec.last, dropped=dropped,
+                                  lease_ms=lease_ms, io_ms=0.0, t_start=t_start)
+            t_io = time.perf_counter()
+            await self.store.commit(sid, token=token, ver=rec.ver, seq=seq, state=state,
+                                    last=result, ttl_ms=self.limits.ttl_ms, meta=new_meta,
+                                    dropped=dropped)
+            committed = True
+            io_ms += (time.perf_counter() - t_io) * 1000.0
+            # The stored copy carries the pre-commit timings; the live reply the full ones.
+            result["latency_ms"]["state_io"] = round(io_ms, 3)
+            result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
+            return result, False
+        finally:
+            if not committed:
+                try:
+                    await self.store.release(sid, token)
+                except ServiceError:
+                    pass  # the store is down; the lease expires on its own
+
+    async def info(self, sid: str, *, owner: str | None) -> dict:
+        rec = await self.store.read(sid)
+        self._check_owner(rec, owner)
+        return self.session_view(rec)
+
+    async def record(self, sid: str, *, owner: str | None) -> SessionRecord:
+        rec = await self.store.read(sid)
+        self._check_owner(rec, owner)
+        return rec
+
+    async def delete(self, sid: str, *, owner: str | None) -> None:
+        rec = await self.store.read(sid)
+        self._check_owner(rec, owner)
+        await self.store.delete(sid)

@@ -1,0 +1,160 @@
+"""The pure per-frame compute function, run inside a worker process.
+
+    step(state_bytes | None, jpeg_bytes, params) -> (state_bytes | None, result_dict)
+
+The tracker state goes in and comes out as core's versioned binary blob, so any worker of any
+replica can serve any frame of any session. Only bytes and plain dicts of numbers and strings
+cross the process boundary; failures come back as `{"error": {"code", "detail"}}` data (with a
+stable problem code) instead of exception objects.
+
+params:
+    op        "init" | "update" | "reinit"
+    box       [x, y, w, h]           (init, reinit)
+    config    dict (TrackerConfig)   (init, reinit with a new frame size)
+    submitted perf_counter() in the parent when the task was queued (CLOCK_MONOTONIC is shared
+              by all processes on Linux, so the difference is the pool's queueing time)
+    delay_ms  test-only fault injection: sleep inside the worker (SERVICE.md §3.6)
+"""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+
+def _error(code: str, detail: str) -> tuple[None, dict]:
+    return None, {"error": {"code": code, "detail": detail}}
+
+
+def decode_jpeg(jpeg: bytes) -> np.ndarray | None:
+    """BGR uint8 frame exactly as a library user gets it from cv2.imdecode (None if corrupt)."""
+    return cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
+
+
+def step(state: bytes | None, jpeg: bytes, params: dict) -> tuple[bytes | None, dict]:
+    started = time.perf_counter()
+    queue_ms = (started - params["submitted"]) * 1000.0 if "submitted" in params else 0.0
+    if params.get("delay_ms"):
+        time.sleep(params["delay_ms"] / 1000.0)
+
+    from pydantic import ValidationError
+
+    from core import Tracker, TrackerConfig
+    from core.errors import (FrameSizeMismatchError, InvalidBoxError, InvalidFrameError,
+                             StateFormatError, TrackerError)
+
+    t0 = time.perf_counter()
+    try:
+        frame = decode_jpeg(jpeg)
+    except cv2.error as exc:  # e.g. over OPENCV_IO_MAX_IMAGE_PIXELS
+        return _error("image_too_large", f"decoder refused the image: {exc}")
+    if frame is None:
+        return _error("invalid_image", "the JPEG could not be decoded (truncated or corrupt)")
+    decode_ms = (time.perf_counter() - t0) * 1000.0
+
+    op = params["op"]
+    codec_ms = 0.0
+    config_out = None
+    try:
+        t1 = time.perf_counter()
+        if op == "init":
+            try:
+                config = TrackerConfig(**(params.get("config") or {}))
+            except ValidationError as exc:
+                return _error("invalid_config", _validation_detail(exc))
+            tracker = Tracker(config)
+            track_t0 = time.perf_counter()
+            result = tracker.init(frame, tuple(params["box"]))
+            config_out = config.model_dump(mode="json")
+        else:
+            tracker = Tracker.from_state(state)
+            track_t0 = time.perf_counter()
+            codec_ms += (track_t0 - t1) * 1000.0
+            if op == "update":
+                result = tracker.update(frame)
+            elif op == "reinit":
+                try:
+                    result = tracker.reinit(frame, tuple(params["box"]))
+                except FrameSizeMismatchError:
+                    # A re-init may change the resolution: start a fresh tracker, same config.
+                    tracker = Tracker(TrackerConfig(**params["config"]))
+                    result = tracker.init(frame, tuple(params["box"]))
+            else:
+                return _error("bad_request", f"unknown op {op!r}")
+        track_ms = (time.perf_counter() - track_t0) * 1000.0
+        t2 = time.perf_counter()
+        new_state = tracker.state_bytes()
+        codec_ms += (time.perf_counter() - t2) * 1000.0
+    except InvalidBoxError as exc:
+        return _error("invalid_box", str(exc))
+    except FrameSizeMismatchError as exc:
+        return _error("frame_size_mismatch", str(exc))
+    except InvalidFrameError as exc:
+        return _error("invalid_image", str(exc))
+    except StateFormatError as exc:
+        return _error("internal", f"stored tracker state is unreadable: {exc}")
+    except TrackerError as exc:
+        return _error("internal", f"{type(exc).__name__}: {exc}")
+
+    out = result.to_dict()
+    if op == "reinit":
+        out["state"] = "reinitialized"
+    out["frame_size"] = {"w": int(frame.shape[1]), "h": int(frame.shape[0])}
+    out["latency_ms"] = {"queue": queue_ms, "decode": decode_ms, "track": track_ms,
+                         "state_codec": codec_ms}
+    out["state_bytes"] = len(new_state)
+    if config_out is not None:
+        out["config"] = config_out
+    return new_state, out
+
+
+def _validation_detail(exc) -> str:
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err.get("loc", ())) or "config"
+        parts.append(f"{where}: {err.get('msg')}")
+    return "; ".join(parts)
+
+
+def validate_config(config: dict | None) -> dict:
+    """Check a config in the API process (fast 422) and return the effective config."""
+    from pydantic import ValidationError
+
+    from core import TrackerConfig
+    from service.errors import ServiceError
+    if config is not None and not isinstance(config, dict):
+        raise ServiceError("invalid_config", "config must be a JSON object")
+    try:
+        return TrackerConfig(**(config or {})).model_dump(mode="json")
+    except ValidationError as exc:
+        raise ServiceError("invalid_config", _validation_detail(exc)) from None
+    except TypeError as exc:
+        raise ServiceError("invalid_config", str(exc)) from None
+
+
+def warm_worker(max_pixels: int) -> None:
+    """Process-pool initializer: one thread per library, a decoder pixel cap, features warmed."""
+    import os
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                "NUMBA_NUM_THREADS"):
+        os.environ[var] = "1"
+    # Second line of defence behind the header check: cv2 refuses anything bigger.
+    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(max_pixels)
+    cv2.setNumThreads(1)
+    import core
+    features = getattr(core, "features", None)
+    warmup = getattr(features, "warmup", None)
+    if warmup is not None:
+        warmup()
+
+
+def worker_pid() -> int:
+    import os
+    return os.getpid()
+
+
+def crash_worker() -> None:
+    """Test-only: kill this worker the way a native crash would (BrokenProcessPool upstream)."""
+    import os
+    os._exit(70)
