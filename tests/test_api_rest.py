@@ -1,0 +1,164 @@
+"""REST against a real `python -m api` process (embedded memory store) over a real socket:
+session lifecycle, idempotent replay, re-init, batch, ops endpoints, and boxes identical to
+core.Tracker run on the same decoded JPEG frames."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from core import Tracker, TrackerConfig
+
+RESULT_FIELDS = {"session_id", "seq", "box", "frame_size", "confidence", "psr", "state", "lost",
+                 "age", "scale", "frames_since_confident", "dropped_since_last", "latency_ms"}
+
+
+def create(url, jpeg, box, config=None, headers=None):
+    data = {"box": ",".join(str(v) for v in box)}
+    if config is not None:
+        data["config"] = json.dumps(config)
+    return httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
+                      data=data, headers=headers, timeout=60)
+
+
+def frame(url, sid, seq, jpeg, headers=None):
+    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=jpeg,
+                      headers={"content-type": "image/jpeg", **(headers or {})}, timeout=60)
+
+
+def library_boxes(frames, box, config=None, reinit_at=None):
+    """What a library user gets: core.Tracker on the frames as cv2 decodes the same JPEGs."""
+    tracker = Tracker(TrackerConfig(**(config or {})))
+    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
+    out = [tracker.init(decoded[0], box).to_dict()]
+    for i, img in enumerate(decoded[1:], start=1):
+        if reinit_at and i == reinit_at[0]:
+            out.append(tracker.reinit(img, reinit_at[1]).to_dict())
+        else:
+            out.append(tracker.update(img).to_dict())
+    return out
+
+
+def test_ops_endpoints(service_url):
+    assert httpx.get(f"{service_url}/healthz").json() == {"status": "ok"}
+    ready = httpx.get(f"{service_url}/readyz").json()
+    assert ready["status"] == "ready" and all(ready["checks"].values())
+    info = httpx.get(f"{service_url}/v1/info").json()
+    assert info["store"] == "memory" and info["version"]
+    assert {"max_image_bytes", "max_pixels", "ws_max_message_bytes"} <= set(info["limits"])
+    spec = httpx.get(f"{service_url}/openapi.json").json()
+    for path in ("/v1/sessions", "/v1/sessions/{session_id}/frames",
+                 "/v1/sessions/{session_id}/frames:batch", "/v1/sessions/{session_id}/target"):
+        assert path in spec["paths"]
+    assert httpx.get(f"{service_url}/docs").status_code == 200
+
+
+def test_lifecycle_and_replay(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    r = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    sid = body["session_id"]
+    assert r.headers["location"] == f"/v1/sessions/{sid}"
+    assert body["stream_url"] == f"/v1/sessions/{sid}/stream" and body["expires_at"].endswith("Z")
+    first = body["result"]
+    assert RESULT_FIELDS <= set(first)
+    assert first["state"] == "initialized" and first["seq"] == 0
+    assert first["frame_size"] == {"w": seq.width, "h": seq.height}
+
+    r1 = frame(service_url, sid, 1, seq.frames[1])
+    assert r1.status_code == 200, r1.text
+    res1 = r1.json()
+    assert RESULT_FIELDS <= set(res1) and res1["seq"] == 1 and res1["age"] == 1
+    assert 0.0 <= res1["confidence"] <= 1.0 and res1["lost"] == (res1["state"] == "lost")
+    assert {"decode", "track", "state_io", "queue", "total"} <= set(res1["latency_ms"])
+
+    again = frame(service_url, sid, 1, seq.frames[1])  # same seq: stored result, not re-tracked
+    assert again.status_code == 200 and again.headers.get("x-replayed") == "true"
+    strip = lambda d: {k: v for k, v in d.items() if k != "latency_ms"}  # noqa: E731
+    assert strip(again.json()) == strip(res1)
+
+    stale = frame(service_url, sid, 0, seq.frames[2])
+    assert stale.status_code == 409 and stale.json()["code"] == "stale_frame"
+    assert stale.headers["content-type"] == "application/problem+json"
+
+    info = httpx.get(f"{service_url}/v1/sessions/{sid}").json()
+    assert info["last_seq"] == 1 and info["version"] == 2
+    assert info["counters"]["processed"] == 2
+    assert info["config"]["preset"] == "baseline" and info["frame_size"]["w"] == seq.width
+    assert strip(info["last_result"]) == strip(res1)
+
+    assert httpx.delete(f"{service_url}/v1/sessions/{sid}").status_code == 204
+    for resp in (httpx.get(f"{service_url}/v1/sessions/{sid}"),
+                 frame(service_url, sid, 2, seq.frames[2]),
+                 httpx.delete(f"{service_url}/v1/sessions/{sid}")):
+        assert resp.status_code == 410
+        assert (resp.json()["code"], resp.json()["reason"]) == ("session_expired", "deleted")
+
+
+@pytest.mark.slow
+def test_rest_boxes_equal_library(service_url, jpeg_sequence):
+    """40 frames: 0 creates, 1..19 one by one, 20 re-inits on the ground-truth-ish box, 21..39
+    in one frames:batch call. Every box equals the library's on the same decoded frames."""
+    seq = jpeg_sequence
+    reinit_box = (seq.first_box[0] - 2.0, seq.first_box[1] - 1.0, seq.first_box[2],
+                  seq.first_box[3])
+    expected = library_boxes(seq.frames, seq.first_box, reinit_at=(20, reinit_box))
+    r = create(service_url, seq.frames[0], seq.first_box)  # default config
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
+    got = [r.json()["result"]]
+    for i in range(1, 20):
+        resp = frame(service_url, sid, i, seq.frames[i])
+        assert resp.status_code == 200, resp.text
+        got.append(resp.json())
+    resp = httpx.put(f"{service_url}/v1/sessions/{sid}/target", params={"seq": 20},
+                     files={"image": ("f.jpg", seq.frames[20], "image/jpeg")},
+                     data={"box": ",".join(map(str, reinit_box))}, timeout=60)
+    assert resp.status_code == 200, resp.text
+    assert resp.json()["state"] == "reinitialized"
+    got.append(resp.json())
+    files = [("image", (f"{i}.jpg", seq.frames[i], "image/jpeg")) for i in range(21, 40)]
+    resp = httpx.post(f"{service_url}/v1/sessions/{sid}/frames:batch",
+                      params={"start_seq": 21}, files=files, timeout=120)
+    assert resp.status_code == 200, resp.text
+    assert resp.json()["error"] is None
+    got.extend(resp.json()["results"])
+    assert [g["seq"] for g in got] == list(range(40))
+    assert [g["box"] for g in got] == [e["box"] for e in expected]
+    assert [g["state"] for g in got] == [e["state"] for e in expected]
+    assert [g["confidence"] for g in got] == [e["confidence"] for e in expected]
+    info = httpx.get(f"{service_url}/v1/sessions/{sid}").json()
+    assert info["version"] == 40 and info["last_seq"] == 39
+
+
+def test_reinit_may_change_resolution(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}) \
+        .json()["session_id"]
+    img = cv2.imdecode(np.frombuffer(seq.frames[1], np.uint8), cv2.IMREAD_COLOR)
+    big = cv2.imencode(".jpg", cv2.resize(img, (seq.width * 2, seq.height * 2)))[1].tobytes()
+    mismatch = frame(service_url, sid, 1, big)
+    assert mismatch.status_code == 409 and mismatch.json()["code"] == "frame_size_mismatch"
+    box = [2 * v for v in seq.first_box]
+    resp = httpx.put(f"{service_url}/v1/sessions/{sid}/target", params={"seq": 1},
+                     files={"image": ("f.jpg", big, "image/jpeg")},
+                     data={"box": ",".join(map(str, box))}, timeout=60)
+    assert resp.status_code == 200, resp.text
+    assert resp.json()["frame_size"] == {"w": seq.width * 2, "h": seq.height * 2}
+    assert frame(service_url, sid, 2, big).status_code == 200
+    assert frame(service_url, sid, 3, seq.frames[3]).json()["code"] == "frame_size_mismatch"
+
+
+def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}) \
+        .json()["session_id"]
+    frame(service_url, sid, 1, seq.frames[1])
+    text = httpx.get(f"{service_url}/metrics").text
+    assert 'tracker_frames_processed_total{transport="rest"}' in text
+    assert 'tracker_stage_latency_ms_bucket{le="1.0",stage="track"}' in text
+    assert sid not in text and "session_id" not in text
