@@ -105,7 +105,8 @@ def build_report(
         "max_frames": max_frames,
         "protocol": "OTB one-pass evaluation (ALGORITHM.md §5): DP at 20 px, AUC = mean of 21 "
         "success values (IoU > t, t = 0:0.05:1), OP = success at 0.5, curves averaged over sequences; "
-        "FPS = frames / wall clock inside init + update (decoding excluded)",
+        "FPS = frames / wall clock inside init + update (decoding excluded; each tracker first makes "
+        "one untimed 3-frame warm-up pass so one-off JIT/cache loading is not charged to a sequence)",
         "machine": machine,
         "trackers": {
             summary.name: {

@@ -99,6 +99,20 @@ def run_on_sequence(spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarr
     )
 
 
+WARM_UP_FRAMES = 3
+
+
+def warm_up(spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray]) -> None:
+    """One short untimed pass, so one-off process costs (numba compiling or loading its cache,
+    OpenCV's lazy set-up) are not charged to whichever sequence happens to run first: a service
+    worker pays them once at start, not per frame. A fresh tracker is built for the timed runs.
+    """
+    tracker = spec.build()
+    tracker.init(frames[0], sequence.init_box)
+    for frame in frames[1:WARM_UP_FRAMES]:
+        tracker.update(frame)
+
+
 def run_all(
     specs: list[TrackerSpec],
     sequences: Iterable[Sequence],
@@ -107,6 +121,7 @@ def run_all(
     """Every tracker on every sequence; ``progress`` is a tqdm-like bar advanced once per frame."""
     runs: dict[str, list[SequenceRun]] = {spec.name: [] for spec in specs}
     on_frame = (lambda: progress.update(1)) if progress is not None else None
+    warmed: set[str] = set()
     for sequence in sequences:
         if progress is not None:
             progress.set_description(f"{sequence.name}: decoding")
@@ -115,6 +130,9 @@ def run_all(
             if progress is not None:
                 progress.set_description(f"{sequence.name} / {spec.name}")
             try:
+                if spec.name not in warmed:
+                    warm_up(spec, sequence, frames)
+                    warmed.add(spec.name)
                 run = run_on_sequence(spec, sequence, frames, on_frame)
             except Exception as exc:
                 # A crash is a tracker bug, not a tracking failure: stop, saying where it was.
