@@ -13,6 +13,7 @@ import pickle
 import shutil
 import struct
 import sys
+import tarfile
 import types
 import zipfile
 from pathlib import Path
@@ -28,7 +29,7 @@ from core.deep import BUILD_COMMAND, SHIPPED, BackboneSpec, FeatureExtractor, Mo
 from core.deep import build as deep_build
 from core.deep import efficientnet_lite, resnet_1by2
 from core.deep.extractor import session_for
-from core.deep.pth_reader import LEGACY_MAGIC, LEGACY_PROTOCOL, UnsafePickleError, load_state_dict
+from core.deep.pth_reader import LEGACY_MAGIC, LEGACY_PROTOCOL, PthFormatError, UnsafePickleError, load_state_dict
 from core.deep.sources import EFFICIENTNET_LITE0, OPENNSFW, fetch
 from core.deep.spec import load_spec, sha256_of, write_spec
 
@@ -250,6 +251,19 @@ def test_pth_reader_refuses_code_in_the_pickle(tmp_path):
     with pytest.raises(UnsafePickleError):
         load_state_dict(tmp_path / "evil_zip.pth")
     assert not marker.exists()
+
+
+def test_pth_reader_rejects_other_files_clearly(tmp_path):
+    (tmp_path / "garbage.pth").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4)
+    with pytest.raises(PthFormatError, match="not a PyTorch state_dict"):
+        load_state_dict(tmp_path / "garbage.pth")
+    (tmp_path / "text.pth").write_bytes(b"just some text, not a pickle at all")
+    with pytest.raises(PthFormatError, match="not a PyTorch state_dict"):
+        load_state_dict(tmp_path / "text.pth")
+    with tarfile.open(tmp_path / "old.pth", "w") as tar:
+        tar.add(tmp_path / "garbage.pth", arcname="storages")
+    with pytest.raises(PthFormatError, match="tar layout"):
+        load_state_dict(tmp_path / "old.pth")
 
 
 def test_pth_reader_reads_the_real_efficientnet_weights(lite_state):

@@ -20,6 +20,7 @@ import collections
 import io
 import pickle
 import struct
+import tarfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,6 +130,9 @@ class _PlainUnpickler(_RestrictedUnpickler):
     def find_class(self, module, name):
         raise UnsafePickleError(f"refusing to load {module}.{name} in a header record")
 
+    def persistent_load(self, pid):
+        raise PthFormatError("not a PyTorch state_dict file (storage reference in a header record)")
+
 
 def _materialise(obj, storage_bytes: dict[str, np.ndarray]):
     if isinstance(obj, _TensorRef):
@@ -151,7 +155,7 @@ def _materialise(obj, storage_bytes: dict[str, np.ndarray]):
 def _load_legacy(f: io.BufferedIOBase) -> dict[str, np.ndarray]:
     header = _PlainUnpickler(f, {})
     if header.load() != LEGACY_MAGIC:
-        raise PthFormatError("not a PyTorch legacy file (bad magic number)")
+        raise PthFormatError("not a PyTorch state_dict file (bad magic number)")
     if _PlainUnpickler(f, {}).load() != LEGACY_PROTOCOL:
         raise PthFormatError("unsupported legacy protocol version")
     sys_info = _PlainUnpickler(f, {}).load()
@@ -196,5 +200,12 @@ def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
     if zipfile.is_zipfile(path):
         with zipfile.ZipFile(path) as zf:
             return _load_zip(zf)
+    if tarfile.is_tarfile(path):
+        raise PthFormatError(f"{path}: the tar layout of torch < 0.4 is not supported; re-save it with a newer torch")
     with open(path, "rb") as f:
-        return _load_legacy(f)
+        try:
+            return _load_legacy(f)
+        except UnsafePickleError:
+            raise
+        except (pickle.UnpicklingError, EOFError, struct.error) as exc:
+            raise PthFormatError(f"{path} is not a PyTorch state_dict file ({exc})") from exc
