@@ -48,35 +48,83 @@ _TAN_50 = math.tan(math.radians(50.0))
 _TAN_70 = math.tan(math.radians(70.0))
 
 
-@njit(cache=True, nogil=True, fastmath=False)
-def _sensitive_bin(gx, gy):
-    """Nearest of the 18 contrast-sensitive orientation bins of the gradient (gx, gy).
+# Speed notes for the kernels below (numba): loops index views with the bare loop variable, and
+# computed indices are unsigned, so that numba emits no negative-index wraparound code and LLVM can
+# vectorise the per-row loops; that alone is worth about 8x on the gradient pass.
 
-    Rounding half up as `fhog` does: a gradient at exactly 90 degrees (gx == 0) lands in bin 5,
-    at 270 degrees in bin 14. The result for (-gx, -gy) is always this bin + 9 (mod 18).
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _row_differences(row, up, dn, ry, C, dx, dy):
+    """x and y differences of one image row, all channels, interleaved as in the image
+    (element x*C + c): central differences / 2 inside, one-sided differences at the first and
+    last column; `up` / `dn` are the neighbouring rows and `ry` is 0.5, or 1 at the first/last row."""
+    n = row.size
+    inner = n - 2 * C
+    left = row[:inner]
+    right = row[2 * C:]
+    mid = dx[C:n - C]
+    for j in range(inner):
+        mid[j] = (np.float32(right[j]) - np.float32(left[j])) * np.float32(0.5)
+    if n > C:
+        for c in range(C):
+            dx[c] = np.float32(row[C + c]) - np.float32(row[c])
+            dx[n - C + c] = np.float32(row[n - C + c]) - np.float32(row[n - 2 * C + c])
+    else:  # a single column has no x gradient
+        dx[:] = 0.0
+    for j in range(n):
+        dy[j] = (np.float32(dn[j]) - np.float32(up[j])) * ry
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _strongest_of_3(dx3, dy3, gx, gy):
+    """Per pixel, the (dx, dy) of the channel with the largest squared magnitude. Channels are
+    visited in the order 2, 1, 0 (R, G, B of a BGR frame) and a later one must be strictly larger,
+    so ties go to R, then G, as `fhog` does on MATLAB's RGB images."""
+    for x in range(gx.size):
+        bx = dx3[x, 2]
+        by = dy3[x, 2]
+        best = bx * bx + by * by
+        cx = dx3[x, 1]
+        cy = dy3[x, 1]
+        m = cx * cx + cy * cy
+        take = m > best
+        best = m if take else best
+        bx = cx if take else bx
+        by = cy if take else by
+        cx = dx3[x, 0]
+        cy = dy3[x, 0]
+        m = cx * cx + cy * cy
+        take = m > best
+        gx[x] = cx if take else bx
+        gy[x] = cy if take else by
+
+
+@njit(cache=True, nogil=True, fastmath=False)
+def _magnitudes_and_bins(gx, gy, mag, bins):
+    """Gradient magnitude and nearest of the 18 contrast-sensitive orientation bins.
+
+    The angle is folded into the upper half plane (the lower half adds 9 bins), then into the
+    first quadrant (mirroring about 90 degrees), where four tangent comparisons find the bin.
+    Rounding is half up as in `fhog`: exactly 90 degrees (gx == 0) lands in bin 5, 270 degrees
+    in bin 14. The bin of (-gx, -gy) is always the bin of (gx, gy) + 9 (mod 18).
     """
-    # Fold into the upper half plane (angle in [0, 180]); the lower half adds 9 bins.
-    if gy < 0.0:
-        xp = -gx
-        yp = -gy
-    else:
-        xp = gx
-        yp = gy
-    a = abs(xp)
-    q = 0  # bin of the angle folded into [0, 90] degrees: 0..4
-    if yp >= a * _TAN_10:
-        q += 1
-    if yp >= a * _TAN_30:
-        q += 1
-    if yp >= a * _TAN_50:
-        q += 1
-    if yp >= a * _TAN_70:
-        q += 1
-    half = 9 - q if xp <= 0.0 else q  # mirror into [90, 180]; bin 9 is 180 degrees
-    b = half + 9 if gy < 0.0 else half
-    if b >= N_SENSITIVE:
-        b -= N_SENSITIVE
-    return b
+    t10 = np.float32(_TAN_10)
+    t30 = np.float32(_TAN_30)
+    t50 = np.float32(_TAN_50)
+    t70 = np.float32(_TAN_70)
+    for x in range(mag.size):
+        ax = gx[x]
+        ay = gy[x]
+        mag[x] = math.sqrt(ax * ax + ay * ay)
+        lower = ay < 0.0
+        xp = -ax if lower else ax
+        yp = -ay if lower else ay
+        a = abs(xp)
+        q = (np.int32(yp >= a * t10) + np.int32(yp >= a * t30) + np.int32(yp >= a * t50)
+             + np.int32(yp >= a * t70))  # 0..4: bin of the angle folded into [0, 90]
+        half = np.int32(9) - q if xp <= 0.0 else q  # 0..9 over [0, 180]; 9 is 180 degrees
+        b = half + np.int32(N_INSENSITIVE) if lower else half
+        bins[x] = b - np.int32(N_SENSITIVE) if b >= N_SENSITIVE else b
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -95,51 +143,53 @@ def _spatial_weights(n_pixels, cell):
 
 @njit(cache=True, nogil=True, fastmath=False)
 def _orientation_histograms(img, cell):
-    """Unnormalised 18-bin histograms, shape (H//cell, W//cell, 18) float32 (steps 1-2)."""
+    """Unnormalised 18-bin histograms, shape (H//cell, W//cell, 18) float32 (steps 1-2).
+    img is C-contiguous HxWxC with C = 1 or 3."""
     H, W, C = img.shape
     hb, wb = H // cell, W // cell
     h0, w0 = hb * cell, wb * cell
-    hist = np.zeros((hb + 2, wb + 2, N_SENSITIVE), np.float32)
+    n = W * C
+    # one padding cell on each side takes the contributions that fall outside the grid
+    hist = np.zeros((hb + 2, (wb + 2) * N_SENSITIVE), np.float32)
     col_cell, col_w1 = _spatial_weights(w0, cell)
     row_cell, row_w1 = _spatial_weights(h0, cell)
-    inv_area = 1.0 / (cell * cell)
+    col_offset = (col_cell * N_SENSITIVE).astype(np.uint64)
+    col_w1_f = col_w1.astype(np.float32)
+    col_w0_f = (1.0 - col_w1).astype(np.float32)
+    inv_area = np.float32(1.0 / (cell * cell))
+    rows = img.reshape(H, n)
+    dx = np.empty(n, np.float32)
+    dy = np.empty(n, np.float32)
+    gx = np.empty(W, np.float32)
+    gy = np.empty(W, np.float32)
+    mag = np.empty(w0, np.float32)
+    bins = np.empty(w0, np.uint32)
     for y in range(h0):
         y_up = y - 1 if y > 0 else y
         y_dn = y + 1 if y < H - 1 else y
-        ry = 0.5 if y_dn - y_up == 2 else 1.0
-        cy = row_cell[y]
-        wy1 = row_w1[y] * inv_area
+        ry = np.float32(0.5) if y_dn - y_up == 2 else np.float32(1.0)
+        _row_differences(rows[y], rows[y_up], rows[y_dn], ry, C, dx, dy)
+        if C == 3:
+            _strongest_of_3(dx.reshape(W, 3), dy.reshape(W, 3), gx, gy)
+            _magnitudes_and_bins(gx[:w0], gy[:w0], mag, bins)
+        else:
+            _magnitudes_and_bins(dx[:w0], dy[:w0], mag, bins)
+        # bilinear split over the 2 x 2 nearest cells; the 1/cell**2 scaling rides on the row weights
+        wy1 = np.float32(row_w1[y]) * inv_area
         wy0 = inv_area - wy1
+        top = hist[row_cell[y]]
+        bottom = hist[row_cell[y] + 1]
         for x in range(w0):
-            x_lf = x - 1 if x > 0 else x
-            x_rt = x + 1 if x < W - 1 else x
-            rx = 0.5 if x_rt - x_lf == 2 else 1.0
-            best = -1.0
-            gx = 0.0
-            gy = 0.0
-            for k in range(C):
-                c = C - 1 - k  # BGR frames: visit R, G, B so the first one wins ties, as in MATLAB
-                dx = (np.float64(img[y, x_rt, c]) - np.float64(img[y, x_lf, c])) * rx
-                dy = (np.float64(img[y_dn, x, c]) - np.float64(img[y_up, x, c])) * ry
-                m2 = dx * dx + dy * dy
-                if m2 > best:
-                    best = m2
-                    gx = dx
-                    gy = dy
-            if best <= 0.0:
-                continue
-            mag = math.sqrt(best)
-            b = _sensitive_bin(gx, gy)
-            cx = col_cell[x]
-            wx1 = col_w1[x]
-            wx0 = 1.0 - wx1
-            m0 = mag * wy0
-            m1 = mag * wy1
-            hist[cy, cx, b] += m0 * wx0
-            hist[cy, cx + 1, b] += m0 * wx1
-            hist[cy + 1, cx, b] += m1 * wx0
-            hist[cy + 1, cx + 1, b] += m1 * wx1
-    return hist[1:hb + 1, 1:wb + 1, :]
+            k = col_offset[x] + bins[x]
+            m0 = mag[x] * wy0
+            m1 = mag[x] * wy1
+            w0x = col_w0_f[x]
+            w1x = col_w1_f[x]
+            top[k] += m0 * w0x
+            top[k + N_SENSITIVE] += m0 * w1x
+            bottom[k] += m1 * w0x
+            bottom[k + N_SENSITIVE] += m1 * w1x
+    return hist.reshape(hb + 2, wb + 2, N_SENSITIVE)[1:hb + 1, 1:wb + 1, :]
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -171,34 +221,36 @@ def _fhog_channels(hist, cell):
     """Block-normalised, clipped fHOG channels from the 18-bin histograms (steps 2-4)."""
     hb, wb, _ = hist.shape
     r1 = np.empty((hb, wb, N_SENSITIVE), np.float32)
-    r2 = np.empty((hb, wb, N_INSENSITIVE), np.float32)
     energy = np.empty((hb, wb), np.float32)
     border_gain = np.float32(8.0 / 7.0)
     for y in range(hb):
+        row_gain = np.float32(1.0)
+        if y == 0:
+            row_gain *= border_gain
+        if y == hb - 1:
+            row_gain *= border_gain
         for x in range(wb):
-            gain = np.float32(1.0)
-            if y == 0:
-                gain *= border_gain
-            if y == hb - 1:
-                gain *= border_gain
+            gain = row_gain
             if x == 0:
                 gain *= border_gain
             if x == wb - 1:
                 gain *= border_gain
+            src = hist[y, x]
+            dst = r1[y, x]
             for o in range(N_SENSITIVE):
-                r1[y, x, o] = hist[y, x, o] * gain
+                dst[o] = src[o] * gain
             e = np.float32(0.0)
             for o in range(N_INSENSITIVE):
-                v = r1[y, x, o] + r1[y, x, o + N_INSENSITIVE]
-                r2[y, x, o] = v
+                v = dst[o] + dst[o + N_INSENSITIVE]
                 e += v * v
             energy[y, x] = e
-    eps = 1e-4 / 4.0 / cell ** 4
-    norms = _block_corner_norms(energy, eps)
+    norms = _block_corner_norms(energy, 1e-4 / 4.0 / cell ** 4)
 
     clip = np.float32(CLIP)
     half = np.float32(0.5)
+    texture_weight = np.float32(TEXTURE_WEIGHT)
     out = np.empty((hb, wb, FHOG_CHANNELS), np.float32)
+    clipped = np.empty((4, N_SENSITIVE), np.float32)  # t(R1[o], n_k) of the current cell
     for y in range(hb):
         for x in range(wb):
             # the four blocks containing cell (y, x): down-right, up-right, down-left, up-left
@@ -206,42 +258,40 @@ def _fhog_channels(hist, cell):
             n1 = norms[y, x + 1]
             n2 = norms[y + 1, x]
             n3 = norms[y, x]
-            s0 = np.float32(0.0)
-            s1 = np.float32(0.0)
-            s2 = np.float32(0.0)
-            s3 = np.float32(0.0)
+            r = r1[y, x]
+            cell_out = out[y, x]
             for o in range(N_SENSITIVE):
-                v = r1[y, x, o]
+                v = r[o]
                 t0 = min(v * n0, clip)
                 t1 = min(v * n1, clip)
                 t2 = min(v * n2, clip)
                 t3 = min(v * n3, clip)
-                out[y, x, o] = half * (t0 + t1 + t2 + t3)
-                s0 += t0
-                s1 += t1
-                s2 += t2
-                s3 += t3
+                clipped[0, o] = t0
+                clipped[1, o] = t1
+                clipped[2, o] = t2
+                clipped[3, o] = t3
+                cell_out[o] = half * (t0 + t1 + t2 + t3)
             for o in range(N_INSENSITIVE):
-                v = r2[y, x, o]
-                out[y, x, N_SENSITIVE + o] = half * (min(v * n0, clip) + min(v * n1, clip)
-                                                     + min(v * n2, clip) + min(v * n3, clip))
-            base = N_SENSITIVE + N_INSENSITIVE
-            w = np.float32(TEXTURE_WEIGHT)
-            out[y, x, base + 0] = w * s0
-            out[y, x, base + 1] = w * s1
-            out[y, x, base + 2] = w * s2
-            out[y, x, base + 3] = w * s3
+                v = r[o] + r[o + N_INSENSITIVE]
+                cell_out[N_SENSITIVE + o] = half * (min(v * n0, clip) + min(v * n1, clip)
+                                                    + min(v * n2, clip) + min(v * n3, clip))
+            for k in range(4):
+                total = np.float32(0.0)
+                row_k = clipped[k]
+                for o in range(N_SENSITIVE):
+                    total += row_k[o]
+                cell_out[N_SENSITIVE + N_INSENSITIVE + k] = texture_weight * total
     return out
 
 
 def fhog(image: np.ndarray, cell: int) -> np.ndarray:
     """fHOG of an HxW or HxWx3 image (uint8, or float32 on the 0..255 scale; colour in BGR
-    order): (H // cell, W // cell, 31) float32."""
+    order, which only decides ties between channels): (H // cell, W // cell, 31) float32."""
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[:, :, None]
-    if img.ndim != 3 or img.shape[2] < 1:
-        raise ValueError(f"image must be HxW or HxWxC, got shape {np.shape(image)}")
+    if img.ndim != 3 or img.shape[2] not in (1, 3):
+        raise ValueError(f"image must be HxW, HxWx1 or HxWx3, got shape {np.shape(image)}")
     if img.dtype != np.uint8 and img.dtype != np.float32:
         img = img.astype(np.float32)
     cell = int(cell)
