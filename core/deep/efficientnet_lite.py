@@ -80,6 +80,8 @@ class _GraphWriter:
 
 
 def _mbconv(g: _GraphWriter, x: str, state: dict, i: int) -> str:
+    """MBConv: [1x1 expand + ReLU6] -> kxk depthwise (stride) + ReLU6 -> 1x1 linear projection,
+    plus the identity when the block keeps size and width (no drop-connect at inference)."""
     p = f"_blocks.{i}"
     stride = BLOCK_STRIDES[i]
     h = x
