@@ -72,7 +72,8 @@ def free_port() -> int:
 class ServiceProcess:
     """`python -m api` in a child process, with TRACKER_* settings from `env`."""
 
-    def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0):
+    def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0,
+                 ready_path: str = "/readyz"):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = tempfile.NamedTemporaryFile(prefix="service-", suffix=".log", delete=False)
@@ -81,16 +82,16 @@ class ServiceProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "api", "--host", "127.0.0.1", "--port", str(self.port)],
             cwd=REPO, env=full_env, stdout=self.log, stderr=subprocess.STDOUT)
-        self._wait_ready(ready_timeout_s)
+        self._wait_ready(ready_timeout_s, ready_path)
 
-    def _wait_ready(self, timeout_s: float) -> None:
+    def _wait_ready(self, timeout_s: float, path: str) -> None:
         import httpx
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"service exited with {self.proc.returncode}:\n{self.log_tail()}")
             try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                if httpx.get(self.url + path, timeout=1).status_code == 200:
                     return
             except httpx.HTTPError:
                 pass
@@ -115,11 +116,12 @@ class ServiceProcess:
 
 @pytest.fixture(scope="module")
 def service_factory():
-    """Call with a dict of TRACKER_* settings; returns the ServiceProcess (use `.url`)."""
+    """Call with a dict of TRACKER_* settings; returns the ServiceProcess (use `.url`).
+    `ready_path="/healthz"` for a service that is meant never to become ready."""
     started: list[ServiceProcess] = []
 
-    def start(env: dict[str, str] | None = None) -> ServiceProcess:
-        proc = ServiceProcess(env or {})
+    def start(env: dict[str, str] | None = None, ready_path: str = "/readyz") -> ServiceProcess:
+        proc = ServiceProcess(env or {}, ready_path=ready_path)
         started.append(proc)
         return proc
 
