@@ -109,3 +109,5 @@ _STATUS_BY_CODE = {
     "invalid_image": 422, "image_too_large": 422, "invalid_box": 422, "invalid_config": 422,
     "too_many_sessions": 429, "rate_limited": 429, "overloaded": 503, "state_store_unavailable": 503,
 }
+
+KNOWN_CODES = frozenset(_STATUS_BY_CODE)

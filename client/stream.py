@@ -20,7 +20,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
 
 from ._common import SessionBook, auth_headers, websocket_url
-from .errors import (SESSION_LOST_CODES, ProtocolError, SessionGoneError, SessionNotFoundError,
+from .errors import (KNOWN_CODES, SESSION_LOST_CODES, ProtocolError, SessionGoneError, SessionNotFoundError,
                      TrackerAPIError, TrackerClientError, TransportError, error_from_problem,
                      error_from_ws_message)
 from .framing import encode_frame_message
@@ -116,10 +116,13 @@ class AsyncTrackerStream:
         """Stream into an existing session; returns the server's hello."""
         await self._connect(f"/v1/sessions/{session_id}/stream")
         self.session = SessionBook(session_id=session_id, last_seq=last_seq, last_box=last_box)
-        while self.hello is None:
-            event = await self.receive()
-            if isinstance(event, FrameError):
-                raise event.error
+        while True:
+            message = await self._next_message()
+            if message.get("type") == "hello":
+                self._absorb_hello(message)
+                break
+            if message.get("type") == "error":
+                raise error_from_ws_message(message)
         if self.hello.get("last_seq") is not None:
             self.session.last_seq = max(self.session.last_seq, int(self.hello["last_seq"]))
         return self.hello
@@ -154,26 +157,11 @@ class AsyncTrackerStream:
     # -- receiving ------------------------------------------------------------------------
     async def receive(self, timeout: float | None = None) -> StreamEvent:
         """The next result / drop / per-frame error (the hello is absorbed into self.hello)."""
-        if self._ws is None:
-            raise TrackerClientError("stream is not open")
         while True:
-            try:
-                raw = await asyncio.wait_for(self._ws.recv(), timeout or self.receive_timeout)
-            except ConnectionClosed as exc:
-                raise _closed_error(exc) from exc
-            except asyncio.TimeoutError as exc:
-                raise TransportError("no message from the server in time") from exc
-            if isinstance(raw, bytes):
-                raise ProtocolError("the server sent a binary message; only text JSON is expected")
-            try:
-                message = json.loads(raw)
-            except ValueError as exc:
-                raise ProtocolError(f"server sent non-JSON text: {raw[:200]!r}") from exc
+            message = await self._next_message(timeout)
             kind = message.get("type")
             if kind == "hello":
-                self.hello = message
-                if message.get("session_id"):
-                    self.session.session_id = str(message["session_id"])
+                self._absorb_hello(message)
                 continue
             if kind == "result":
                 result = FrameResult.from_json(message)
@@ -190,6 +178,31 @@ class AsyncTrackerStream:
                 seq = message.get("seq")
                 return FrameError(None if seq is None else int(seq), error_from_ws_message(message))
             # "bye" and message types added later are not results; keep reading.
+
+    async def _next_message(self, timeout: float | None = None) -> dict[str, Any]:
+        """The next text message from the server, decoded."""
+        if self._ws is None:
+            raise TrackerClientError("stream is not open")
+        try:
+            raw = await asyncio.wait_for(self._ws.recv(), timeout or self.receive_timeout)
+        except ConnectionClosed as exc:
+            raise _closed_error(exc) from exc
+        except asyncio.TimeoutError as exc:
+            raise TransportError("no message from the server in time") from exc
+        if isinstance(raw, bytes):
+            raise ProtocolError("the server sent a binary message; only text JSON is expected")
+        try:
+            message = json.loads(raw)
+        except ValueError as exc:
+            raise ProtocolError(f"server sent non-JSON text: {raw[:200]!r}") from exc
+        if not isinstance(message, dict):
+            raise ProtocolError(f"server sent a JSON {type(message).__name__}, not an object")
+        return message
+
+    def _absorb_hello(self, message: dict[str, Any]) -> None:
+        self.hello = message
+        if message.get("session_id"):
+            self.session.session_id = str(message["session_id"])
 
     async def _wait_for_result(self, seq: int | None) -> FrameResult:
         """Read until the result for `seq` (None: the first result) or its error / drop."""
@@ -240,6 +253,8 @@ def _closed_error(exc: ConnectionClosed) -> TrackerClientError:
         return SessionNotFoundError(404, "session_not_found", reason)
     if code == CLOSE_SESSION_EXPIRED:
         return SessionGoneError(410, "session_expired", reason)
+    if reason in KNOWN_CODES:  # the service puts the problem code in the close reason
+        return error_from_ws_message({"code": reason, "detail": f"stream closed with {code}"})
     if code is not None and code not in (1000, 1001, 1005, 1006):
         return TrackerAPIError(code, f"ws_close_{code}", reason)
     return TransportError(f"stream closed ({code}) {reason}".strip())
