@@ -364,6 +364,60 @@ def test_extractor_normalisation_follows_spec(built):
     assert y[0, 0, 0, 0] == pytest.approx(10 - 104) and y[0, 0, 0, 2] == pytest.approx(200 - 123)
 
 
+def _toy_backbone(tmp_path: Path, channels_claimed: int = 3) -> Path:
+    """Any ONNX graph plugs in through a spec: a fixed-size 16x16 NCHW input, an 8x8 average
+    pool (stride 8) as one NCHW output and its NHWC transpose as another."""
+    from onnx import TensorProto, helper
+
+    nodes = [
+        helper.make_node("AveragePool", ["img"], ["pooled"], kernel_shape=[8, 8], strides=[8, 8]),
+        helper.make_node("Transpose", ["pooled"], ["pooled_nhwc"], perm=[0, 2, 3, 1]),
+    ]
+    graph = helper.make_graph(
+        nodes, "toy",
+        [helper.make_tensor_value_info("img", TensorProto.FLOAT, [1, 3, 16, 16])],
+        [helper.make_tensor_value_info("pooled", TensorProto.FLOAT, [1, 3, 2, 2]),
+         helper.make_tensor_value_info("pooled_nhwc", TensorProto.FLOAT, [1, 2, 2, 3])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    onnx.save(model, str(tmp_path / "toy.onnx"))
+    spec = BackboneSpec(
+        name="toy", model_file="toy.onnx", input_name="img", input_layout="NCHW", colour_order="RGB",
+        scale=1 / 255, mean=(0.5, 0.25, 0.0), std=(0.5, 0.25, 2.0), fixed_input_size=(16, 16),
+        outputs=(
+            dict(name="a", tensor="pooled", stride=8, channels=channels_claimed),
+            dict(name="b", tensor="pooled_nhwc", stride=8, channels=3, layout="NHWC"),
+        ),
+    )
+    write_spec(spec, tmp_path / "toy.json")
+    return tmp_path / "toy.json"
+
+
+def test_any_onnx_graph_through_a_spec(tmp_path):
+    extractor = FeatureExtractor(_toy_backbone(tmp_path))
+    patch = np.random.default_rng(5).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    features = extractor.extract(patch)
+    rgb = patch[:, :, ::-1].astype(np.float64) / 255
+    normalised = (rgb - np.array([0.5, 0.25, 0.0])) / np.array([0.5, 0.25, 2.0])
+    expected = normalised.reshape(2, 8, 2, 8, 3).mean(axis=(1, 3))  # (2, 2, 3) cell averages
+    np.testing.assert_allclose(features["a"], expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(features["a"], features["b"])
+    with pytest.raises(ValueError, match="takes 16x16"):
+        extractor.extract(np.zeros((24, 16, 3), np.uint8))
+
+
+def test_spec_that_lies_about_the_network_is_caught(tmp_path):
+    extractor = FeatureExtractor(_toy_backbone(tmp_path, channels_claimed=4))
+    with pytest.raises(ValueError, match="spec says"):
+        extractor.extract(np.zeros((16, 16, 3), np.uint8))
+    spec, _ = load_spec(tmp_path / "toy.json")
+    bad = spec.model_copy(update={"name": "toy2", "input_name": "image"})
+    write_spec(bad, tmp_path / "toy2.json")
+    with pytest.raises(ModelFileError, match="does not match spec"):
+        FeatureExtractor(tmp_path / "toy2.json")
+
+
 def test_one_session_per_process_and_model(built):
     a = get_extractor(built / "resnet50_1by2_layer2.json", threads=1)
     assert get_extractor(built / "resnet50_1by2_layer2.json", threads=1) is a

@@ -40,6 +40,11 @@ def _open_session(model_path: Path, spec: BackboneSpec, threads: int) -> ort.Inf
         session = ort.InferenceSession(str(model_path), options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own non-standard exception types
         raise ModelFileError(f"deep model file {model_path} cannot be loaded ({exc})") from exc
+    return session
+
+
+def _check_spec_matches(session: ort.InferenceSession, model_path: Path, spec: BackboneSpec) -> None:
+    # Per spec, not per session: two specs may share one model file (and so one cached session).
     graph_outputs = {o.name for o in session.get_outputs()}
     missing = [o.tensor for o in spec.outputs if o.tensor not in graph_outputs]
     if missing or spec.input_name not in {i.name for i in session.get_inputs()}:
@@ -47,7 +52,6 @@ def _open_session(model_path: Path, spec: BackboneSpec, threads: int) -> ort.Inf
             f"deep model file {model_path} does not match spec {spec.name} "
             f"(missing outputs {missing} or input {spec.input_name!r})"
         )
-    return session
 
 
 def session_for(model_path: Path, spec: BackboneSpec, threads: int) -> ort.InferenceSession:
@@ -68,6 +72,7 @@ class FeatureExtractor:
         self.spec, self.model_path = resolve_backbone(backbone, models_dir)
         self.threads = threads
         self._session = session_for(self.model_path, self.spec, threads)
+        _check_spec_matches(self._session, self.model_path, self.spec)
         # (x * scale - mean) / std  ==  x * gain + offset, per channel in the network's colour order
         self._gain = (self.spec.scale / np.asarray(self.spec.std, np.float32)).astype(np.float32)
         self._offset = (-np.asarray(self.spec.mean, np.float32) / np.asarray(self.spec.std, np.float32)).astype(np.float32)
