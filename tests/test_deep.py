@@ -426,6 +426,26 @@ def test_one_session_per_process_and_model(built):
     assert session_for(b.model_path, b.spec, 2) is not a._session  # another thread count, another session
 
 
+def _child_extract(args):
+    spec_path, patch, parent_session_id = args
+    extractor = get_extractor(spec_path, threads=2)
+    return extractor.extract(patch)["block4"], id(extractor._session) != parent_session_id
+
+
+def test_forked_worker_opens_its_own_session(built):
+    """The worker pool forks: a child must not run the parent's onnxruntime session."""
+    import multiprocessing
+
+    spec_path = built / "efficientnet_lite0_s8.json"
+    parent = get_extractor(spec_path, threads=2)
+    patch = np.random.default_rng(6).integers(0, 256, (200, 200, 3), dtype=np.uint8)
+    expected = parent.extract(patch)["block4"]
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        got, own_session = pool.map(_child_extract, [(spec_path, patch, id(parent._session))])[0]
+    assert own_session
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
 def test_missing_model_names_the_build_command(built, tmp_path):
     with pytest.raises(ModelFileError, match="make models"):
         FeatureExtractor("resnet50_1by2_layer3", models_dir=tmp_path)
