@@ -1,0 +1,411 @@
+"""core.features: fHOG against its known properties and a slow reference written here, the
+ColorNames / intensity tables, grey-frame detection on the real sequences, and the patch rule."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from core.features import (HC_CHANNELS, colornames, extract_hc, fhog, gray_cells, hc_channel_count,
+                           intensity_channels, is_grey_frame, sample_patch, warmup)
+from core.features.color import CN_TABLE, IC_TABLE
+
+DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SENS = slice(0, 18)
+INSENS = slice(18, 27)
+TEXTURE = slice(27, 31)
+
+
+def need_data() -> Path:
+    if not (DATA_DIR / "manifest.json").is_file():
+        pytest.skip(f"shared data not found at {DATA_DIR} (clone shared/ beside the repo)")
+    return DATA_DIR
+
+
+def first_frame(name: str) -> np.ndarray:
+    frames = sorted((need_data() / "sequences" / name / "img").glob("*.jpg"))
+    frame = cv2.imread(str(frames[0]), cv2.IMREAD_COLOR)
+    assert frame is not None, frames[0]
+    return frame
+
+
+@pytest.fixture(scope="module")
+def rng():
+    return np.random.default_rng(20261213)
+
+
+# --------------------------------------------------------------------------- slow reference fHOG
+
+def reference_fhog(image: np.ndarray, cell: int) -> np.ndarray:
+    """fHOG written plainly from the definition (hog.py's module docstring), in float64 loops,
+    sharing no code with core.features.hog: atan2 for the orientation instead of tangent
+    comparisons, per-pixel bilinear weights, explicit block sums."""
+    img = image.astype(np.float64)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    H, W, C = img.shape
+    hb, wb = H // cell, W // cell
+    hist = np.zeros((hb, wb, 18))
+    channel_order = [2, 1, 0] if C == 3 else [0]
+    for y in range(hb * cell):
+        for x in range(wb * cell):
+            best = None
+            for c in channel_order:
+                if x == 0:
+                    gx = img[y, min(1, W - 1), c] - img[y, 0, c]
+                elif x == W - 1:
+                    gx = img[y, W - 1, c] - img[y, W - 2, c]
+                else:
+                    gx = (img[y, x + 1, c] - img[y, x - 1, c]) / 2
+                if y == 0:
+                    gy = img[min(1, H - 1), x, c] - img[0, x, c]
+                elif y == H - 1:
+                    gy = img[H - 1, x, c] - img[H - 2, x, c]
+                else:
+                    gy = (img[y + 1, x, c] - img[y - 1, x, c]) / 2
+                if best is None or gx * gx + gy * gy > best[0]:
+                    best = (gx * gx + gy * gy, gx, gy)
+            m2, gx, gy = best
+            if m2 == 0:
+                continue
+            degrees = math.degrees(math.atan2(gy, gx)) % 360.0
+            o = int(math.floor(degrees / 20.0 + 0.5)) % 18
+            pos_y = (y + 0.5) / cell - 0.5
+            pos_x = (x + 0.5) / cell - 0.5
+            for cy in (math.floor(pos_y), math.floor(pos_y) + 1):
+                for cx in (math.floor(pos_x), math.floor(pos_x) + 1):
+                    if 0 <= cy < hb and 0 <= cx < wb:
+                        weight = (1 - abs(pos_y - cy)) * (1 - abs(pos_x - cx))
+                        hist[cy, cx, o] += math.sqrt(m2) / cell ** 2 * weight
+    for cy in range(hb):
+        for cx in range(wb):
+            borders = (cy == 0) + (cy == hb - 1) + (cx == 0) + (cx == wb - 1)
+            hist[cy, cx] *= (8 / 7) ** borders
+    insensitive = hist[:, :, :9] + hist[:, :, 9:]
+    energy = (insensitive ** 2).sum(axis=2)
+    eps = 1e-4 / 4 / cell ** 4
+
+    def block_norm(top: int, left: int) -> float:
+        top = min(max(top, 0), hb - 2)
+        left = min(max(left, 0), wb - 2)
+        return 1 / math.sqrt(energy[top:top + 2, left:left + 2].sum() + eps)
+
+    out = np.zeros((hb, wb, 31))
+    for cy in range(hb):
+        for cx in range(wb):
+            # blocks by top-left cell: down-right, up-right, down-left, up-left of the cell
+            norms = [block_norm(cy, cx), block_norm(cy - 1, cx),
+                     block_norm(cy, cx - 1), block_norm(cy - 1, cx - 1)]
+            for k, n in enumerate(norms):
+                t_sens = np.minimum(hist[cy, cx] * n, 0.2)
+                t_insens = np.minimum(insensitive[cy, cx] * n, 0.2)
+                out[cy, cx, :18] += 0.5 * t_sens
+                out[cy, cx, 18:27] += 0.5 * t_insens
+                out[cy, cx, 27 + k] = 0.2357 * t_sens.sum()
+    return out
+
+
+@pytest.mark.parametrize("shape, cell", [((16, 16, 3), 4), ((16, 16), 4), ((18, 14, 3), 4),
+                                         ((15, 17, 3), 3), ((12, 10), 2)])
+def test_fhog_equals_slow_reference(rng, shape, cell):
+    image = rng.integers(0, 256, shape, dtype=np.uint8)
+    # a few flat patches and exact horizontal/vertical edges exercise the zero-gradient and
+    # exactly-90-degree (rounding tie) paths that random noise never hits
+    image[2:7, 3:9] = 17
+    image[9:, :5] = 200
+    fast = fhog(image, cell)
+    slow = reference_fhog(image, cell)
+    assert fast.shape == slow.shape
+    np.testing.assert_allclose(fast, slow, atol=1e-5, rtol=0)
+
+
+def test_fhog_reference_on_a_real_patch():
+    frame = first_frame("Couple")
+    patch = frame[60:96, 120:156]
+    np.testing.assert_allclose(fhog(patch, 4), reference_fhog(patch, 4), atol=1e-5, rtol=0)
+
+
+# --------------------------------------------------------------------------- fHOG properties
+
+@pytest.mark.parametrize("shape, cell, grid", [((200, 200, 3), 4, (50, 50)), ((37, 53), 4, (9, 13)),
+                                               ((30, 31, 3), 1, (30, 31)), ((7, 9, 3), 3, (2, 3)),
+                                               ((3, 50, 3), 4, (0, 12))])
+def test_fhog_shape_and_dtype(rng, shape, cell, grid):
+    out = fhog(rng.integers(0, 256, shape, dtype=np.uint8), cell)
+    assert out.shape == (*grid, 31)
+    assert out.dtype == np.float32
+    assert out.flags.c_contiguous
+
+
+def test_fhog_constant_image_is_all_zero():
+    for value in (0, 93, 255):
+        assert not fhog(np.full((40, 44, 3), value, np.uint8), 4).any()
+        assert not fhog(np.full((40, 44), value, np.uint8), 4).any()
+
+
+def test_vertical_step_edge_goes_to_horizontal_gradient_bins():
+    image = np.zeros((32, 32), np.uint8)
+    image[:, 16:] = 200  # dark -> bright along +x: gradient angle 0 degrees
+    out = fhog(image, 4)
+    edge_cells = out[:, 3:5]  # cells whose support touches columns 15/16
+    assert (edge_cells[:, :, 0] > 0.1).all()  # sensitive bin 0 (0 degrees)
+    assert (edge_cells[:, :, 18] > 0.1).all()  # insensitive bin 0
+    assert not edge_cells[:, :, 1:18].any()  # nearest-bin orientation: nothing elsewhere
+    assert not edge_cells[:, :, 19:27].any()
+    # the opposite contrast (bright -> dark) is 180 degrees: sensitive bin 9, same insensitive bin
+    flipped = fhog(255 - image, 4)
+    np.testing.assert_array_equal(flipped[:, 3:5, 9], edge_cells[:, :, 0])
+    np.testing.assert_array_equal(flipped[:, 3:5, 18], edge_cells[:, :, 18])
+    assert not flipped[:, 3:5, 0].any()
+
+
+def test_horizontal_edge_rounds_half_up_like_fhog():
+    # gx == 0 exactly: 90 degrees lies on the 4|5 bin border; fhog's float32 arithmetic gives 5
+    image = np.zeros((32, 32), np.uint8)
+    image[16:, :] = 200  # dark -> bright downwards: +y, 90 degrees
+    out = fhog(image, 4)
+    assert (out[3:5, :, 5] > 0.1).all() and not out[3:5, :, 4].any()
+    out_up = fhog(255 - image, 4)  # 270 degrees -> bin 14
+    assert (out_up[3:5, :, 14] > 0.1).all() and not out_up[3:5, :, 13].any()
+
+
+@pytest.mark.parametrize("source", ["random", "real"])
+def test_rotation_by_180_degrees_swaps_contrast(rng, source):
+    if source == "random":
+        image = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    else:
+        image = np.ascontiguousarray(first_frame("Crossing")[40:120, 100:196])
+    out = fhog(image, 4)
+    rot = fhog(np.ascontiguousarray(image[::-1, ::-1]), 4)[::-1, ::-1]  # back on the same cells
+    # gradients flip sign: sensitive bin o <-> o + 9, the insensitive channels do not change, and
+    # the four blocks around a cell map down-right <-> up-left, up-right <-> down-left
+    np.testing.assert_allclose(rot[:, :, SENS], np.roll(out[:, :, SENS], 9, axis=2), atol=1e-6)
+    np.testing.assert_allclose(rot[:, :, INSENS], out[:, :, INSENS], atol=1e-6)
+    np.testing.assert_allclose(rot[:, :, TEXTURE], out[:, :, TEXTURE][:, :, ::-1], atol=1e-6)
+
+
+def test_value_bounds(rng):
+    images = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8), first_frame("Girl"),
+              np.kron(rng.integers(0, 2, (8, 8)), np.ones((8, 8))).astype(np.uint8) * 255]
+    for image in images:
+        out = fhog(image, 4)
+        assert (out >= 0).all()
+        # each orientation channel sums 4 normalisations clipped at 0.2, weighted 0.5
+        assert out[:, :, :27].max() <= 4 * 0.2 * 0.5 + 1e-6
+        # texture: 0.2357 * sum_o min(R1[o] n, 0.2) <= 0.2357 * sum_o R2[o] n, and by
+        # Cauchy-Schwarz sum_o R2[o] <= 3 |R2| while |R2| n <= 1 (n normalises a block containing
+        # this cell), so the bound is 0.2357 * 3 (tighter than 0.2357 * 18 * 0.2)
+        assert out[:, :, TEXTURE].max() <= 0.2357 * 3 + 1e-6
+        # min(a n, c) <= min((a + b) n, c) <= min(a n, c) + min(b n, c)
+        assert (out[:, :, 0:9] <= out[:, :, INSENS] + 1e-6).all()
+        assert (out[:, :, 9:18] <= out[:, :, INSENS] + 1e-6).all()
+        assert (out[:, :, INSENS] <= out[:, :, 0:9] + out[:, :, 9:18] + 1e-6).all()
+    # the orientation bound is reached: a clean step edge saturates its bin at 0.4
+    step = np.zeros((32, 32), np.uint8)
+    step[:, 16:] = 255
+    assert fhog(step, 4)[:, 3:5, 0].max() == pytest.approx(0.4, abs=1e-6)
+
+
+def test_invariant_to_global_brightness_scaling(rng):
+    image = rng.integers(10, 246, (60, 72, 3)).astype(np.float32)
+    base = fhog(image, 4)
+    for gain in (0.5, 0.25, 3.0):  # exact in float32, so only the normalisation eps can differ
+        np.testing.assert_allclose(fhog(image * np.float32(gain), 4), base, atol=1e-5)
+
+
+def test_uint8_and_float32_inputs_agree(rng):
+    image = rng.integers(0, 256, (40, 36, 3), dtype=np.uint8)
+    np.testing.assert_allclose(fhog(image, 4), fhog(image.astype(np.float32), 4), atol=1e-7)
+    np.testing.assert_allclose(fhog(image, 4), fhog(image.astype(np.float64), 4), atol=1e-7)
+
+
+def test_texture_channels_are_sums_of_the_clipped_histograms(rng):
+    out = fhog(rng.integers(0, 256, (48, 48, 3), dtype=np.uint8), 4)
+    # sensitive[o] = 0.5 sum_k t[o, k] and texture[k] = 0.2357 sum_o t[o, k], so both are the
+    # same total of the clipped, normalised sensitive histogram
+    np.testing.assert_allclose(out[:, :, TEXTURE].sum(axis=2) / 0.2357,
+                               2 * out[:, :, SENS].sum(axis=2), rtol=1e-5)
+
+
+def test_grey_image_equals_three_equal_channels(rng):
+    grey = rng.integers(0, 256, (40, 40), dtype=np.uint8)
+    np.testing.assert_array_equal(fhog(grey, 4), fhog(np.dstack([grey] * 3), 4))
+
+
+def test_strongest_colour_channel_wins():
+    image = np.zeros((32, 32, 3), np.uint8)
+    image[:, 16:, 0] = 60  # weak blue edge along x
+    image[16:, :, 2] = 250  # strong red edge along y
+    out = fhog(image, 4)
+    # on the red edge's rows the red gradient (90 degrees, bin 5) beats blue's (bin 0)
+    assert (out[3:5, :, 5] > 0).all()
+    assert not out[3:5, :2, 0].any()
+
+
+def test_fhog_rejects_bad_input():
+    with pytest.raises(ValueError):
+        fhog(np.zeros((8, 8, 4), np.uint8), 4)
+    with pytest.raises(ValueError):
+        fhog(np.zeros((8, 8), np.uint8), 0)
+
+
+# --------------------------------------------------------------------------- colour features
+
+def solid(bgr: tuple[int, int, int], shape=(8, 12)) -> np.ndarray:
+    return np.full((*shape, 3), bgr, np.uint8)
+
+
+@pytest.mark.parametrize("bgr, index", [((0, 0, 255), 31),          # pure red: R//8 = 31
+                                        ((0, 255, 0), 32 * 31),     # pure green
+                                        ((255, 0, 0), 1024 * 31),   # pure blue
+                                        ((10, 100, 200), 200 // 8 + 32 * (100 // 8) + 1024 * (10 // 8)),
+                                        ((0, 0, 0), 0), ((255, 255, 255), 32767)])
+def test_colornames_index_is_rgb_order(bgr, index):
+    out = colornames(solid(bgr), 4)
+    assert out.shape == (2, 3, 10) and out.dtype == np.float32
+    np.testing.assert_allclose(out, np.broadcast_to(CN_TABLE[index], out.shape), atol=1e-7)
+
+
+def test_colornames_red_and_blue_differ():
+    # the BGR/RGB mix-up (P15) would swap these two
+    assert not np.allclose(colornames(solid((0, 0, 255)), 4), colornames(solid((255, 0, 0)), 4))
+
+
+def test_colornames_cell_average(rng):
+    patch = rng.integers(0, 256, (14, 19, 3), dtype=np.uint8)  # leftover rows/cols are ignored
+    p = patch.astype(np.int64)
+    index = p[:, :, 2] // 8 + 32 * (p[:, :, 1] // 8) + 1024 * (p[:, :, 0] // 8)
+    per_pixel = CN_TABLE[index][:12, :16].astype(np.float64)
+    expected = per_pixel.reshape(3, 4, 4, 4, 10).mean(axis=(1, 3))
+    np.testing.assert_allclose(colornames(patch, 4), expected, atol=1e-6)
+
+
+def test_intensity_channels_and_gray_cells(rng):
+    gray = rng.integers(0, 256, (13, 10), dtype=np.uint8)
+    ic = intensity_channels(gray, 2)
+    expected = IC_TABLE[gray[:12, :10]].astype(np.float64).reshape(6, 2, 5, 2, 5).mean(axis=(1, 3))
+    assert ic.shape == (6, 5, 5) and ic.dtype == np.float32
+    np.testing.assert_allclose(ic, expected, atol=1e-6)
+    g = gray_cells(gray, 2)
+    expected = (gray[:12, :10] / 255.0 - 0.5).reshape(6, 2, 5, 2).mean(axis=(1, 3))
+    assert g.shape == (6, 5, 1) and g.dtype == np.float32
+    np.testing.assert_allclose(g[:, :, 0], expected, atol=1e-6)
+    for value in (0, 77, 255):
+        np.testing.assert_allclose(intensity_channels(np.full((4, 4), value, np.uint8), 4)[0, 0],
+                                   IC_TABLE[value], atol=1e-7)
+        assert gray_cells(np.full((4, 4), value, np.uint8), 4)[0, 0, 0] == pytest.approx(value / 255 - 0.5)
+
+
+def test_tables_have_the_documented_shapes():
+    assert CN_TABLE.shape == (32768, 10) and IC_TABLE.shape == (256, 5)  # P18
+
+
+def test_is_grey_frame_synthetic(rng):
+    grey = rng.integers(0, 256, (120, 160), dtype=np.uint8)
+    assert is_grey_frame(grey)
+    assert is_grey_frame(np.dstack([grey] * 3))
+    assert not is_grey_frame(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8))
+    tinted = np.dstack([grey] * 3)
+    tinted[40:60, 50:80, 2] = np.minimum(tinted[40:60, 50:80, 2].astype(int) + 30, 255)
+    tinted[40:60, 50:80, 2] ^= 1  # make sure every pixel of the region differs
+    assert not is_grey_frame(tinted)
+
+
+def test_is_grey_frame_agrees_with_the_manifest():
+    manifest = json.loads((need_data() / "manifest.json").read_text())
+    seen = set()
+    for seq in manifest["sequences"]:
+        frame = first_frame(seq["name"])
+        assert frame.ndim == 3  # decoded as colour, as the service decodes JPEGs
+        assert is_grey_frame(frame) == (seq["colour"] == "grayscale"), seq["name"]
+        seen.add(seq["colour"])
+    assert seen == {"colour", "grayscale"}  # both kinds really were checked
+
+
+# --------------------------------------------------------------------------- patch sampling
+
+def clamped_window(frame, center_yx, window_hw):
+    """get_pixels by hand: rows floor(cy) - floor(h/2) + 1 + i clipped to the frame."""
+    rows = [min(max(math.floor(center_yx[0]) - window_hw[0] // 2 + 1 + i, 0), frame.shape[0] - 1)
+            for i in range(window_hw[0])]
+    cols = [min(max(math.floor(center_yx[1]) - window_hw[1] // 2 + 1 + j, 0), frame.shape[1] - 1)
+            for j in range(window_hw[1])]
+    return frame[np.ix_(rows, cols)] if frame.ndim == 2 else frame[np.ix_(rows, cols, [0, 1, 2])]
+
+
+def test_window_inside_equals_plain_slice(rng):
+    frame = rng.integers(0, 256, (90, 120, 3), dtype=np.uint8)
+    out = sample_patch(frame, (40.7, 60.2), (21, 30), (21, 30))
+    # rows floor(40.7) - 10 + 1 = 31 ..., cols floor(60.2) - 15 + 1 = 46 ...
+    np.testing.assert_array_equal(out, frame[31:52, 46:76])
+    out[:] = 0
+    assert frame[31:52, 46:76].any()  # a copy, never a view into the frame
+
+
+@pytest.mark.parametrize("center", [(2.0, 3.0), (88.5, 117.9), (-30.0, 50.0), (200.0, -80.0),
+                                    (45.0, 300.0), (-500.0, -500.0)])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_clamping_replicates_the_border(rng, center, channels):
+    shape = (90, 120) if channels == 1 else (90, 120, 3)
+    frame = rng.integers(0, 256, shape, dtype=np.uint8)
+    out = sample_patch(frame, center, (40, 33), (40, 33))
+    np.testing.assert_array_equal(out, clamped_window(frame, center, (40, 33)))
+
+
+def test_resize_uses_area_when_shrinking_and_linear_when_enlarging():
+    frame = first_frame("Crossing")
+    center, window = (100.3, 180.6), (120, 120)
+    reference = clamped_window(frame, center, window)
+    small = sample_patch(frame, center, window, (50, 50))
+    np.testing.assert_array_equal(small, cv2.resize(reference, (50, 50), interpolation=cv2.INTER_AREA))
+    assert not np.array_equal(small, cv2.resize(reference, (50, 50), interpolation=cv2.INTER_LINEAR))
+    large = sample_patch(frame, center, window, (200, 200))
+    np.testing.assert_array_equal(large, cv2.resize(reference, (200, 200), interpolation=cv2.INTER_LINEAR))
+    assert not np.array_equal(large, cv2.resize(reference, (200, 200), interpolation=cv2.INTER_AREA))
+    grey = sample_patch(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), center, window, (50, 50))
+    assert grey.shape == (50, 50) and grey.dtype == np.uint8
+
+
+def test_tiny_window_is_at_least_one_pixel(rng):
+    frame = rng.integers(0, 256, (20, 20), dtype=np.uint8)
+    out = sample_patch(frame, (5.0, 7.0), (0, 0), (3, 3))
+    # a 1-pixel window starts at floor(c) - 0 + 1: get_pixels' odd windows sit one pixel past c
+    np.testing.assert_array_equal(out, np.full((3, 3), frame[6, 8]))
+
+
+# --------------------------------------------------------------------------- extract_hc
+
+def test_extract_hc_concatenates_in_the_given_order(rng):
+    patch = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    gray = cv2.cvtColor(patch, cv2.COLOR_BGR2GRAY)
+    out = extract_hc(patch, 4, ("hog", "cn", "gray"))
+    assert out.shape == (10, 12, 42) and out.dtype == np.float32
+    np.testing.assert_array_equal(out[:, :, :31], fhog(patch, 4))
+    np.testing.assert_array_equal(out[:, :, 31:41], colornames(patch, 4))
+    np.testing.assert_array_equal(out[:, :, 41:], gray_cells(gray, 4))
+    swapped = extract_hc(patch, 4, ("cn", "hog"))
+    np.testing.assert_array_equal(swapped[:, :, :10], colornames(patch, 4))
+    grey_out = extract_hc(gray, 4, ("hog", "ic"))
+    assert grey_out.shape == (10, 12, 36)
+    np.testing.assert_array_equal(grey_out[:, :, 31:], intensity_channels(gray, 4))
+
+
+def test_extract_hc_errors_and_counts(rng):
+    gray = rng.integers(0, 256, (16, 16), dtype=np.uint8)
+    with pytest.raises(ValueError):
+        extract_hc(gray, 4, ("hog", "cn"))  # CN needs colour
+    with pytest.raises(ValueError):
+        extract_hc(gray, 4, ("hog", "sift"))
+    assert hc_channel_count(("hog", "cn", "gray", "ic")) == 47
+    assert hc_channel_count(()) == 0
+    assert HC_CHANNELS == {"hog": 31, "cn": 10, "gray": 1, "ic": 5}
+    with pytest.raises(ValueError):
+        hc_channel_count(("deep",))
+
+
+def test_warmup_runs():
+    warmup()
