@@ -71,6 +71,9 @@ class TrackerConfig(BaseModel):
     cell_selection_thresh: float = Field(gt=0, le=1)
     filter_max_area: int = Field(ge=64, le=10000)
     search_area_scale: float = Field(gt=1.0, le=10.0)
+    # snap the feature grid to the nearest FFT-friendly size (factors 2, 3, 5, 7): a deviation
+    # from BACF's exact rounding of at most a cell or two, for a 2-6x faster FFT on prime sizes
+    fast_fft_grid: bool = True
     output_sigma_factor: float = Field(gt=0, le=1)
 
     # learning (§1.7, §1.8)

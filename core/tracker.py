@@ -39,7 +39,7 @@ from core.features import extract_hc, hc_channel_count
 from core.features.color import is_grey_frame
 from core.features.patch import sample_patch
 from core.filters.attention import ChannelAttention
-from core.filters.bacf import AdmmSchedule, Grid, embed, irfft2, rfft2, train_filter
+from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, irfft2, rfft2, train_filter
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
 from core.filters.solver import energy
@@ -182,8 +182,11 @@ class Tracker:
             area_cells = (h / cell * sa) * (w / cell * sa)
         s0 = math.sqrt(area_cells / cfg.filter_max_area) if area_cells > cfg.filter_max_area else 1.0
         base_h, base_w = h / s0, w / s0
-        window_px = max(int(round(math.sqrt(base_h * sa * base_w * sa) / cell)) * cell, 2 * cell)
-        M = N = window_px // cell
+        M = max(int(round(math.sqrt(base_h * sa * base_w * sa) / cell)), 2)
+        if cfg.fast_fft_grid:
+            M = _nearest_fast_size(M)
+        window_px = M * cell
+        N = M
         crop_h = min(max(int(base_h // cell), 1), M)
         crop_w = min(max(int(base_w // cell), 1), N)
         step = cfg.scale_step
@@ -268,15 +271,15 @@ class Tracker:
             side = int(round(s["window_px"] * scale))
             patch = sample_patch(image, center, (side, side), out_hw)
             maps.append(extract_hc(patch, s["cell"], self.kinds))
-        stack = np.stack(maps).transpose(0, 3, 1, 2)  # (S, K, M, N)
-        return rfft2(stack * self.window).astype(np.complex64)
+        windowed = np.stack(maps) * self.window[:, :, None]  # (S, M, N, K)
+        return rfft2(np.ascontiguousarray(windowed.transpose(0, 3, 1, 2)))  # (S, K, M, N//2+1)
 
     # ------------------------------------------------------------------ detection
 
     def _detection_filter(self, name_g: str, name_h: str) -> np.ndarray:
         if name_g in self._a:
             return self._a[name_g]
-        return rfft2(embed(self._a[name_h], self.grid)).astype(np.complex64)
+        return crop_forward(self._a[name_h], self.grid)
 
     def _respond(self, filt: np.ndarray, x: np.ndarray):
         r_hat = np.einsum("kmn,skmn->smn", filt.conj(), x)
@@ -377,9 +380,7 @@ class Tracker:
         g_mask = h_mask = None
         if cfg.background_suppression:
             mask = self._mask(image)
-            rows, cols = grid.crop
-            spatial = irfft2(model, grid)[:, rows, cols] * mask
-            x_mask = rfft2(embed(spatial, grid)).astype(np.complex64)
+            x_mask = crop_forward(crop_inverse(model, grid) * mask, grid)
             g_mask, h_mask = train_filter(x_mask, self.label, grid, plain, lam)
             coupled = np.einsum("kmn,kmn->mn", g_mask, x_mask.conj())  # conj(s_hat) = x_m^H g_m
             label = ((self.label + np.float32(cfg.gamma) * coupled) / np.float32(1 + cfg.gamma)).astype(np.complex64)
@@ -426,6 +427,25 @@ class Tracker:
         target_px = (s["base_h"] * s["scale"], s["base_w"] * s["scale"])
         cells = (target_px[0] / (s["scale"] * s["cell"]), target_px[1] / (s["scale"] * s["cell"]))
         return saliency_mask(gray, (s["pos_y"], s["pos_x"]), target_px, cells, self.grid, self.config.saliency_threshold)
+
+
+def _nearest_fast_size(n: int) -> int:
+    """The grid size closest to n whose prime factors are all <= 7 (ties: the larger one).
+
+    pocketfft is several times slower on sizes with large prime factors (47x47: 2.4 ms for 42
+    channels against 0.36 ms at 48x48), so the grid moves by at most a cell or two.
+    """
+    def smooth(m: int) -> bool:
+        for p in (2, 3, 5, 7):
+            while m % p == 0:
+                m //= p
+        return m == 1
+
+    for distance in range(n):
+        for candidate in (n + distance, n - distance):
+            if candidate >= 2 and smooth(candidate):
+                return candidate
+    return n
 
 
 def _psr(response: np.ndarray) -> float:

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from core.filters.bacf import Grid, embed, irfft2, rfft2
+from core.filters.bacf import Grid, crop_forward, irfft2
 from core.filters.solver import solve
 
 
@@ -47,7 +47,7 @@ class ChannelAttention:
         if iteration > 0 and not self.every_iter:
             return self.P
         grid = self.grid
-        j_ref = rfft2(embed(h_tilde_crop * self.P, grid))
+        j_ref = crop_forward(h_tilde_crop * self.P, grid)
         j_hat = solve(self.x, self.label, self.A, j_ref, self.sxx)
         J = irfft2(j_hat, grid)
         rows, cols = grid.crop

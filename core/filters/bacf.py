@@ -12,6 +12,7 @@ only the crop P (keep the central D_h x D_w cells, where the label puts the targ
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.fft
@@ -46,6 +47,43 @@ def rfft2(x: np.ndarray) -> np.ndarray:
 
 def irfft2(x_hat: np.ndarray, grid: Grid) -> np.ndarray:
     return scipy.fft.irfft2(x_hat, s=(grid.M, grid.N), axes=(-2, -1), workers=1)
+
+
+@lru_cache(maxsize=32)
+def _crop_dft_matrices(grid: Grid):
+    """DFT matrices between the crop block and the half spectrum (built once per grid).
+
+    The filter h is zero outside the crop, and the h-step only needs h~ on the crop, so both
+    transforms are two small matrix products instead of full-grid FFTs (about 2x faster).
+    """
+    rows, cols = grid.crop
+    r = np.arange(rows.start, rows.stop)
+    c = np.arange(cols.start, cols.stop)
+    ky = np.arange(grid.M)
+    kx = np.arange(grid.N // 2 + 1)
+    weight = np.full(kx.shape, 2.0)  # half-spectrum columns stand for themselves and their mirror
+    weight[0] = 1.0
+    if grid.N % 2 == 0:
+        weight[-1] = 1.0
+    inv_rows = np.exp(2j * np.pi * np.outer(r, ky) / grid.M).astype(np.complex64)  # (D_h, M)
+    inv_cols = (weight[:, None] * np.exp(2j * np.pi * np.outer(kx, c) / grid.N) / grid.T).astype(np.complex64)
+    fwd_rows = np.exp(-2j * np.pi * np.outer(ky, r) / grid.M).astype(np.complex64)  # (M, D_h)
+    fwd_cols = np.exp(-2j * np.pi * np.outer(c, kx) / grid.N).astype(np.complex64)  # (D_w, Nh)
+    return inv_rows, inv_cols, fwd_rows, fwd_cols
+
+
+def crop_inverse(x_hat: np.ndarray, grid: Grid) -> np.ndarray:
+    """irfft2(x_hat) restricted to the crop block: (K, M, N//2+1) -> (K, D_h, D_w) float32."""
+    inv_rows, inv_cols, _, _ = _crop_dft_matrices(grid)
+    K = x_hat.shape[0]
+    partial = (x_hat.reshape(K * grid.M, -1) @ inv_cols).reshape(K, grid.M, grid.crop_w)
+    return np.ascontiguousarray((inv_rows @ partial).real)
+
+
+def crop_forward(h_crop: np.ndarray, grid: Grid) -> np.ndarray:
+    """rfft2 of the zero-padded crop, P^T then F: (K, D_h, D_w) -> (K, M, N//2+1) complex64."""
+    _, _, fwd_rows, fwd_cols = _crop_dft_matrices(grid)
+    return fwd_rows @ (h_crop.astype(np.complex64) @ fwd_cols)
 
 
 def embed(crop_values: np.ndarray, grid: Grid) -> np.ndarray:
@@ -85,7 +123,6 @@ def train_filter(
     T = np.float32(grid.T)
     if sxx is None:
         sxx = energy(x)
-    rows, cols = grid.crop
     mu = schedule.mu_init
     h_hat = None
     l_hat = None
@@ -96,12 +133,12 @@ def train_filter(
             g_hat = x * (label / (A + sxx))  # SOLVE with v = 0 (first iteration, from zero)
         else:
             g_hat = solve(x, label, A, h_hat - l_hat / np.float32(mu), sxx)
-        spatial = irfft2(np.float32(mu) * g_hat + l_hat if l_hat is not None else np.float32(mu) * g_hat, grid)
-        h_tilde = (T / (ridge + np.float32(mu) * T)) * spatial[:, rows, cols]
-        h_crop = h_tilde.astype(np.float32)
+        spatial = crop_inverse(np.float32(mu) * g_hat + l_hat if l_hat is not None else np.float32(mu) * g_hat, grid)
+        h_tilde = ((T / (ridge + np.float32(mu) * T)) * spatial).astype(np.float32)
+        h_crop = h_tilde
         if attention is not None:
             h_crop = h_crop * attention.masks(h_tilde, it)
-        h_hat = rfft2(embed(h_crop, grid)).astype(np.complex64)
+        h_hat = crop_forward(h_crop, grid)
         update = np.float32(mu) * (g_hat - h_hat)
         l_hat = update if l_hat is None else l_hat + update
         mu = min(schedule.mu_beta * mu, schedule.mu_max)
