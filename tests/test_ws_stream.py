@@ -1,0 +1,242 @@
+"""WebSocket streams against real service processes with a real websockets client: lossless and
+realtime modes, in-band init, per-frame errors, one live connection per session, close codes."""
+from __future__ import annotations
+
+import asyncio
+import json
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from core import Tracker, TrackerConfig
+from service.framing import encode_message
+
+
+def ws_url(base: str, path: str) -> str:
+    return base.replace("http://", "ws://") + path
+
+
+def create(url, jpeg, box, config=None, headers=None):
+    data = {"box": ",".join(str(v) for v in box)}
+    if config is not None:
+        data["config"] = json.dumps(config)
+    r = httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
+                   data=data, headers=headers, timeout=60)
+    assert r.status_code == 201, r.text
+    return r.json()["session_id"]
+
+
+def frame_msg(seq: int, jpeg: bytes) -> bytes:
+    return encode_message({"type": "frame", "seq": seq}, jpeg)
+
+
+async def recv_json(ws, timeout=30.0) -> dict:
+    return json.loads(await asyncio.wait_for(ws.recv(), timeout))
+
+
+async def collect_until(ws, last_seq: int, timeout=60.0) -> list[dict]:
+    """Messages until a result/dropped/error for `last_seq` arrives."""
+    out = []
+    while True:
+        msg = await recv_json(ws, timeout)
+        out.append(msg)
+        if msg.get("seq") == last_seq and msg["type"] in ("result", "dropped", "error"):
+            return out
+
+
+def library_boxes(frames, box, config=None):
+    tracker = Tracker(TrackerConfig(**(config or {})))
+    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
+    return [tracker.init(decoded[0], box).to_dict()["box"]] + \
+        [tracker.update(img).to_dict()["box"] for img in decoded[1:]]
+
+
+@pytest.mark.slow
+async def test_lossless_tracks_every_frame_like_the_library(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    expected = library_boxes(seq.frames, seq.first_box)
+    sid = create(service_url, seq.frames[0], seq.first_box)
+    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"),
+                       compression=None) as ws:
+        hello = await recv_json(ws)
+        assert hello["type"] == "hello" and hello["session_id"] == sid
+        assert hello["mode"] == "lossless" and hello["last_seq"] == 0
+        sender = asyncio.create_task(_send_all(ws, seq.frames, start=1))
+        messages = await collect_until(ws, len(seq.frames) - 1)
+        await sender
+    results = [m for m in messages if m["type"] == "result"]
+    assert [m["type"] for m in messages] == ["result"] * (len(seq.frames) - 1)  # no drops
+    assert [r["seq"] for r in results] == list(range(1, len(seq.frames)))
+    assert [seq.first_box] and [r["box"] for r in results] == expected[1:]
+    assert all(r["dropped_since_last"] == 0 for r in results)
+
+
+async def _send_all(ws, frames, start):
+    for i in range(start, len(frames)):
+        await ws.send(frame_msg(i, frames[i]))
+
+
+@pytest.fixture(scope="module")
+def slow_url(service_factory):
+    return service_factory({"TRACKER_STEP_DELAY_MS": "250"}).url
+
+
+async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(slow_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    async with connect(ws_url(slow_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
+        hello = await recv_json(ws)
+        assert hello["mode"] == "realtime"
+        for i in range(1, 13):  # far faster than 250 ms per frame
+            await ws.send(frame_msg(i, seq.frames[i]))
+        messages = await collect_until(ws, 12)
+    results = [m for m in messages if m["type"] == "result"]
+    dropped = [m for m in messages if m["type"] == "dropped"]
+    assert dropped and all(d["reason"] == "superseded" for d in dropped)
+    assert results[-1]["seq"] == 12                        # the newest frame was tracked
+    assert [r["seq"] for r in results] == sorted(r["seq"] for r in results)
+    tracked = {r["seq"] for r in results}
+    assert not tracked & {d["seq"] for d in dropped}
+    # every frame is either tracked or counted as dropped; `dropped` notices are best effort
+    # (skipped when the bounded outbox is full), the counts in the results are exact
+    n_dropped = 12 - len(results)
+    assert len(dropped) <= n_dropped
+    assert sum(r["dropped_since_last"] for r in results) == n_dropped
+    info = httpx.get(f"{slow_url}/v1/sessions/{sid}").json()
+    assert info["counters"]["dropped"] == n_dropped and info["last_seq"] == 12
+    assert info["version"] == 1 + len(results)
+
+
+async def test_inband_init_then_stream(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    expected = library_boxes(seq.frames[:6], seq.first_box, {"preset": "baseline"})
+    async with connect(ws_url(service_url, "/v1/stream?mode=lossless"), compression=None) as ws:
+        await ws.send(encode_message({"type": "init", "box": list(seq.first_box),
+                                      "config": {"preset": "baseline"}}, seq.frames[0]))
+        hello = await recv_json(ws)
+        assert hello["type"] == "hello" and hello["session_id"].startswith("s_")
+        first = await recv_json(ws)
+        assert (first["type"], first["seq"], first["state"]) == ("result", 0, "initialized")
+        for i in range(1, 6):
+            await ws.send(frame_msg(i, seq.frames[i]))
+        messages = await collect_until(ws, 5)
+        await ws.send(json.dumps({"type": "close"}))
+        with pytest.raises(ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 1000
+    assert [first["box"]] + [m["box"] for m in messages] == expected
+    info = httpx.get(f"{service_url}/v1/sessions/{hello['session_id']}").json()
+    assert info["last_seq"] == 5
+
+
+async def test_inband_init_errors_close_the_stream(service_url, jpeg_frame):
+    async with connect(ws_url(service_url, "/v1/stream"), compression=None) as ws:
+        await ws.send(encode_message({"type": "init", "box": [0, 0, 0, 0]}, jpeg_frame))
+        err = await recv_json(ws)
+        assert (err["type"], err["code"]) == ("error", "invalid_box")
+        with pytest.raises(ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 1008
+
+
+async def test_bad_frames_are_errors_and_the_stream_goes_on(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"),
+                       compression=None) as ws:
+        await recv_json(ws)  # hello
+        await ws.send(b"\x00\x00\x00\xffnot a header")
+        assert (await recv_json(ws))["code"] == "bad_request"
+        await ws.send(frame_msg(1, seq.frames[1][:500]))
+        err = await recv_json(ws)
+        assert (err["type"], err["code"], err["seq"]) == ("error", "invalid_image", 1)
+        await ws.send(frame_msg(1, seq.frames[1]))  # the failed frame consumed no seq
+        ok = await recv_json(ws)
+        assert (ok["type"], ok["seq"]) == ("result", 1)
+        await ws.send(frame_msg(1, seq.frames[2]))  # same seq again: the stored result
+        assert (await recv_json(ws))["box"] == ok["box"]
+        await ws.send(frame_msg(0, seq.frames[2]))
+        assert (await recv_json(ws))["code"] == "stale_frame"
+        await ws.send(json.dumps({"type": "nonsense"}))
+        assert (await recv_json(ws))["code"] == "bad_request"
+
+
+async def test_new_connection_supersedes_the_old_one(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    url = ws_url(service_url, f"/v1/sessions/{sid}/stream")
+    async with connect(url, compression=None) as old:
+        await recv_json(old)
+        async with connect(url, compression=None) as new:
+            assert (await recv_json(new))["type"] == "hello"
+            with pytest.raises(ConnectionClosed) as closed:
+                await asyncio.wait_for(old.recv(), 10)
+            assert closed.value.rcvd.code == 4409
+            await new.send(frame_msg(1, seq.frames[1]))
+            assert (await recv_json(new))["seq"] == 1
+
+
+async def test_unknown_and_deleted_sessions_close_4404_4410(service_url, jpeg_sequence):
+    async with connect(ws_url(service_url, "/v1/sessions/s_nope/stream"), compression=None) as ws:
+        assert (await recv_json(ws))["code"] == "session_not_found"
+        with pytest.raises(ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 4404
+    seq = jpeg_sequence
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
+        await recv_json(ws)
+        assert httpx.delete(f"{service_url}/v1/sessions/{sid}").status_code == 204
+        with pytest.raises(ConnectionClosed) as closed:  # deleting closes the live stream
+            while True:
+                await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 4410
+    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
+        assert (await recv_json(ws))["code"] == "session_expired"
+        with pytest.raises(ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 4410
+
+
+async def test_oversized_message_closes_1009(service_url, jpeg_sequence):
+    seq = jpeg_sequence
+    limit = httpx.get(f"{service_url}/v1/info").json()["limits"]["ws_max_message_bytes"]
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None,
+                       max_size=None) as ws:
+        await recv_json(ws)
+        with pytest.raises(ConnectionClosed) as closed:
+            await ws.send(frame_msg(1, b"\xff\xd8" + b"\0" * limit))
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 1009
+
+
+@pytest.fixture(scope="module")
+def keyed_url(service_factory):
+    return service_factory({"TRACKER_API_KEYS": "key-a,key-b"}).url
+
+
+async def test_websocket_auth(keyed_url, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"},
+                 headers={"Authorization": "Bearer key-a"})
+    path = f"/v1/sessions/{sid}/stream"
+    with pytest.raises(InvalidStatus) as refused:
+        async with connect(ws_url(keyed_url, path), compression=None):
+            pass
+    assert refused.value.response.status_code == 401
+    # a browser's way: the key as a subprotocol next to tracker.v1
+    async with connect(ws_url(keyed_url, path), compression=None,
+                       subprotocols=["tracker.v1", "bearer.key-a"]) as ws:
+        assert ws.subprotocol == "tracker.v1"
+        assert (await recv_json(ws))["type"] == "hello"
+    async with connect(ws_url(keyed_url, path), compression=None,
+                       additional_headers={"Authorization": "Bearer key-b"}) as ws:
+        assert (await recv_json(ws))["code"] == "forbidden"
+        with pytest.raises(ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 1008
