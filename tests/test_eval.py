@@ -262,7 +262,11 @@ def test_cli_end_to_end_on_a_truncated_shared_sequence(tmp_path):
     assert report["machine"]["cv2_num_threads"] == 1
     kcf = report["trackers"]["cv-KCF"]
     run = kcf["sequences"]["Couple"]
-    assert run["frames"] == 30 and run["seconds"] > 0 and run["fps"] > 0
+    assert run["frames"] == 30 and run["seconds"] > 0 and run["cpu_seconds"] > 0
+    assert run["fps"] == pytest.approx(30 / run["seconds"])
+    assert run["cpu_fps"] == pytest.approx(30 / run["cpu_seconds"])
+    # One thread, pinned: the process cannot burn much more CPU than wall-clock time.
+    assert run["cpu_seconds"] < 1.5 * run["seconds"] + 0.05
     assert 0.0 <= run["auc"] <= 20 / 21 and 0.0 <= run["dp"] <= 1.0
     assert len(run["precision_curve"]) == 51 and len(run["success_curve"]) == 21
     assert kcf["overall"]["auc"] == pytest.approx(run["auc"])  # one sequence: overall = it

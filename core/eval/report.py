@@ -77,6 +77,8 @@ def _run_record(run: SequenceRun) -> dict:
         "frames": run.frames,
         "seconds": run.seconds,
         "fps": run.fps,
+        "cpu_seconds": run.cpu_seconds,
+        "cpu_fps": run.cpu_fps,
         **run.stats,
     }
 
@@ -113,6 +115,8 @@ def build_report(
                 "overall": summary.groups[ALL_SEQUENCES].to_dict(),
                 "fps_median": summary.fps_median,
                 "fps_total": summary.fps_total,
+                "cpu_fps_median": summary.cpu_fps_median,
+                "cpu_fps_total": summary.cpu_fps_total,
                 "frames": summary.frames,
                 "seconds": summary.seconds,
                 "attributes": {g: s.to_dict() for g, s in summary.groups.items() if g != ALL_SEQUENCES},
@@ -141,20 +145,28 @@ def _ratio(value: float, reference: float | None) -> str:
 
 
 def summary_table(summaries: list[TrackerSummary]) -> str:
-    """tracker | DP | AUC | OP | FPS | FPS ratio vs cv-CSRT, best AUC first (percentages)."""
+    """tracker | DP | AUC | OP | FPS | FPS ratio vs cv-CSRT, best AUC first (percentages).
+
+    FPS is wall clock (the protocol's measure), as the median of per-sequence FPS and as all
+    frames / all seconds; the last two columns repeat the ratio over process CPU time, which
+    other jobs on the machine disturb far less.
+    """
     csrt = next((s for s in summaries if s.name == CSRT), None)
     lines = [
-        "| tracker | DP@20 | AUC | OP@0.5 | FPS (median of sequences) | FPS (all frames) | FPS ratio vs cv-CSRT (median / all) |",
-        "|---|---|---|---|---|---|---|",
+        "| tracker | DP@20 | AUC | OP@0.5 | FPS (median of sequences) | FPS (all frames) "
+        "| FPS ratio vs cv-CSRT (median / all) | CPU-time FPS (median / all) | CPU-time ratio vs cv-CSRT (median / all) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for s in sorted(summaries, key=lambda s: s.groups[ALL_SEQUENCES].auc, reverse=True):
         overall = s.groups[ALL_SEQUENCES]
-        ratio = (
-            f"{_ratio(s.fps_median, csrt.fps_median)} / {_ratio(s.fps_total, csrt.fps_total)}" if csrt else "—"
-        )
+        ratio = cpu_ratio = "—"
+        if csrt:
+            ratio = f"{_ratio(s.fps_median, csrt.fps_median)} / {_ratio(s.fps_total, csrt.fps_total)}"
+            cpu_ratio = f"{_ratio(s.cpu_fps_median, csrt.cpu_fps_median)} / {_ratio(s.cpu_fps_total, csrt.cpu_fps_total)}"
         lines.append(
             f"| {s.name} | {_pct(overall.dp)} | {_pct(overall.auc)} | {_pct(overall.op)} | "
-            f"{s.fps_median:.1f} | {s.fps_total:.1f} | {ratio} |"
+            f"{s.fps_median:.1f} | {s.fps_total:.1f} | {ratio} | "
+            f"{s.cpu_fps_median:.1f} / {s.cpu_fps_total:.1f} | {cpu_ratio} |"
         )
     return "\n".join(lines)
 

@@ -50,6 +50,7 @@ class SequenceRun:
     boxes: np.ndarray  # (N, 4) 1-based x, y, w, h; row 0 is the initial box
     seconds: float  # wall clock spent inside init + update
     scores: Scores
+    cpu_seconds: float = 0.0  # process CPU time over the same calls
     stats: dict = field(default_factory=dict)
 
     @property
@@ -60,40 +61,49 @@ class SequenceRun:
     def fps(self) -> float:
         return self.frames / self.seconds if self.seconds > 0 else float("inf")
 
+    @property
+    def cpu_fps(self) -> float:
+        return self.frames / self.cpu_seconds if self.cpu_seconds > 0 else float("inf")
+
 
 def track_sequence(tracker, frames: list[np.ndarray], init_box, on_frame: Callable[[], None] | None = None):
-    """Run one pass; returns (0-based boxes (N, 4), seconds inside the tracker calls).
+    """Run one pass; returns (0-based boxes (N, 4), wall seconds, CPU seconds in the tracker calls).
 
     Row 0 is the initial box itself, as the OTB toolkit records it. Only the tracker calls are
-    timed; converting boxes and advancing the progress bar are not.
+    timed; converting boxes and advancing the progress bar are not. Wall clock is the protocol's
+    measure (§5.6); process CPU time is kept beside it because, unlike wall clock, it does not
+    grow when other processes take the shared cores away (with one thread the two agree on an
+    idle machine).
     """
     boxes = np.empty((len(frames), 4), dtype=np.float64)
-    clock = time.perf_counter
-    start = clock()
+    wall, cpu = time.perf_counter, time.process_time
+    wall_start, cpu_start = wall(), cpu()
     tracker.init(frames[0], init_box)
-    seconds = clock() - start
+    seconds, cpu_seconds = wall() - wall_start, cpu() - cpu_start
     boxes[0] = init_box
     if on_frame:
         on_frame()
     for index in range(1, len(frames)):
-        start = clock()
+        wall_start, cpu_start = wall(), cpu()
         box = tracker.update(frames[index])
-        seconds += clock() - start
+        seconds += wall() - wall_start
+        cpu_seconds += cpu() - cpu_start
         boxes[index] = box
         if on_frame:
             on_frame()
-    return boxes, seconds
+    return boxes, seconds, cpu_seconds
 
 
 def run_on_sequence(spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray], on_frame=None) -> SequenceRun:
     tracker = spec.build()
-    boxes0, seconds = track_sequence(tracker, frames, sequence.init_box, on_frame)
+    boxes0, seconds, cpu_seconds = track_sequence(tracker, frames, sequence.init_box, on_frame)
     boxes = to_one_based(boxes0)
     return SequenceRun(
         tracker=spec.name,
         sequence=sequence.name,
         boxes=boxes,
         seconds=seconds,
+        cpu_seconds=cpu_seconds,
         scores=evaluate_boxes(boxes, sequence.groundtruth),
         stats=tracker.stats() if hasattr(tracker, "stats") else {},
     )
@@ -150,6 +160,8 @@ class TrackerSummary:
     groups: dict[str, Scores]  # ALL_SEQUENCES and each attribute -> averaged curves
     fps_median: float  # median over sequences of per-sequence FPS
     fps_total: float  # all frames / all seconds
+    cpu_fps_median: float  # the same two over process CPU time
+    cpu_fps_total: float
     frames: int
     seconds: float
 
@@ -164,11 +176,14 @@ def summarise(runs: list[SequenceRun], attributes: dict[str, list[str]]) -> Trac
         groups[attribute] = average_scores(members)
     frames = sum(r.frames for r in runs)
     seconds = sum(r.seconds for r in runs)
+    cpu_seconds = sum(r.cpu_seconds for r in runs)
     return TrackerSummary(
         name=runs[0].tracker,
         groups=groups,
         fps_median=float(statistics.median(r.fps for r in runs)),
         fps_total=frames / seconds if seconds > 0 else float("inf"),
+        cpu_fps_median=float(statistics.median(r.cpu_fps for r in runs)),
+        cpu_fps_total=frames / cpu_seconds if cpu_seconds > 0 else float("inf"),
         frames=frames,
         seconds=seconds,
     )
