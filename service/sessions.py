@@ -22,6 +22,8 @@ from service.step import validate_config
 from service.stores.base import SessionRecord, SessionStore
 
 CONFIDENT_STATES = {"initialized", "reinitialized", "tracking"}
+# seq must survive JSON (orjson: 64-bit ints; JavaScript: exact up to 2**53) and Redis round trips.
+MAX_SEQ = 2**53 - 1
 
 
 @dataclass(frozen=True)
@@ -63,8 +65,8 @@ def parse_box(box) -> tuple[float, float, float, float]:
         raise ServiceError("invalid_box", f"box needs 4 numbers, got {len(parts)}")
     try:
         x, y, w, h = (float(v) for v in parts)
-    except (TypeError, ValueError):
-        raise ServiceError("invalid_box", f"box values must be numbers: {box!r}") from None
+    except (TypeError, ValueError, OverflowError):  # OverflowError: ints beyond float range
+        raise ServiceError("invalid_box", f"box values must be numbers: {box!r:.80}") from None
     if not all(math.isfinite(v) for v in (x, y, w, h)):
         raise ServiceError("invalid_box", "box values must be finite")
     if w <= 0 or h <= 0:
@@ -203,8 +205,9 @@ class SessionManager:
 
     async def _apply(self, sid, seq, jpeg, *, owner, box, wait, dropped, t_start):
         t_start = t_start if t_start is not None else time.perf_counter()
-        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-            raise ServiceError("bad_request", f"seq must be a non-negative integer, got {seq!r}")
+        if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq <= MAX_SEQ:
+            raise ServiceError("bad_request",
+                               "seq must be an integer in [0, 2**53 - 1]")
         info = self._check_jpeg(jpeg)
         if box is not None:
             box = parse_box(box)
