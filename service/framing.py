@@ -32,8 +32,8 @@ def decode_message(message: bytes) -> tuple[dict, bytes]:
         raise FramingError(f"header length {head_len} runs past the message end")
     try:
         header = json.loads(message[_LEN.size:end].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FramingError(f"header is not UTF-8 JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # bad UTF-8/JSON, 4300+ digit ints, deep nesting
+        raise FramingError(f"header is not UTF-8 JSON: {str(exc)[:200]}") from None
     if not isinstance(header, dict):
         raise FramingError("header must be a JSON object")
     return header, message[end:]
