@@ -28,6 +28,7 @@ from api.context import AppContext
 from api.problems import problem_response
 from service.errors import ServiceError
 from service.framing import FramingError, decode_message
+from service.sessions import MAX_SEQ
 
 log = logging.getLogger(__name__)
 router = APIRouter()
@@ -163,13 +164,15 @@ class StreamConnection:
                              "seq": None})
             return None
         kind, seq = header.get("type"), header.get("seq")
+        valid_seq = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= MAX_SEQ
+        echo = seq if valid_seq else None  # never echo arbitrary client JSON back
         if kind not in ("frame", "reinit"):
-            await self.emit({"type": "error", "code": "bad_request", "seq": seq,
-                             "detail": f"header type must be frame or reinit, got {kind!r}"})
+            await self.emit({"type": "error", "code": "bad_request", "seq": echo,
+                             "detail": f"header type must be frame or reinit, got {kind!r:.80}"})
             return None
-        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-            await self.emit({"type": "error", "code": "bad_request", "seq": seq,
-                             "detail": "header needs an integer seq >= 0"})
+        if not valid_seq:
+            await self.emit({"type": "error", "code": "bad_request", "seq": None,
+                             "detail": "header needs an integer seq in [0, 2**53 - 1]"})
             return None
         return FrameItem(kind, seq, jpeg, header.get("box"), received)
 
