@@ -1,0 +1,213 @@
+"""Helpers for the reliability, security and fuzz tests (no tests of its own).
+
+- `Replica`: `python -m api` in its own process group, so `kill9()` takes the API process and its
+  worker processes down at once, the way a container kill or a lost machine does.
+- `RedisServer`: a private `redis-server` on a free port, for tests that stop and restart Redis
+  (the shared one on 6379 is never touched).
+- small REST helpers and a Prometheus text parser.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from conftest import REPO, free_port
+
+# The speed of the tracker is not under test here; the cheapest preset keeps the suite short.
+FAST_CONFIG = {"preset": "baseline"}
+
+
+class Replica:
+    """One service replica (uvicorn + its worker pool) on a free port."""
+
+    def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.ws_url = f"ws://127.0.0.1:{self.port}"
+        self.log = tempfile.NamedTemporaryFile(prefix="replica-", suffix=".log", delete=False)
+        full_env = {**os.environ, "OMP_NUM_THREADS": "1", "TRACKER_POOL_SIZE": "1",
+                    **{k: str(v) for k, v in env.items()}}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "api", "--host", "127.0.0.1", "--port", str(self.port)],
+            cwd=REPO, env=full_env, stdout=self.log, stderr=subprocess.STDOUT,
+            start_new_session=True)  # own process group: kill9() reaches the workers too
+        self.wait_ready(ready_timeout_s)
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"replica exited with {self.proc.returncode}:\n"
+                                   f"{self.log_tail()}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"replica not ready after {timeout_s} s:\n{self.log_tail()}")
+
+    def log_tail(self, n: int = 4000) -> str:
+        return Path(self.log.name).read_text(errors="replace")[-n:]
+
+    # ------------------------------------------------------------ processes
+
+    def children(self) -> list[int]:
+        """Direct children of the API process (workers and multiprocessing's resource tracker)."""
+        pids = []
+        task_dir = Path(f"/proc/{self.proc.pid}/task")
+        for task in task_dir.glob("*"):
+            try:
+                pids += [int(p) for p in (task / "children").read_text().split()]
+            except OSError:
+                pass
+        return sorted(set(pids))
+
+    def worker_pids(self) -> list[int]:
+        return [pid for pid in self.children() if "spawn_main" in cmdline(pid)]
+
+    def process_rss_kib(self) -> dict[str, int]:
+        """Resident memory of the API process and of each worker, in KiB."""
+        out = {"api": rss_kib(self.proc.pid)}
+        for i, pid in enumerate(self.worker_pids()):
+            out[f"worker{i}"] = rss_kib(pid)
+        return out
+
+    def kill9(self) -> None:
+        """SIGKILL the whole replica (API process and workers) with no chance to clean up."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                pass
+        try:  # whatever is left of the group (workers of a killed or hung replica)
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        if self.proc.poll() is None:
+            self.proc.wait(timeout=10)
+        self.log.close()
+        Path(self.log.name).unlink(missing_ok=True)
+
+    # ------------------------------------------------------------ observation
+
+    def metrics(self) -> dict[str, float]:
+        return parse_metrics(httpx.get(self.url + "/metrics", timeout=5).text)
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+_SAMPLE = re.compile(r"^([a-zA-Z_:][a-zA-Z0-9_:]*(?:\{[^}]*\})?)\s+(\S+)$")
+
+
+def parse_metrics(text: str) -> dict[str, float]:
+    """Prometheus text -> {'name{label="v"}': value}; unlabelled samples keyed by bare name."""
+    out = {}
+    for line in text.splitlines():
+        m = _SAMPLE.match(line.strip())
+        if m and not line.startswith("#"):
+            out[m.group(1)] = float(m.group(2))
+    return out
+
+
+class RedisServer:
+    """A private redis-server on a free loopback port, persistence off like production."""
+
+    def __init__(self):
+        exe = shutil.which("redis-server")
+        if exe is None:
+            pytest.skip("redis-server is not installed (apt-get install redis-server)")
+        self.exe = exe
+        self.port = free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc: subprocess.Popen | None = None
+        self.start()
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(
+            [self.exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+             "--appendonly", "no", "--protected-mode", "yes"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        import redis
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                redis.Redis(port=self.port, socket_connect_timeout=0.5).ping()
+                return
+            except redis.exceptions.RedisError:
+                time.sleep(0.05)
+        raise RuntimeError("private redis-server did not start")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+
+
+# ---------------------------------------------------------------- REST helpers
+
+def box_text(box) -> str:
+    return ",".join(str(float(v)) for v in box)
+
+
+def create(url, jpeg, box, *, config=FAST_CONFIG, headers=None, timeout=60):
+    data = {"box": box if isinstance(box, str) else box_text(box)}
+    if config is not None:
+        data["config"] = json.dumps(config)
+    return httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
+                      data=data, headers=headers, timeout=timeout)
+
+
+def create_sid(url, jpeg, box, **kw) -> str:
+    r = create(url, jpeg, box, **kw)
+    assert r.status_code == 201, r.text
+    return r.json()["session_id"]
+
+
+def frame(url, sid, seq, jpeg, *, headers=None, content_type="image/jpeg", timeout=60):
+    hdrs = {"content-type": content_type} if content_type else {}
+    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=jpeg,
+                      headers={**hdrs, **(headers or {})}, timeout=timeout)
+
+
+def info(url, sid, *, headers=None):
+    return httpx.get(f"{url}/v1/sessions/{sid}", headers=headers, timeout=10)
+
+
+def assert_problem(r, status: int, code: str) -> dict:
+    assert r.status_code == status, (r.status_code, r.text)
+    assert r.headers["content-type"].startswith("application/problem+json"), r.headers
+    body = r.json()
+    assert body["code"] == code and body["status"] == status, body
+    return body
