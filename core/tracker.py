@@ -152,6 +152,7 @@ class Tracker:
             scalars = {name: header["scalars"][name] for name in _SCALARS}
         except Exception as exc:  # missing keys or a config that no longer validates
             raise StateFormatError(f"state header is incomplete or invalid: {exc}") from None
+        _check_scalars(scalars)
         tracker = cls(config)
         tracker._s = scalars
         tracker._derive()
@@ -298,13 +299,13 @@ class Tracker:
             r_hat, r = self._respond(detector, x[centre : centre + 1])
             dy, dx, _ = refine_peaks(r_hat, r, cfg.newton_iterations)
             dy, dx, response = float(dy[0]), float(dx[0]), r[0]
-            translation_scale = scales[centre]
+            translation_scale, measured = scales[centre], centre
         else:
             r_hat, r = self._respond(detector, x)
             dys, dxs, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             dy, dx, response = float(dys[best]), float(dxs[best]), r[best]
-            translation_scale = scales[best]
+            translation_scale, measured = scales[best], best
         psr = _psr(response)
         confidence = float(np.clip((psr - cfg.psr_floor) / (cfg.psr_full - cfg.psr_floor), 0.0, 1.0))
 
@@ -322,7 +323,7 @@ class Tracker:
         updated = confident and cfg.learning_rate > 0
         if updated:
             if cfg.fourier_shift_training:
-                sample = _shift_spectrum(x[best], move_y / step_px, move_x / step_px, self.grid)
+                sample = _shift_spectrum(x[measured], move_y / step_px, move_x / step_px, self.grid)
             else:
                 sample = self._features(image, [s["scale"]])[0]
             self._learn(image, sample, first=False)
@@ -427,6 +428,29 @@ class Tracker:
         target_px = (s["base_h"] * s["scale"], s["base_w"] * s["scale"])
         cells = (target_px[0] / (s["scale"] * s["cell"]), target_px[1] / (s["scale"] * s["cell"]))
         return saliency_mask(gray, (s["pos_y"], s["pos_x"]), target_px, cells, self.grid, self.config.saliency_threshold)
+
+
+_INT_SCALARS = ("frame_h", "frame_w", "cell", "window_px", "M", "N", "crop_h", "crop_w", "age",
+                "frames_since_confident", "non_tracking_run")
+_FLOAT_SCALARS = ("base_h", "base_w", "scale_min", "scale_max", "pos_y", "pos_x", "scale", "init_scale")
+
+
+def _check_scalars(s: dict) -> None:
+    """Reject state scalars of the wrong type or range before they size any array."""
+    for name in _INT_SCALARS:
+        if not isinstance(s[name], int) or isinstance(s[name], bool) or s[name] < 0:
+            raise StateFormatError(f"state scalar {name!r} must be a non-negative integer")
+    for name in _FLOAT_SCALARS:
+        value = s[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise StateFormatError(f"state scalar {name!r} must be a finite number")
+    if not isinstance(s["grey"], bool) or s["state"] not in STATES:
+        raise StateFormatError("state scalars 'grey'/'state' are invalid")
+    if not (2 <= s["M"] <= 512 and 2 <= s["N"] <= 512 and 1 <= s["crop_h"] <= s["M"] and 1 <= s["crop_w"] <= s["N"]
+            and s["cell"] >= 1 and s["window_px"] == s["M"] * s["cell"] and min(s["frame_h"], s["frame_w"]) >= 1):
+        raise StateFormatError("state geometry is inconsistent")
+    if min(s["base_h"], s["base_w"], s["scale"], s["init_scale"], s["scale_min"], s["scale_max"]) <= 0:
+        raise StateFormatError("state sizes and scales must be positive")
 
 
 def _nearest_fast_size(n: int) -> int:

@@ -191,3 +191,29 @@ def test_box_partly_outside_the_frame_is_accepted(clip):
     frames, _ = clip
     r = Tracker(TrackerConfig(preset="baseline")).init(frames[0], (-10.0, -5.0, 30.0, 30.0))
     assert r.state == "initialized"
+
+
+@pytest.mark.parametrize(
+    "tamper",
+    [
+        lambda h, a: h["scalars"].update(M=10**6),
+        lambda h, a: h["scalars"].update(pos_y="north"),
+        lambda h, a: h["scalars"].update(state="asleep"),
+        lambda h, a: h["scalars"].pop("scale"),
+        lambda h, a: h["config"].update(preset="mystery"),
+        lambda h, a: a.pop("model"),
+        lambda h, a: a.update(model=a["model"][:, :3]),
+    ],
+)
+def test_tampered_state_raises_typed_error(clip, tamper):
+    from core.state import decode, encode
+
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="full"))
+    tracker.init(frames[0], boxes[0])
+    header, arrays = decode(tracker.state_bytes())
+    header = {k: v for k, v in header.items() if k not in ("format", "v", "arrays")}
+    arrays = dict(arrays)
+    tamper(header, arrays)
+    with pytest.raises(StateFormatError):
+        Tracker.from_state(encode(header, arrays))
