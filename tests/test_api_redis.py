@@ -1,0 +1,137 @@
+"""The Redis store end to end: real redis-server, real service processes.
+
+- REST and WebSocket boxes equal core.Tracker's on the same decoded frames.
+- Horizontal scaling: two processes on two ports share one Redis; one session's frames alternate
+  between them and the boxes equal a single process's; the same `seq` sent to both at once is
+  applied exactly once; the version rises by one per applied frame.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import secrets
+import threading
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+import redis
+from websockets.asyncio.client import connect
+
+from core import Tracker, TrackerConfig
+from service.framing import encode_message
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def shared_prefix(redis_url):
+    prefix = f"test-{secrets.token_hex(4)}"
+    yield prefix
+    client = redis.Redis.from_url(redis_url)
+    keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
+    if keys:
+        client.delete(*keys)
+    client.close()
+
+
+@pytest.fixture(scope="module")
+def replicas(service_factory, redis_url, shared_prefix):
+    env = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": shared_prefix}
+    return service_factory(env).url, service_factory(env).url
+
+
+def create(url, jpeg, box, config=None):
+    data = {"box": ",".join(str(v) for v in box)}
+    if config is not None:
+        data["config"] = json.dumps(config)
+    r = httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
+                   data=data, timeout=60)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def frame(url, sid, seq, jpeg):
+    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=jpeg,
+                      headers={"content-type": "image/jpeg"}, timeout=60)
+
+
+def library_boxes(frames, box, config=None):
+    tracker = Tracker(TrackerConfig(**(config or {})))
+    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
+    return [tracker.init(decoded[0], box).to_dict()["box"]] + \
+        [tracker.update(img).to_dict()["box"] for img in decoded[1:]]
+
+
+def test_redis_store_is_used(replicas, redis_url, shared_prefix, jpeg_sequence):
+    a, _ = replicas
+    assert httpx.get(f"{a}/v1/info").json()["store"] == "redis"
+    sid = create(a, jpeg_sequence.frames[0], jpeg_sequence.first_box,
+                 {"preset": "baseline"})["session_id"]
+    client = redis.Redis.from_url(redis_url)
+    stored = client.hmget(f"{shared_prefix}:{{{sid}}}:s", "ver", "seq")
+    assert stored == [b"1", b"0"]
+    assert 0 < client.pttl(f"{shared_prefix}:{{{sid}}}:s") <= 300_000  # sliding TTL is set
+    client.close()
+
+
+def test_frames_alternating_between_replicas_equal_the_library(replicas, jpeg_sequence):
+    seq = jpeg_sequence
+    expected = library_boxes(seq.frames, seq.first_box)
+    body = create(replicas[0], seq.frames[0], seq.first_box)
+    sid, boxes = body["session_id"], [body["result"]["box"]]
+    for i in range(1, len(seq.frames)):
+        resp = frame(replicas[i % 2], sid, i, seq.frames[i])
+        assert resp.status_code == 200, resp.text
+        boxes.append(resp.json()["box"])
+    assert boxes == expected
+    info = httpx.get(f"{replicas[1]}/v1/sessions/{sid}").json()
+    assert (info["version"], info["last_seq"]) == (len(seq.frames), len(seq.frames) - 1)
+
+
+def test_same_seq_to_both_replicas_is_applied_once(replicas, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create(replicas[0], seq.frames[0], seq.first_box, {"preset": "baseline"})["session_id"]
+    for n in range(1, 9):
+        responses = [None, None]
+        barrier = threading.Barrier(2)
+
+        def send(k):
+            barrier.wait()
+            responses[k] = frame(replicas[k], sid, n, seq.frames[n])
+        threads = [threading.Thread(target=send, args=(k,)) for k in (0, 1)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        ok = [r for r in responses if r.status_code == 200]
+        assert ok, [r.text for r in responses]
+        for r in responses:  # the loser either waited and got the stored result, or was told
+            if r.status_code != 200:
+                assert (r.status_code, r.json()["code"]) == (409, "session_busy")
+        assert len({json.dumps(r.json()["box"]) for r in ok}) == 1
+        info = httpx.get(f"{replicas[n % 2]}/v1/sessions/{sid}").json()
+        assert (info["version"], info["last_seq"]) == (n + 1, n)  # exactly one commit per seq
+        assert info["counters"]["processed"] == n + 1
+
+
+async def test_websocket_on_redis_equals_the_library(replicas, jpeg_sequence):
+    seq = jpeg_sequence
+    expected = library_boxes(seq.frames[:20], seq.first_box, {"preset": "baseline"})
+    url = replicas[1].replace("http://", "ws://")
+    async with connect(f"{url}/v1/stream?mode=lossless", compression=None) as ws:
+        await ws.send(encode_message({"type": "init", "box": list(seq.first_box),
+                                      "config": {"preset": "baseline"}}, seq.frames[0]))
+        hello = json.loads(await asyncio.wait_for(ws.recv(), 30))
+        results = [json.loads(await asyncio.wait_for(ws.recv(), 30))]
+        for i in range(1, 20):
+            await ws.send(encode_message({"type": "frame", "seq": i}, seq.frames[i]))
+        while len(results) < 20:
+            msg = json.loads(await asyncio.wait_for(ws.recv(), 30))
+            assert msg["type"] == "result", msg
+            results.append(msg)
+    assert [r["box"] for r in results] == expected
+    # the other replica sees the same session, state and version
+    info = httpx.get(f"{replicas[0]}/v1/sessions/{hello['session_id']}").json()
+    assert (info["version"], info["last_seq"]) == (20, 19)
