@@ -23,7 +23,8 @@ const demo = {
   sessionId: null,
   ws: null,
   seq: 0,
-  inFlight: new Map(),    // seq -> {sentAt, tsMs}
+  inFlight: new Map(),    // seq -> {sentAt, tsMs, bitmap}
+  shownFrame: null,       // ImageBitmap of the frame the latest result belongs to
   lastSentTime: -1,
   results: [],            // {seq, tsMs, box: [x, y, w, h] in video pixels, confidence, state, rttMs, serverMs}
   last: null,
@@ -50,11 +51,24 @@ function hint(text, isError = false) {
 
 // ---------------------------------------------------------------- sources
 
+function forget(seq) {
+  const entry = demo.inFlight.get(seq);
+  demo.inFlight.delete(seq);
+  return entry;
+}
+
+function showFrame(bitmap) {
+  if (demo.shownFrame) demo.shownFrame.close();
+  demo.shownFrame = bitmap || null;
+}
+
 function resetTracking() {
   closeSocket();
   demo.box = null;
   demo.seq = 0;
+  for (const entry of demo.inFlight.values()) if (entry.bitmap) entry.bitmap.close();
   demo.inFlight.clear();
+  showFrame(null);
   demo.lastSentTime = -1;
   demo.results = [];
   demo.last = null;
@@ -184,7 +198,10 @@ function drawBox(box, colour, label) {
 
 function render() {
   if (video.readyState >= 2 && view.width > 0) {
-    ctx.drawImage(video, 0, 0, view.width, view.height);
+    // "Boxes on their own frames": show the frame the latest box was computed on, so box and
+    // picture always agree; otherwise show the live video, where the box lags by the latency.
+    const synced = $("sync-view").checked && demo.shownFrame && demo.phase !== "select";
+    ctx.drawImage(synced ? demo.shownFrame : video, 0, 0, view.width, view.height);
     if (demo.last && demo.phase !== "select") {
       const r = demo.last;
       drawBox(r.box, STATE_COLOURS[r.state] || "#ffffff", `${r.state} ${r.confidence.toFixed(2)}`);
@@ -206,13 +223,15 @@ function streamUrl() {
   return `${scheme}//${location.host}/v1/stream?mode=realtime`;
 }
 
-// Encode what the video shows now as JPEG, scaled to the send size.
-function grabJpeg() {
+// What the video shows now, scaled to the send size: {jpeg: Blob, bitmap: ImageBitmap}.
+async function grabFrame() {
   captureCtx.drawImage(video, 0, 0, capture.width, capture.height);
-  return new Promise((resolve, reject) => {
+  const bitmap = await createImageBitmap(capture);
+  const jpeg = await new Promise((resolve, reject) => {
     capture.toBlob((blob) => (blob ? resolve(blob) : reject(new Error("JPEG encoding failed"))),
                    "image/jpeg", JPEG_QUALITY);
   });
+  return { jpeg, bitmap };
 }
 
 async function frameMessage(header, jpegBlob) {
@@ -250,9 +269,11 @@ $("start-button").addEventListener("click", async () => {
     const preset = $("preset").value;
     if (preset) header.config = { preset };
     const tsMs = demo.source === "file" ? video.currentTime * 1000 : performance.now();
-    demo.inFlight.set(0, { sentAt: performance.now(), tsMs });
     demo.lastSentTime = video.currentTime;
-    ws.send(await frameMessage(header, await grabJpeg()));
+    const frame = await grabFrame();
+    const message = await frameMessage(header, frame.jpeg);
+    demo.inFlight.set(0, { sentAt: performance.now(), tsMs, bitmap: frame.bitmap });
+    ws.send(message);
   });
   ws.addEventListener("message", (event) => onMessage(ws, event));
   ws.addEventListener("close", (event) => {
@@ -294,11 +315,11 @@ function onMessage(ws, event) {
       break;
     case "dropped":
       demo.dropped += 1;
-      demo.inFlight.delete(message.seq);
+      releaseFrame(message.seq);
       break;
     case "error":
       demo.errors.push(message);
-      demo.inFlight.delete(message.seq);
+      releaseFrame(message.seq);
       hint(`Server: ${message.code}${message.detail ? ` (${message.detail})` : ""}`, true);
       if (demo.phase === "starting") {  // the init frame itself was refused: nothing to track
         setPhase("error");
@@ -311,9 +332,14 @@ function onMessage(ws, event) {
   updateStats();
 }
 
+function releaseFrame(seq) {
+  const entry = forget(seq);
+  if (entry && entry.bitmap) entry.bitmap.close();
+}
+
 function onResult(message) {
-  const sent = demo.inFlight.get(message.seq);
-  demo.inFlight.delete(message.seq);
+  const sent = forget(message.seq);
+  if (sent) showFrame(sent.bitmap);
   const now = performance.now();
   const s = demo.sendScale;
   const b = message.box;
@@ -353,9 +379,10 @@ async function pump() {
     const seq = ++demo.seq;
     const tsMs = demo.source === "file" ? video.currentTime * 1000 : performance.now();
     demo.lastSentTime = video.currentTime;
-    const message = await frameMessage({ type: "frame", seq, ts_ms: tsMs }, await grabJpeg());
-    if (ws.readyState !== WebSocket.OPEN) return;
-    demo.inFlight.set(seq, { sentAt: performance.now(), tsMs });
+    const frame = await grabFrame();
+    const message = await frameMessage({ type: "frame", seq, ts_ms: tsMs }, frame.jpeg);
+    if (ws.readyState !== WebSocket.OPEN) { frame.bitmap.close(); return; }
+    demo.inFlight.set(seq, { sentAt: performance.now(), tsMs, bitmap: frame.bitmap });
     ws.send(message);
   } finally {
     encoding = false;

@@ -1,0 +1,193 @@
+"""The demo page at `/` in real headless Chromium (Debian's /usr/bin/chromium, driven by
+Playwright) against a real service process: load a real video, draw the box with the mouse,
+stream over the WebSocket, and check that the boxes come back and follow the person, compared
+with core.Tracker run on the same frames. A screenshot is kept under test-artifacts/."""
+from __future__ import annotations
+
+import math
+import shutil
+import statistics
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+VIDEOS = REPO.parent / "shared" / "data" / "videos"
+VIDEO = VIDEOS / "oneperson.mp4"
+ARTIFACTS = REPO / "test-artifacts"
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--no-first-run", "--disable-sync"]
+
+# The person walking in oneperson.mp4, first frame, video pixels (checked by eye on frame 0).
+FIRST_BOX = (198.0, 110.0, 72.0, 178.0)
+TRACK_SECONDS = 6.0      # of video; the person walks ~150 px to the right in that time
+PLAYBACK_RATE = "0.5"    # half speed, so a shared 2-core CI machine still tracks many frames
+STATES = {"initialized", "tracking", "uncertain", "lost"}
+
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (dev extra) not installed")
+if not CHROMIUM.exists():
+    pytest.skip("Debian chromium missing at /usr/bin/chromium (run scripts/ensure-browser.sh)",
+                allow_module_level=True)
+if not VIDEO.is_file():
+    pytest.skip(f"shared video not found at {VIDEO} (clone shared/ beside the repo)", allow_module_level=True)
+
+
+def decoded_frames(path: Path, seconds: float):
+    """(timestamps in ms, BGR frames) of the video's first `seconds`, as OpenCV decodes them."""
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    stamps, frames = [], []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        stamp = capture.get(cv2.CAP_PROP_POS_MSEC)
+        if stamp > seconds * 1000 + 500:
+            break
+        stamps.append(stamp)
+        frames.append(frame)
+    capture.release()
+    return stamps, frames
+
+
+def transcode_to_webm(source: Path, target: Path, seconds: float) -> Path:
+    """A few seconds of `source` as VP8 WebM, for a Chromium build without that codec."""
+    import cv2
+
+    capture = cv2.VideoCapture(str(source))
+    fps = capture.get(cv2.CAP_PROP_FPS) or 25.0
+    size = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    writer = cv2.VideoWriter(str(target), cv2.VideoWriter_fourcc(*"VP80"), fps, size)
+    for _ in range(int(fps * (seconds + 1))):
+        ok, frame = capture.read()
+        if not ok:
+            break
+        writer.write(frame)
+    writer.release()
+    capture.release()
+    return target
+
+
+def reference_track(frames) -> list[tuple[float, float, float, float]]:
+    """core.Tracker with the service's default config on every frame."""
+    from core import Tracker, TrackerConfig
+
+    tracker = Tracker(TrackerConfig())
+    boxes = [tuple(tracker.init(frames[0], FIRST_BOX).box)]
+    boxes += [tuple(tracker.update(frame).box) for frame in frames[1:]]
+    return boxes
+
+
+def centre(box) -> tuple[float, float]:
+    return box[0] + box[2] / 2, box[1] + box[3] / 2
+
+
+def frame_at(stamps: list[float], ts_ms: float) -> int:
+    """Index of the frame shown at media time ts_ms (the last one that started by then)."""
+    index = 0
+    for i, stamp in enumerate(stamps):
+        if stamp <= ts_ms + 1.0:
+            index = i
+    return index
+
+
+def draw_box(page, box) -> None:
+    """Drag from the box's top-left to its bottom-right corner over the canvas, like a user."""
+    rect = page.eval_on_selector("#view", "c => { const r = c.getBoundingClientRect(); "
+                                          "return {x: r.x, y: r.y, w: r.width, h: r.height, cw: c.width, ch: c.height}; }")
+    sx, sy = rect["w"] / rect["cw"], rect["h"] / rect["ch"]
+    x0, y0 = rect["x"] + box[0] * sx, rect["y"] + box[1] * sy
+    x1, y1 = rect["x"] + (box[0] + box[2]) * sx, rect["y"] + (box[1] + box[3]) * sy
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    page.mouse.move((x0 + x1) / 2, (y0 + y1) / 2, steps=4)
+    page.mouse.move(x1, y1, steps=4)
+    page.mouse.up()
+
+
+def load_video(page, path: Path) -> str:
+    page.set_input_files("#file-input", str(path))
+    page.wait_for_function("['select', 'error'].includes(window.trackerDemo.phase)", timeout=30_000)
+    return page.evaluate("window.trackerDemo.phase")
+
+
+def test_demo_page_tracks_a_video_live(service_url, tmp_path):
+    problems: list[str] = []
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1200, "height": 900})
+            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+            page.on("console", lambda msg: msg.type == "error" and problems.append(f"console: {msg.text}"))
+            page.on("response", lambda r: r.status >= 400 and problems.append(f"{r.status} for {r.url}"))
+            page.goto(service_url + "/")
+            assert "ASTABSCF" in page.title()
+            assert page.evaluate("window.trackerDemo.phase") == "empty"
+
+            video = VIDEO
+            if load_video(page, video) == "error":  # this Chromium cannot decode H.264
+                video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
+                assert load_video(page, video) == "select", "Chromium could not decode the WebM either"
+            size = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
+            assert size == [620, 370]
+
+            page.select_option("#speed", PLAYBACK_RATE)
+            draw_box(page, FIRST_BOX)
+            drawn = page.evaluate("window.trackerDemo.box")
+            assert drawn == pytest.approx(list(FIRST_BOX), abs=2.0)
+            assert page.is_enabled("#start-button")
+
+            page.click("#start-button")
+            page.wait_for_function("window.trackerDemo.phase === 'tracking'", timeout=30_000)
+            page.wait_for_function(
+                f"document.getElementById('video').currentTime >= {TRACK_SECONDS}"
+                " || window.trackerDemo.phase !== 'tracking'", timeout=90_000)
+            page.wait_for_timeout(300)  # let the frames in flight come back and be drawn
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "demo-page.png"), full_page=True)
+
+            readout = {name: page.text_content(f"#stat-{name}") for name in ("state", "confidence", "fps", "latency", "session")}
+            page.click("#stop-button")
+            demo = page.evaluate("({phase: window.trackerDemo.phase, results: window.trackerDemo.results,"
+                                 " errors: window.trackerDemo.errors, sessionId: window.trackerDemo.sessionId})")
+        finally:
+            browser.close()
+
+    assert not problems, problems
+    assert not demo["errors"], demo["errors"]
+    results = demo["results"]
+    assert demo["phase"] == "stopped" and demo["sessionId"]
+    assert results[0]["seq"] == 0 and results[0]["state"] == "initialized"
+    assert results[0]["box"] == pytest.approx(list(FIRST_BOX), abs=2.0)
+    assert len(results) >= 15, f"only {len(results)} results came back"
+    assert [r["seq"] for r in results] == sorted(r["seq"] for r in results)
+    assert all(r["state"] in STATES and 0.0 <= r["confidence"] <= 1.0 for r in results)
+    assert all(r["rttMs"] is not None and r["rttMs"] > 0 for r in results)
+
+    # The readouts show what came back.
+    assert readout["state"] in STATES and 0.0 <= float(readout["confidence"]) <= 1.0
+    assert float(readout["fps"]) > 0 and readout["latency"].endswith(" ms")
+    assert readout["session"] == demo["sessionId"]
+
+    # The boxes follow the person: compare with core.Tracker on the same video's frames.
+    stamps, frames = decoded_frames(video, TRACK_SECONDS)
+    reference = reference_track(frames)
+    errors = []
+    for r in results[1:]:
+        ref = reference[frame_at(stamps, r["tsMs"])]
+        (bx, by), (rx, ry) = centre(r["box"]), centre(ref)
+        errors.append(math.hypot(bx - rx, by - ry))
+    last = results[-1]
+    last_ref = reference[frame_at(stamps, last["tsMs"])]
+    moved_ref = centre(last_ref)[0] - centre(FIRST_BOX)[0]
+    moved_page = centre(last["box"])[0] - centre(FIRST_BOX)[0]
+    summary = (f"{len(results)} results, median centre error {statistics.median(errors):.1f} px, "
+               f"max {max(errors):.1f} px; person moved {moved_ref:.0f} px, page box {moved_page:.0f} px")
+    print(summary)
+    assert last["tsMs"] >= (TRACK_SECONDS - 1.5) * 1000, "tracking stopped early: " + summary
+    assert moved_ref > 60, "the reference says the person barely moved: " + summary
+    assert statistics.median(errors) < 20, summary
+    assert abs(moved_page - moved_ref) < 30, summary
+    assert shutil.disk_usage(ARTIFACTS) and (ARTIFACTS / "demo-page.png").stat().st_size > 10_000
