@@ -202,3 +202,50 @@ def test_stream_open_to_unknown_session_is_a_typed_error(service_url):
     with TrackerStream(service_url) as stream:
         with pytest.raises((SessionNotFoundError, SessionGoneError)):
             stream.attach("s_does_not_exist")
+
+
+def test_api_key_travels_on_rest_and_websocket(service_factory, jpeg_sequence):
+    from client import AuthError
+
+    seq = jpeg_sequence
+    url = service_factory({"TRACKER_REDIS_URL": "", "TRACKER_API_KEYS": "key-one,key-two"}).url
+    with TrackerClient(url) as anonymous:
+        with pytest.raises(AuthError) as refused:
+            anonymous.create_session(seq.frames[0], seq.first_box)
+        assert refused.value.status == 401 and refused.value.code == "unauthenticated"
+    with TrackerClient(url, api_key="key-one") as client:
+        client.create_session(seq.frames[0], seq.first_box)
+        assert client.track(seq.frames[1]).seq == 1
+        with TrackerClient(url, api_key="key-two") as other:
+            other.session.session_id = client.session_id
+            other.session.last_seq = 1
+            with pytest.raises(AuthError) as foreign:
+                other.info()
+            assert foreign.value.status == 403 and foreign.value.code == "forbidden"
+    with TrackerStream(url, api_key="key-two", mode="lossless") as stream:
+        assert stream.start(seq.frames[0], seq.first_box).state == "initialized"
+        assert stream.track(seq.frames[1]).seq == 1
+    with TrackerStream(url, api_key="wrong") as stream:
+        with pytest.raises(TrackerAPIError):
+            stream.start(seq.frames[0], seq.first_box)
+
+
+def test_recreates_after_redis_lost_the_session(service_factory, redis_url, redis_prefix, jpeg_sequence):
+    """The store forgets a session (Redis restarted or flushed): 404, and the client starts over
+    from its last box on the current frame."""
+    import redis
+
+    seq = jpeg_sequence
+    url = service_factory({"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": redis_prefix}).url
+    with TrackerClient(url) as client:
+        client.create_session(seq.frames[0], seq.first_box)
+        last = [client.track(f) for f in seq.frames[1:4]][-1]
+        store = redis.Redis.from_url(redis_url)
+        keys = list(store.scan_iter(match=f"{redis_prefix}:*"))
+        assert keys, "the session should live in Redis under the test prefix"
+        store.delete(*keys)
+        store.close()
+        result = client.track(seq.frames[4])
+        assert result.recreated and result.state == "initialized"
+        assert result.box == pytest.approx(last.box, abs=1e-3)
+        assert client.track(seq.frames[5]).seq == 1
