@@ -8,9 +8,8 @@ if [ -x /usr/bin/chromium ]; then
     exit 0
 fi
 if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
-    # Recommended packages stay out (no desktop bits); fonts are needed for readable screenshots.
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-        chromium fonts-liberation) >&2 \
+    # With its recommended packages, as verified with the test (fonts for readable screenshots).
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium fonts-liberation) >&2 \
         || echo "could not install chromium; the browser test will skip" >&2
 else
     echo "chromium missing at /usr/bin/chromium and apt-get unavailable (or not root); the browser test will skip" >&2
