@@ -13,6 +13,7 @@ import pytest
 from core.features import (HC_CHANNELS, colornames, extract_hc, fhog, gray_cells, hc_channel_count,
                            intensity_channels, is_grey_frame, sample_patch, warmup)
 from core.features.color import CN_TABLE, IC_TABLE
+from core.features.resize import resize_area
 
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SENS = slice(0, 18)
@@ -368,6 +369,19 @@ def test_resize_uses_area_when_shrinking_and_linear_when_enlarging():
     assert not np.array_equal(large, cv2.resize(reference, (200, 200), interpolation=cv2.INTER_AREA))
     grey = sample_patch(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), center, window, (50, 50))
     assert grey.shape == (50, 50) and grey.dtype == np.uint8
+
+
+def test_resize_area_is_bit_identical_to_opencv(rng):
+    cases = [((240, 240), (200, 200)), ((239, 241), (50, 50)), ((100, 100), (50, 50)),  # integer
+             ((90, 200), (90, 120)), ((7, 300), (3, 299)), ((1, 40), (1, 17)), ((64, 64), (64, 64)),
+             ((50, 40), (80, 20))]  # one side enlarging: OpenCV's own path
+    cases += [((int(h), int(w)), (int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))))
+              for h, w in rng.integers(2, 260, (40, 2))]
+    for i, ((h, w), (oh, ow)) in enumerate(cases):
+        shape = (h + 3, w + 5, 3) if i % 2 else (h + 3, w + 5)
+        image = rng.integers(0, 256, shape, dtype=np.uint8)[1:h + 1, 2:w + 2]  # a view, as sampled
+        expected = cv2.resize(image, (ow, oh), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(resize_area(image, (oh, ow)), expected, err_msg=f"{(h, w)} -> {(oh, ow)}")
 
 
 def test_tiny_window_is_at_least_one_pixel(rng):

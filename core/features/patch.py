@@ -12,6 +12,8 @@ import math
 import cv2
 import numpy as np
 
+from .resize import resize_area
+
 
 def window_origin(center: float, size: int) -> int:
     """0-based index of the first row (or column) of a window of `size` pixels centred at `center`.
@@ -59,5 +61,6 @@ def sample_patch(frame: np.ndarray, center_yx: tuple[float, float], window_hw: t
         return window.copy()  # never hand out a view into the caller's frame
     # Square windows scale both sides alike; for the general case decide by area, which is what
     # "shrinking" means for the anti-aliasing INTER_AREA provides.
-    interp = cv2.INTER_AREA if oh * ow < wh * ww else cv2.INTER_LINEAR
-    return cv2.resize(window, (ow, oh), interpolation=interp)
+    if oh * ow < wh * ww:
+        return resize_area(window, (oh, ow))  # = cv2.resize INTER_AREA, faster
+    return cv2.resize(window, (ow, oh), interpolation=cv2.INTER_LINEAR)
