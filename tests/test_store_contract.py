@@ -141,3 +141,21 @@ async def test_redis_down_is_state_store_unavailable():
         assert err.value.code == "state_store_unavailable" and err.value.status == 503
     finally:
         await store.close()
+
+
+async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, redis_prefix):
+    """Each replica caches the state it last saw by version; after the other replica commits,
+    a read must return the new state, not the cached one."""
+    a, b = RedisStore(redis_url, prefix=redis_prefix), RedisStore(redis_url, prefix=redis_prefix)
+    try:
+        await _create(a)
+        for i, (writer, reader) in enumerate([(a, b), (b, a), (a, a), (b, b), (a, b)], start=1):
+            rec = await writer.read("s1")
+            token = await writer.acquire("s1", 2000)
+            await writer.commit("s1", token=token, ver=rec.ver, seq=i, state=f"v{i}".encode(),
+                                last={"seq": i}, ttl_ms=TTL_MS)
+            got = await reader.read("s1")
+            assert (got.ver, got.state, got.seq) == (i + 1, f"v{i}".encode(), i)
+    finally:
+        await a.close()
+        await b.close()

@@ -10,12 +10,17 @@ Keys (hash-tagged on the session id so the per-session Lua scripts stay in one c
 The commit is a Lua compare-and-set on the lease token and `ver` (the fencing token), which also
 slides the TTL of every key. Connection errors become 503 state_store_unavailable; the client is
 configured with retries, timeouts and health checks so it reconnects by itself after a restart.
+
+Each replica keeps the last state blob it saw per session, keyed by `ver`: a read then fetches
+the blob only when another replica has committed since (SERVICE.md §3.3, "local cache validated by
+version"); with session affinity most reads move a few hundred bytes instead of the whole state.
 """
 from __future__ import annotations
 
 import json
 import secrets
 import time
+from collections import OrderedDict
 
 import redis.asyncio as aioredis
 from redis.asyncio.retry import Retry
@@ -61,6 +66,16 @@ redis.call('DEL', KEYS[2])
 return new_ver
 """
 
+# KEYS: s, known   ARGV: version of the state blob the caller already holds ('' = none).
+# One round trip; the (large) state blob only travels when the caller's copy is out of date.
+_READ = """
+local f = redis.call('HMGET', KEYS[1], 'ver', 'seq', 'meta', 'last', 'processed', 'dropped')
+if not f[1] then return {false, redis.call('GET', KEYS[2])} end
+local state = false
+if f[1] ~= ARGV[1] then state = redis.call('HGET', KEYS[1], 'state') end
+return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', KEYS[1]), state}
+"""
+
 # KEYS: lock   ARGV: token
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
@@ -86,8 +101,12 @@ class RedisStore:
 
     def __init__(self, url: str, *, prefix: str = "trk", socket_timeout_s: float = 2.0,
                  connect_timeout_s: float = 1.0, health_check_interval_s: float = 5.0,
-                 tombstone_grace_ms: int = TOMBSTONE_GRACE_MS):
+                 tombstone_grace_ms: int = TOMBSTONE_GRACE_MS, state_cache_entries: int = 256):
         self.prefix = prefix
+        # sid -> (ver, state) this replica wrote or read last. `ver` names one immutable state,
+        # so a hit is exact; a miss (another replica committed since) just fetches the blob.
+        self._cache: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
+        self._cache_entries = state_cache_entries
         self._grace_ms = tombstone_grace_ms
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
@@ -101,6 +120,7 @@ class RedisStore:
         )
         self._create = self.redis.register_script(_CREATE)
         self._commit = self.redis.register_script(_COMMIT)
+        self._read = self.redis.register_script(_READ)
         self._release = self.redis.register_script(_RELEASE)
         self._delete = self.redis.register_script(_DELETE)
 
@@ -133,6 +153,7 @@ class RedisStore:
         if not ok:
             raise ServiceError("too_many_sessions", f"{max_sessions} sessions are open",
                                retry_after_s=max(1.0, ttl_ms / 1000))
+        self._remember(sid, 1, bytes(state))
         return SessionRecord(session_id=sid, ver=1, seq=seq, meta=meta, state=bytes(state),
                              last=last, processed=1, dropped=0, expires_at_ms=now + ttl_ms)
 
@@ -146,22 +167,35 @@ class RedisStore:
         _s, lock, _known = self._keys(sid)
         await self._call(self._release(keys=[lock], args=[token]))
 
+    def _remember(self, sid: str, ver: int, state: bytes) -> None:
+        if self._cache_entries <= 0:
+            return
+        self._cache[sid] = (ver, state)
+        self._cache.move_to_end(sid)
+        while len(self._cache) > self._cache_entries:
+            self._cache.popitem(last=False)
+
     async def read(self, sid):
         s, _lock, known = self._keys(sid)
-        async with self.redis.pipeline(transaction=False) as pipe:
-            pipe.hmget(s, "ver", "seq", "meta", "state", "last", "processed", "dropped")
-            pipe.pttl(s)
-            pipe.get(known)
-            (ver, seq, meta, state, last, processed, dropped), pttl, marker = \
-                await self._call(pipe.execute())
-        if ver is None:
+        cached = self._cache.get(sid)
+        reply = await self._call(self._read(keys=[s, known],
+                                            args=[str(cached[0]) if cached else ""]))
+        if not reply[0]:
+            self._cache.pop(sid, None)
+            marker = reply[1]
             if marker == b"deleted":
                 raise expired_error(sid, "deleted")
             if marker == b"created":
                 raise expired_error(sid, "expired")
             raise not_found_error(sid)
+        ver, seq, meta, last, processed, dropped, pttl, state = reply
+        ver = int(ver)
+        if state is None:  # our cached copy is the current version
+            state = cached[1]
+        else:
+            self._remember(sid, ver, state)
         return SessionRecord(
-            session_id=sid, ver=int(ver), seq=int(seq), meta=json.loads(meta), state=state,
+            session_id=sid, ver=ver, seq=int(seq), meta=json.loads(meta), state=state,
             last=json.loads(last) if last else None, processed=int(processed or 0),
             dropped=int(dropped or 0), expires_at_ms=_now_ms() + max(int(pttl), 0))
 
@@ -181,10 +215,12 @@ class RedisStore:
         if result == -3:
             raise ServiceError("session_busy", "session changed during this frame; discarded",
                                session_id=sid)
+        self._remember(sid, int(result), bytes(state))
         return int(result)
 
     async def delete(self, sid):
         s, lock, known = self._keys(sid)
+        self._cache.pop(sid, None)
         removed = await self._call(self._delete(keys=[s, lock, known, self._index],
                                                 args=[sid, self._grace_ms]))
         if not removed:
