@@ -265,16 +265,27 @@ def _location_for(tree: list, path: str):
     return max(matching, key=lambda pb: len(pb[0]))[1] if matching else None
 
 
-def _headers(block: list) -> dict[str, str]:
+def _own_headers(block: list) -> dict[str, str]:
     return {args[0].lower(): args[1] for d, args, _ in block if d == "proxy_set_header"}
+
+
+def _headers(tree: list, block: list) -> dict[str, str]:
+    """The headers nginx sends for a location: its own proxy_set_header list if it has one, else
+    the server's (nginx inherits the list only when the inner level defines none)."""
+    own = _own_headers(block)
+    if own:
+        return own
+    servers = [children for d, _, children in _find(tree, "server") if children]
+    return _own_headers(servers[0]) if servers else {}
 
 
 @pytest.mark.parametrize("path", ["/v1/stream", "/v1/sessions/s_1f3a9c/stream"])
 def test_nginx_upgrades_websocket_paths(nginx_tree, path):
     block = _location_for(nginx_tree, path)
     assert block is not None, f"no location serves {path}"
-    headers = _headers(block)
+    headers = _headers(nginx_tree, block)
     assert headers.get("upgrade") == "$http_upgrade"
+    assert headers.get("host") == "$host" and "x-forwarded-for" in headers
     connection = headers.get("connection", "")
     if connection.startswith("$"):
         maps = [children for _, args, children in _find(nginx_tree, "map") if args[1] == connection]
@@ -289,7 +300,9 @@ def test_nginx_upgrades_websocket_paths(nginx_tree, path):
 def test_nginx_rest_paths_are_proxied_without_upgrade(nginx_tree):
     block = _location_for(nginx_tree, "/v1/sessions/s_1/frames")
     assert block is not None and any(d == "proxy_pass" for d, _, _ in block)
-    assert "upgrade" not in _headers(block)
+    headers = _headers(nginx_tree, block)
+    assert "upgrade" not in headers and headers.get("host") == "$host"
+    assert headers.get("connection") == "", "REST keeps upstream keep-alive (Connection cleared)"
 
 
 def test_nginx_body_limit_is_the_service_image_cap(nginx_tree):
