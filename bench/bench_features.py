@@ -1,0 +1,119 @@
+"""Benchmark of the hand-crafted feature layer (core.features), single thread.
+
+Prints the median (and 90th percentile) milliseconds per call of each feature function on real
+200x200 patches cut around the ground-truth target of a shared sequence, plus the cost of one
+tracker frame's worth of extraction (5 scales of sample_patch + HOG + CN).
+
+    .venv/bin/python bench/bench_features.py [--sequence Couple] [--repeats 300] [--cell 4]
+
+Targets (issue 2): fhog <= 0.5 ms, colornames <= 0.3 ms, sample_patch <= 0.2 ms.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before numpy / cv2 load their thread pools
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from core.features import (colornames, extract_hc, fhog, gray_cells, intensity_channels,  # noqa: E402
+                           is_grey_frame, sample_patch, warmup)
+
+DATA_DIR = REPO.parent / "shared" / "data"
+PATCH = 200
+TARGETS_MS = {"fhog colour": 0.5, "colornames": 0.3, "sample_patch shrink": 0.2,
+              "sample_patch enlarge": 0.2}
+
+
+def load_patches(sequence: str, n_frames: int):
+    """Frames of `sequence` and 0-based target centres from its ground truth."""
+    seq_dir = DATA_DIR / "sequences" / sequence
+    frames = sorted((seq_dir / "img").glob("*.jpg"))[:n_frames]
+    boxes = np.loadtxt(seq_dir / "groundtruth_rect.txt", delimiter=",")[:len(frames)]
+    images = [cv2.imread(str(f), cv2.IMREAD_COLOR) for f in frames]
+    centres = [(y - 1 + h // 2, x - 1 + w // 2) for x, y, w, h in boxes]  # §1.2, 0-based
+    return images, centres
+
+
+def time_calls(fn, inputs, repeats: int) -> np.ndarray:
+    """Milliseconds of each call, cycling through the inputs."""
+    times = np.empty(repeats)
+    for i in range(repeats):
+        arg = inputs[i % len(inputs)]
+        t0 = time.perf_counter()
+        fn(arg)
+        times[i] = (time.perf_counter() - t0) * 1e3
+    return times
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sequence", default="Couple")
+    parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--frames", type=int, default=20, help="frames to cut patches from")
+    parser.add_argument("--cell", type=int, default=4)
+    parser.add_argument("--json", type=Path, help="also write the numbers here")
+    args = parser.parse_args()
+    if not (DATA_DIR / "sequences" / args.sequence).is_dir():
+        print(f"shared data not found at {DATA_DIR / 'sequences' / args.sequence}", file=sys.stderr)
+        return 2
+    cv2.setNumThreads(1)
+    warmup()
+
+    images, centres = load_patches(args.sequence, args.frames)
+    shrink = [(im, c) for im, c in zip(images, centres)]
+    colour = [sample_patch(im, c, (240, 240), (PATCH, PATCH)) for im, c in shrink]
+    grey = [cv2.cvtColor(p, cv2.COLOR_BGR2GRAY) for p in colour]
+    cell = args.cell
+    scales = [1.01 ** k for k in (-2, -1, 0, 1, 2)]
+
+    def one_frame(arg):  # what the tracker does per frame with HOG+CN at 5 scales
+        im, c = arg
+        for s in scales:
+            side = round(240 * s)
+            extract_hc(sample_patch(im, c, (side, side), (PATCH, PATCH)), cell, ("hog", "cn"))
+
+    cases = [
+        ("sample_patch shrink", lambda a: sample_patch(a[0], a[1], (240, 240), (PATCH, PATCH)), shrink),
+        ("sample_patch enlarge", lambda a: sample_patch(a[0], a[1], (160, 160), (PATCH, PATCH)), shrink),
+        ("fhog colour", lambda p: fhog(p, cell), colour),
+        ("fhog grey", lambda p: fhog(p, cell), grey),
+        ("colornames", lambda p: colornames(p, cell), colour),
+        ("intensity_channels", lambda p: intensity_channels(p, cell), grey),
+        ("gray_cells", lambda p: gray_cells(p, cell), grey),
+        ("extract_hc hog+cn", lambda p: extract_hc(p, cell, ("hog", "cn")), colour),
+        ("is_grey_frame", is_grey_frame, images),
+        ("frame: 5 scales hog+cn", one_frame, shrink),
+    ]
+    h, w = images[0].shape[:2]
+    print(f"core.features on {args.sequence} ({w}x{h} frames, {len(images)} of them), "
+          f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each")
+    print(f"python {platform.python_version()}, {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+    print(f"{'function':26s} {'median ms':>10s} {'p90 ms':>8s} {'target':>8s}")
+    results = {}
+    for name, fn, inputs in cases:
+        times = time_calls(fn, inputs, args.repeats)
+        med, p90 = float(np.median(times)), float(np.percentile(times, 90))
+        results[name] = {"median_ms": med, "p90_ms": p90}
+        target = TARGETS_MS.get(name)
+        verdict = "" if target is None else (f"<= {target}" + ("" if med <= target else "  MISSED"))
+        print(f"{name:26s} {med:10.3f} {p90:8.3f} {verdict:>8s}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
