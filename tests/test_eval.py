@@ -299,3 +299,23 @@ def test_cli_rejects_unusable_preset_and_unknown_sequence(tmp_path):
         done = _run_cli("--sequences", str(SEQUENCES), "--peer", "cv-KCF", "--sequence", "Nope", "--out", str(tmp_path / "o"))
         assert done.returncode == 2 and "Nope" in done.stderr
     assert not (tmp_path / "o" / "report.json").exists()
+
+
+@needs_shared_data
+def test_our_preset_through_the_harness_adapter():
+    # The adapter is ours; the tracker behind it belongs to the core, so skip (saying why) until
+    # `from core import Tracker, TrackerConfig` works.
+    from core.eval.ours import PresetUnavailableError, check_preset
+    from core.eval.runner import TrackerSpec, run_on_sequence
+
+    try:
+        check_preset("baseline")
+    except PresetUnavailableError as exc:
+        pytest.skip(str(exc))
+    sequence = otb.load_sequence(SEQUENCES, "Couple", max_frames=12)
+    run = run_on_sequence(TrackerSpec("preset", "baseline"), sequence, otb.decode_frames(sequence))
+    assert run.boxes.shape == (12, 4) and np.all(np.isfinite(run.boxes))
+    np.testing.assert_allclose(run.boxes[0], sequence.groundtruth[0])  # 1-based in, 1-based out
+    assert run.seconds > 0 and sum(run.stats["states"].values()) == 11  # one state per update
+    # Twelve easy frames of Couple: a working tracker stays on the target.
+    assert run.scores.dp > 0.5

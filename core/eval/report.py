@@ -119,7 +119,15 @@ def build_report(
                 "cpu_fps_total": summary.cpu_fps_total,
                 "frames": summary.frames,
                 "seconds": summary.seconds,
-                "attributes": {g: s.to_dict() for g, s in summary.groups.items() if g != ALL_SEQUENCES},
+                "attributes": {
+                    g: {
+                        **s.to_dict(),
+                        "fps_median": summary.group_fps[g][0],
+                        "cpu_fps_median": summary.group_fps[g][1],
+                    }
+                    for g, s in summary.groups.items()
+                    if g != ALL_SEQUENCES
+                },
                 "sequences": {run.sequence: _run_record(run) for run in runs[summary.name]},
             }
             for summary in summaries

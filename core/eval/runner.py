@@ -158,6 +158,7 @@ class TrackerSummary:
 
     name: str
     groups: dict[str, Scores]  # ALL_SEQUENCES and each attribute -> averaged curves
+    group_fps: dict[str, tuple[float, float]]  # group -> median per-sequence (wall, CPU-time) FPS
     fps_median: float  # median over sequences of per-sequence FPS
     fps_total: float  # all frames / all seconds
     cpu_fps_median: float  # the same two over process CPU time
@@ -170,16 +171,21 @@ def summarise(runs: list[SequenceRun], attributes: dict[str, list[str]]) -> Trac
     """Average a tracker's per-sequence curves overall and per attribute."""
     if not runs:
         raise ValueError("no runs to summarise")
-    groups = {ALL_SEQUENCES: average_scores([r.scores for r in runs])}
+    members_of = {ALL_SEQUENCES: runs}
     for attribute in sorted({a for r in runs for a in attributes.get(r.sequence, [])}):
-        members = [r.scores for r in runs if attribute in attributes.get(r.sequence, [])]
-        groups[attribute] = average_scores(members)
+        members_of[attribute] = [r for r in runs if attribute in attributes.get(r.sequence, [])]
+    groups = {g: average_scores([r.scores for r in members]) for g, members in members_of.items()}
+    group_fps = {
+        g: (float(statistics.median(r.fps for r in members)), float(statistics.median(r.cpu_fps for r in members)))
+        for g, members in members_of.items()
+    }
     frames = sum(r.frames for r in runs)
     seconds = sum(r.seconds for r in runs)
     cpu_seconds = sum(r.cpu_seconds for r in runs)
     return TrackerSummary(
         name=runs[0].tracker,
         groups=groups,
+        group_fps=group_fps,
         fps_median=float(statistics.median(r.fps for r in runs)),
         fps_total=frames / seconds if seconds > 0 else float("inf"),
         cpu_fps_median=float(statistics.median(r.cpu_fps for r in runs)),
