@@ -40,6 +40,7 @@ class WorkerPool:
         self._rebuild_lock = asyncio.Lock()
         self.inflight = 0
         self.restarts = 0
+        self._rebuilding: asyncio.Task | None = None  # held so the task is not collected
 
     @property
     def alive(self) -> bool:
@@ -96,7 +97,7 @@ class WorkerPool:
             future = asyncio.get_running_loop().run_in_executor(executor, fn, *args)
             return await asyncio.wait_for(future, self.step_timeout_s)
         except BrokenProcessPool:
-            asyncio.get_running_loop().create_task(self._rebuild(generation))
+            self._rebuilding = asyncio.get_running_loop().create_task(self._rebuild(generation))
             raise ServiceError("overloaded", "a worker process died; the pool is being rebuilt",
                                retry_after_s=1) from None
         except asyncio.TimeoutError:
