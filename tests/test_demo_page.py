@@ -5,7 +5,6 @@ with core.Tracker run on the same frames. A screenshot is kept under test-artifa
 from __future__ import annotations
 
 import math
-import shutil
 import statistics
 from pathlib import Path
 
@@ -190,4 +189,4 @@ def test_demo_page_tracks_a_video_live(service_url, tmp_path):
     assert moved_ref > 60, "the reference says the person barely moved: " + summary
     assert statistics.median(errors) < 20, summary
     assert abs(moved_page - moved_ref) < 30, summary
-    assert shutil.disk_usage(ARTIFACTS) and (ARTIFACTS / "demo-page.png").stat().st_size > 10_000
+    assert (ARTIFACTS / "demo-page.png").stat().st_size > 10_000

@@ -328,3 +328,72 @@ def test_nginx_t_accepts_the_config(tmp_path):
     done = subprocess.run(["nginx", "-t", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path)],
                           capture_output=True, text=True, timeout=30)
     assert done.returncode == 0, done.stderr
+
+
+@pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead")
+def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(tmp_path, service_factory, redis_url,
+                                                                   redis_prefix, jpeg_sequence):
+    """Our nginx.conf in front of two real replicas sharing Redis, as compose runs them. Only the
+    upstream addresses and the listen port differ from the shipped file."""
+    import time
+
+    import httpx
+
+    from client import PayloadTooLargeError, TrackerClient, TrackerStream
+
+    env = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": redis_prefix}
+    replicas = [service_factory(env), service_factory(env)]
+    with __import__("socket").socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    servers = "\n".join(f"        server 127.0.0.1:{r.port};" for r in replicas)
+    conf = NGINX_CONF.read_text().replace("        server api:8000;", servers)
+    conf = conf.replace("listen 80;", f"listen 127.0.0.1:{port};")
+    (tmp_path / "nginx.conf").write_text(conf)
+    proxy = subprocess.Popen(["nginx", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path),
+                              "-g", f"daemon off; pid {tmp_path / 'nginx.pid'};"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        seq = jpeg_sequence
+        with TrackerClient(url) as client:  # round-robin: consecutive frames hit both replicas
+            client.create_session(seq.frames[0], seq.first_box)
+            results = [client.track(f) for f in seq.frames[1:8]]
+            assert [r.seq for r in results] == list(range(1, 8)) and not any(r.recreated for r in results)
+            with pytest.raises(PayloadTooLargeError) as too_big:
+                client.track(b"\xff\xd8" + b"\x00" * int(service_default("max_image_bytes")))
+            assert too_big.value.code == "payload_too_large"
+        with TrackerStream(url, mode="lossless") as stream:
+            assert stream.start(seq.frames[0], seq.first_box).state == "initialized"
+            assert [stream.track(f).seq for f in seq.frames[1:4]] == [1, 2, 3]
+            session_id = stream.session_id
+        with TrackerStream(url, mode="lossless") as stream:
+            stream.attach(session_id, last_box=seq.first_box)
+            assert stream.track(seq.frames[4]).seq == 4
+        page = httpx.get(url + "/")
+        assert page.status_code == 200 and "demo.js" in page.text
+        processed = [_metric_total(httpx.get(r.url + "/metrics").text, "tracker_frames_processed_total")
+                     for r in replicas]
+        assert all(n > 0 for n in processed), f"nginx should spread frames over both replicas: {processed}"
+    finally:
+        proxy.terminate()
+        _, errors = proxy.communicate(timeout=10)
+    assert proxy.returncode == 0, errors.decode(errors="replace")[-2000:]
+
+
+def _metric_total(text: str, name: str) -> float:
+    """Sum of a Prometheus counter over all its label sets."""
+    total = 0.0
+    for line in text.splitlines():
+        if line.startswith(name) and not line.startswith("#"):
+            metric, _, value = line.rpartition(" ")
+            if metric == name or metric.startswith(name + "{"):
+                total += float(value)
+    return total
