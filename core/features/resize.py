@@ -72,10 +72,17 @@ def _combine_rows(src_rows, start, count, weight, out_rows):
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def _round_to_uint8(values, out):
-    """saturate_cast<uchar>: round half to even, clamp to 0..255."""
-    for j in range(values.size):
-        out[j] = np.uint8(min(max(np.rint(values[j]), 0.0), 255.0))
+def _combine_rows_to_uint8(src_rows, start, count, weight, out_rows):
+    """_combine_rows, then saturate_cast<uchar> (round half to even, clamp to 0..255), one output
+    row at a time so the float row stays in cache."""
+    n = src_rows.shape[1]
+    acc = np.empty((1, n), np.float32)
+    for d in range(out_rows.shape[0]):
+        _combine_rows(src_rows, start[d:d + 1], count[d:d + 1], weight[d:d + 1], acc)
+        row = acc[0]
+        out = out_rows[d]
+        for j in range(n):
+            out[j] = np.uint8(min(max(np.rint(row[j]), 0.0), 255.0))
 
 
 def _is_integer_factor(src: int, dst: int) -> bool:
@@ -99,8 +106,6 @@ def resize_area(image: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     horiz_t = np.empty((ow, H * C), np.float32)
     _combine_rows(transposed.reshape(W, H * C), xs, xn, xw, horiz_t)
     horiz = cv2.transpose(horiz_t.reshape(ow, H, C) if C > 1 else horiz_t)  # (H, ow[, C])
-    acc = np.empty((oh, ow * C), np.float32)
-    _combine_rows(horiz.reshape(H, ow * C), ys, yn, yw, acc)
     out = np.empty((oh, ow, C) if image.ndim == 3 else (oh, ow), np.uint8)
-    _round_to_uint8(acc.reshape(-1), out.reshape(-1))
+    _combine_rows_to_uint8(horiz.reshape(H, ow * C), ys, yn, yw, out.reshape(oh, ow * C))
     return out
