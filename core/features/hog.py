@@ -76,23 +76,28 @@ def _row_differences(row, up, dn, ry, C, dx, dy):
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def _strongest_of_3(dx3, dy3, gx, gy):
-    """Per pixel, the (dx, dy) of the channel with the largest squared magnitude. Channels are
-    visited in the order 2, 1, 0 (R, G, B of a BGR frame) and a later one must be strictly larger,
-    so ties go to R, then G, as `fhog` does on MATLAB's RGB images."""
-    for x in range(gx.size):
-        bx = dx3[x, 2]
-        by = dy3[x, 2]
+def _strongest_of_3(dx, dy, gx, gy):
+    """Per pixel, the (dx, dy) of the channel with the largest squared magnitude, from the
+    interleaved differences of a 3-channel row. Channels are visited in the order 2, 1, 0 (R, G,
+    B of a BGR frame) and a later one must be strictly larger, so ties go to R, then G, as `fhog`
+    does on MATLAB's RGB images. (Unsigned flat indices let LLVM see the stride-3 pattern.)"""
+    three = np.uint64(3)
+    one = np.uint64(1)
+    two = np.uint64(2)
+    for x in range(np.uint64(gx.size)):
+        j = x * three
+        bx = dx[j + two]
+        by = dy[j + two]
         best = bx * bx + by * by
-        cx = dx3[x, 1]
-        cy = dy3[x, 1]
+        cx = dx[j + one]
+        cy = dy[j + one]
         m = cx * cx + cy * cy
         take = m > best
         best = m if take else best
         bx = cx if take else bx
         by = cy if take else by
-        cx = dx3[x, 0]
-        cy = dy3[x, 0]
+        cx = dx[j]
+        cy = dy[j]
         m = cx * cx + cy * cy
         take = m > best
         gx[x] = cx if take else bx
@@ -170,7 +175,7 @@ def _orientation_histograms(img, cell):
         ry = np.float32(0.5) if y_dn - y_up == 2 else np.float32(1.0)
         _row_differences(rows[y], rows[y_up], rows[y_dn], ry, C, dx, dy)
         if C == 3:
-            _strongest_of_3(dx.reshape(W, 3), dy.reshape(W, 3), gx, gy)
+            _strongest_of_3(dx, dy, gx, gy)
             _magnitudes_and_bins(gx[:w0], gy[:w0], mag, bins)
         else:
             _magnitudes_and_bins(dx[:w0], dy[:w0], mag, bins)
