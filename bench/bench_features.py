@@ -1,6 +1,7 @@
 """Benchmark of the hand-crafted feature layer (core.features), single thread.
 
-Prints the median (and 90th percentile) milliseconds per call of each feature function on real
+Prints the median (and 90th percentile) wall-clock milliseconds, and the median thread-CPU
+milliseconds, per call of each feature function on real
 200x200 patches cut around the ground-truth target of a shared sequence, plus the cost of one
 tracker frame's worth of extraction (5 scales of sample_patch + HOG + CN).
 
@@ -46,15 +47,19 @@ def load_patches(sequence: str, n_frames: int):
     return images, centres
 
 
-def time_calls(fn, inputs, repeats: int) -> np.ndarray:
-    """Milliseconds of each call, cycling through the inputs."""
-    times = np.empty(repeats)
+def time_calls(fn, inputs, repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """Wall-clock and thread-CPU milliseconds of each call, cycling through the inputs. On a
+    shared machine the CPU time leaves out the time the thread waited for a core."""
+    wall = np.empty(repeats)
+    cpu = np.empty(repeats)
     for i in range(repeats):
         arg = inputs[i % len(inputs)]
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         fn(arg)
-        times[i] = (time.perf_counter() - t0) * 1e3
-    return times
+        wall[i] = (time.perf_counter() - t0) * 1e3
+        cpu[i] = (time.thread_time() - c0) * 1e3
+    return wall, cpu
 
 
 def main() -> int:
@@ -101,15 +106,16 @@ def main() -> int:
           f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each")
     print(f"python {platform.python_version()}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'function':26s} {'median ms':>10s} {'p90 ms':>8s} {'target':>8s}")
+    print(f"{'function':26s} {'median ms':>10s} {'p90 ms':>8s} {'cpu median':>11s}  target")
     results = {}
     for name, fn, inputs in cases:
-        times = time_calls(fn, inputs, args.repeats)
-        med, p90 = float(np.median(times)), float(np.percentile(times, 90))
-        results[name] = {"median_ms": med, "p90_ms": p90}
+        wall, cpu = time_calls(fn, inputs, args.repeats)
+        med, p90, cpu_med = (float(np.median(wall)), float(np.percentile(wall, 90)),
+                             float(np.median(cpu)))
+        results[name] = {"median_ms": med, "p90_ms": p90, "cpu_median_ms": cpu_med}
         target = TARGETS_MS.get(name)
         verdict = "" if target is None else (f"<= {target}" + ("" if med <= target else "  MISSED"))
-        print(f"{name:26s} {med:10.3f} {p90:8.3f} {verdict:>8s}")
+        print(f"{name:26s} {med:10.3f} {p90:8.3f} {cpu_med:11.3f}  {verdict}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0

@@ -61,6 +61,9 @@ def warmup() -> None:
     compile cost at start rather than on its first frame."""
     rng = np.random.default_rng(0)
     colour = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    for frame in (colour, colour[:, :, 1].copy()):
+        sample_patch(frame, (8.0, 8.0), (15, 15), (12, 12))  # non-integer shrink: resize kernels
+        sample_patch(frame, (8.0, 8.0), (6, 6), (12, 12))
     extract_hc(colour, 4, ("hog", "cn", "gray", "ic"))
     extract_hc(colour[:, :, 1].copy(), 4, ("hog", "gray", "ic"))
     fhog(colour.astype(np.float32), 4)
