@@ -112,47 +112,62 @@ def load_video(page, path: Path) -> str:
     return page.evaluate("window.trackerDemo.phase")
 
 
-def test_demo_page_tracks_a_video_live(service_url, tmp_path):
-    problems: list[str] = []
+@pytest.fixture(scope="module")
+def browser():
+    # The fake media flags give getUserMedia a synthetic camera (for the webcam test) and no
+    # permission prompt; they change nothing for file playback.
     with sync_api.sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1200, "height": 900})
-            page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
-            page.on("console", lambda msg: msg.type == "error" and problems.append(f"console: {msg.text}"))
-            page.on("response", lambda r: r.status >= 400 and problems.append(f"{r.status} for {r.url}"))
-            page.goto(service_url + "/")
-            assert "ASTABSCF" in page.title()
-            assert page.evaluate("window.trackerDemo.phase") == "empty"
+        chromium = playwright.chromium.launch(
+            executable_path=str(CHROMIUM),
+            args=CHROMIUM_ARGS + ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream"])
+        yield chromium
+        chromium.close()
 
-            video = VIDEO
-            if load_video(page, video) == "error":  # this Chromium cannot decode H.264
-                video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
-                assert load_video(page, video) == "select", "Chromium could not decode the WebM either"
-            size = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
-            assert size == [620, 370]
 
-            page.select_option("#speed", PLAYBACK_RATE)
-            draw_box(page, FIRST_BOX)
-            drawn = page.evaluate("window.trackerDemo.box")
-            assert drawn == pytest.approx(list(FIRST_BOX), abs=2.0)
-            assert page.is_enabled("#start-button")
+def open_page(browser, url: str, problems: list[str]):
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+    page.on("console", lambda msg: msg.type == "error" and problems.append(f"console: {msg.text}"))
+    page.on("response", lambda r: r.status >= 400 and problems.append(f"{r.status} for {r.url}"))
+    page.goto(url + "/")
+    return page
 
-            page.click("#start-button")
-            page.wait_for_function("window.trackerDemo.phase === 'tracking'", timeout=30_000)
-            page.wait_for_function(
-                f"document.getElementById('video').currentTime >= {TRACK_SECONDS}"
-                " || window.trackerDemo.phase !== 'tracking'", timeout=90_000)
-            page.wait_for_timeout(300)  # let the frames in flight come back and be drawn
-            ARTIFACTS.mkdir(exist_ok=True)
-            page.screenshot(path=str(ARTIFACTS / "demo-page.png"), full_page=True)
 
-            readout = {name: page.text_content(f"#stat-{name}") for name in ("state", "confidence", "fps", "latency", "session")}
-            page.click("#stop-button")
-            demo = page.evaluate("({phase: window.trackerDemo.phase, results: window.trackerDemo.results,"
-                                 " errors: window.trackerDemo.errors, sessionId: window.trackerDemo.sessionId})")
-        finally:
-            browser.close()
+def test_demo_page_tracks_a_video_live(browser, service_url, tmp_path):
+    problems: list[str] = []
+    page = open_page(browser, service_url, problems)
+    try:
+        assert "ASTABSCF" in page.title()
+        assert page.evaluate("window.trackerDemo.phase") == "empty"
+
+        video = VIDEO
+        if load_video(page, video) == "error":  # this Chromium cannot decode H.264
+            video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
+            assert load_video(page, video) == "select", "Chromium could not decode the WebM either"
+        size = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
+        assert size == [620, 370]
+
+        page.select_option("#speed", PLAYBACK_RATE)
+        draw_box(page, FIRST_BOX)
+        drawn = page.evaluate("window.trackerDemo.box")
+        assert drawn == pytest.approx(list(FIRST_BOX), abs=2.0)
+        assert page.is_enabled("#start-button")
+
+        page.click("#start-button")
+        page.wait_for_function("window.trackerDemo.phase === 'tracking'", timeout=30_000)
+        page.wait_for_function(
+            f"document.getElementById('video').currentTime >= {TRACK_SECONDS}"
+            " || window.trackerDemo.phase !== 'tracking'", timeout=90_000)
+        page.wait_for_timeout(300)  # let the frames in flight come back and be drawn
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "demo-page.png"), full_page=True)
+
+        readout = {name: page.text_content(f"#stat-{name}") for name in ("state", "confidence", "fps", "latency", "session")}
+        page.click("#stop-button")
+        demo = page.evaluate("({phase: window.trackerDemo.phase, results: window.trackerDemo.results,"
+                             " errors: window.trackerDemo.errors, sessionId: window.trackerDemo.sessionId})")
+    finally:
+        page.close()
 
     assert not problems, problems
     assert not demo["errors"], demo["errors"]
@@ -190,3 +205,46 @@ def test_demo_page_tracks_a_video_live(service_url, tmp_path):
     assert statistics.median(errors) < 20, summary
     assert abs(moved_page - moved_ref) < 30, summary
     assert (ARTIFACTS / "demo-page.png").stat().st_size > 10_000
+
+
+def test_demo_page_runs_a_short_clip_to_its_end(browser, service_url, tmp_path):
+    """The `ended` path: the page finishes by itself and closes the stream."""
+    problems: list[str] = []
+    clip = transcode_to_webm(VIDEO, tmp_path / "clip.webm", 1.0)
+    page = open_page(browser, service_url, problems)
+    try:
+        assert load_video(page, clip) == "select"
+        draw_box(page, FIRST_BOX)
+        page.click("#start-button")
+        page.wait_for_function("window.trackerDemo.phase === 'finished'", timeout=60_000)
+        page.wait_for_function("window.trackerDemo.ws === null", timeout=10_000)
+        demo = page.evaluate("({results: window.trackerDemo.results, hint: document.getElementById('hint').textContent})")
+    finally:
+        page.close()
+    assert not problems, problems
+    assert len(demo["results"]) >= 3 and demo["hint"].startswith(f"Done: {len(demo['results'])} frames tracked")
+    assert all(r["state"] in STATES for r in demo["results"])
+
+
+def test_demo_page_tracks_the_webcam(browser, service_url):
+    """getUserMedia with Chromium's synthetic camera: draw a box, results come back live."""
+    problems: list[str] = []
+    page = open_page(browser, service_url, problems)
+    try:
+        page.click("#webcam-button")
+        page.wait_for_function("window.trackerDemo.phase === 'select'", timeout=20_000)
+        width, height = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
+        assert width > 0 and height > 0
+        box = (width * 0.3, height * 0.3, width * 0.25, height * 0.25)
+        draw_box(page, box)
+        assert page.evaluate("window.trackerDemo.box") == pytest.approx(list(box), abs=3.0)
+        page.click("#start-button")
+        page.wait_for_function("window.trackerDemo.results.length >= 5", timeout=60_000)
+        page.click("#stop-button")
+        results = page.evaluate("window.trackerDemo.results")
+    finally:
+        page.close()
+    assert not problems, problems
+    assert results[0]["state"] == "initialized"
+    assert [r["seq"] for r in results] == sorted(r["seq"] for r in results)
+    assert all(r["state"] in STATES and r["box"][2] > 0 for r in results)

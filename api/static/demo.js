@@ -294,14 +294,29 @@ $("stop-button").addEventListener("click", () => {
   hint("Stopped. Choose a video again or draw a new box after reloading it.");
 });
 
+const DRAIN_TIMEOUT_MS = 3000;
+let drainTimer = null;
+
 video.addEventListener("ended", () => {
   if (demo.phase === "tracking") {
     setPhase("finished");
-    hint(`Done: ${demo.results.length} frames tracked, ${demo.dropped} dropped.`);
-    // Let the answers still in flight arrive, then close.
-    setTimeout(closeSocket, 1500);
+    hint("End of the video: waiting for the last answers…");
+    // Let the answers still in flight arrive, then close (or give up after a while).
+    drainTimer = setTimeout(finish, DRAIN_TIMEOUT_MS);
+    finishWhenDrained();
   }
 });
+
+function finishWhenDrained() {
+  if (demo.phase === "finished" && demo.inFlight.size === 0) finish();
+}
+
+function finish() {
+  clearTimeout(drainTimer);
+  if (!demo.ws) return;
+  closeSocket();
+  hint(`Done: ${demo.results.length} frames tracked, ${demo.dropped} dropped.`);
+}
 
 function onMessage(ws, event) {
   if (typeof event.data !== "string") return;
@@ -330,6 +345,7 @@ function onMessage(ws, event) {
       break;  // "bye" and later additions carry nothing to draw
   }
   updateStats();
+  finishWhenDrained();
 }
 
 function releaseFrame(seq) {
