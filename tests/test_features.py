@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from core.features import (HC_CHANNELS, colornames, extract_hc, fhog, gray_cells, hc_channel_count,
                            intensity_channels, is_grey_frame, sample_patch, warmup)
@@ -91,8 +93,9 @@ def reference_fhog(image: np.ndarray, cell: int) -> np.ndarray:
     eps = 1e-4 / 4 / cell ** 4
 
     def block_norm(top: int, left: int) -> float:
-        top = min(max(top, 0), hb - 2)
-        left = min(max(left, 0), wb - 2)
+        # blocks off the grid are replaced by the nearest one; a grid 1 cell wide has 1-cell blocks
+        top = min(max(top, 0), max(hb - 2, 0))
+        left = min(max(left, 0), max(wb - 2, 0))
         return 1 / math.sqrt(energy[top:top + 2, left:left + 2].sum() + eps)
 
     out = np.zeros((hb, wb, 31))
@@ -122,6 +125,17 @@ def test_fhog_equals_slow_reference(rng, shape, cell):
     slow = reference_fhog(image, cell)
     assert fast.shape == slow.shape
     np.testing.assert_allclose(fast, slow, atol=1e-5, rtol=0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(h=st.integers(1, 14), w=st.integers(1, 14), colour=st.booleans(), cell=st.integers(1, 4),
+       seed=st.integers(0, 2**32 - 1), levels=st.sampled_from([2, 5, 256]))
+def test_fhog_equals_slow_reference_on_random_images(h, w, colour, cell, seed, levels):
+    assume(h >= cell and w >= cell)
+    shape = (h, w, 3) if colour else (h, w)
+    # few grey levels make ties, flat regions and exact 0/90-degree gradients common
+    image = (np.random.default_rng(seed).integers(0, levels, shape) * (255 // (levels - 1))).astype(np.uint8)
+    np.testing.assert_allclose(fhog(image, cell), reference_fhog(image, cell), atol=1e-5, rtol=0)
 
 
 def test_fhog_reference_on_a_real_patch():
