@@ -86,6 +86,7 @@ class TrackerConfig(BaseModel):
     mu_beta: float = Field(ge=1)
     mu_max: float = Field(gt=0)
     fourier_shift_training: bool
+    update_interval: int = Field(default=1, ge=1, le=10)
 
     # detection (§1.9)
     num_scales: int = Field(ge=1, le=33)

@@ -267,13 +267,13 @@ class Tracker:
         s = self._s
         out_hw = (s["window_px"], s["window_px"])
         center = (s["pos_y"], s["pos_x"])
-        maps = []
-        for scale in scales:
+        windowed = np.empty((len(scales), self.K, self.grid.M, self.grid.N), dtype=np.float32)
+        for i, scale in enumerate(scales):
             side = int(round(s["window_px"] * scale))
             patch = sample_patch(image, center, (side, side), out_hw)
-            maps.append(extract_hc(patch, s["cell"], self.kinds))
-        windowed = np.stack(maps) * self.window[:, :, None]  # (S, M, N, K)
-        return rfft2(np.ascontiguousarray(windowed.transpose(0, 3, 1, 2)))  # (S, K, M, N//2+1)
+            cells = extract_hc(patch, s["cell"], self.kinds)  # (M, N, K)
+            np.multiply(cells.transpose(2, 0, 1), self.window, out=windowed[i])  # channel-first, one pass
+        return rfft2(windowed)  # (S, K, M, N//2+1)
 
     # ------------------------------------------------------------------ detection
 
@@ -320,7 +320,8 @@ class Tracker:
         state = self._next_state(confidence)
         confident = confidence >= cfg.min_confidence
         s["frames_since_confident"] = 0 if confident else s["frames_since_confident"] + 1
-        updated = confident and cfg.learning_rate > 0
+        # ASRCF's update_interval: learn on every k-th frame only (k = 1: every frame, as BACF)
+        updated = confident and cfg.learning_rate > 0 and s["age"] % cfg.update_interval == 0
         if updated:
             if cfg.fourier_shift_training:
                 sample = _shift_spectrum(x[measured], move_y / step_px, move_x / step_px, self.grid)
