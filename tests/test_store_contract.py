@@ -159,3 +159,43 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
     finally:
         await a.close()
         await b.close()
+
+
+async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
+    """Committed, refused and deleted writes leave no orphan state blobs behind."""
+    import redis.asyncio as aioredis
+    store = RedisStore(redis_url, prefix=redis_prefix)
+    raw = aioredis.Redis.from_url(redis_url)
+    try:
+        await _create(store)
+        for i in range(1, 4):
+            token = await store.acquire("s1", 2000)
+            await store.commit("s1", token=token, ver=i, seq=i, state=b"s", last={}, ttl_ms=TTL_MS)
+        token = await store.acquire("s1", 2000)
+        with pytest.raises(ServiceError):
+            await store.commit("s1", token=token, ver=1, seq=9, state=b"x", last={}, ttl_ms=TTL_MS)
+        blobs = [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")]
+        assert len(blobs) == 1
+        assert await raw.pttl(blobs[0]) > 0
+        await store.delete("s1")
+        assert [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")] == []
+    finally:
+        await raw.aclose()
+        await store.close()
+
+
+async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url, redis_prefix):
+    """After a Redis restart the script cache is empty; commits must still go through."""
+    import redis.asyncio as aioredis
+    store = RedisStore(redis_url, prefix=redis_prefix)
+    raw = aioredis.Redis.from_url(redis_url)
+    try:
+        await raw.script_flush()
+        await _create(store)
+        await raw.script_flush()
+        token = await store.acquire("s1", 2000)
+        assert await store.commit("s1", token=token, ver=1, seq=1, state=b"s", last={},
+                                  ttl_ms=TTL_MS) == 2
+    finally:
+        await raw.aclose()
+        await store.close()

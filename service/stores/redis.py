@@ -1,19 +1,23 @@
 """Redis session store: shared by all replicas, so any replica can serve any session.
 
-Keys (hash-tagged on the session id so the per-session Lua scripts stay in one cluster slot):
+Keys (hash-tagged on the session id so each per-session script stays in one cluster slot):
 
-    {p}:{sid}:s       hash   ver, seq, meta (JSON), state (blob), last (JSON), processed, dropped
-    {p}:{sid}:lock    string lease token, PX = lease
-    {p}:{sid}:known   string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
-    {p}:sessions      zset   sid -> expiry (ms); counts live sessions for max_sessions
+    {p}:{sid}:s        hash   ver, seq, meta (JSON), last (JSON), processed, dropped, blob (id)
+    {p}:{sid}:b:<id>   string the tracker state blob that `blob` names (one per committed version)
+    {p}:{sid}:lock     string lease token, PX = lease
+    {p}:{sid}:known    string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
+    {p}:sessions       zset   sid -> expiry (ms); counts live sessions for max_sessions
 
-The commit is a Lua compare-and-set on the lease token and `ver` (the fencing token), which also
-slides the TTL of every key. Connection errors become 503 state_store_unavailable; the client is
-configured with retries, timeouts and health checks so it reconnects by itself after a restart.
+A commit writes the new blob under a fresh key with a plain SET, then runs a small Lua
+compare-and-set (lease token and `ver`, the fencing token) that points the hash at it, deletes
+the previous blob and slides the TTL of every key; both go in one pipelined round trip. Passing a
+half-megabyte blob through a Lua script costs about twice a plain SET (SERVICE.md §3.3), hence
+the indirection. A losing writer's blob is deleted (and would expire anyway).
 
 Each replica keeps the last state blob it saw per session, keyed by `ver`: a read then fetches
 the blob only when another replica has committed since (SERVICE.md §3.3, "local cache validated by
-version"); with session affinity most reads move a few hundred bytes instead of the whole state.
+version"). Connection errors become 503 state_store_unavailable; the client retries with backoff,
+has timeouts and health checks, so it reconnects by itself after a Redis restart.
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ import redis.asyncio as aioredis
 from redis.asyncio.retry import Retry
 from redis.backoff import ExponentialBackoff
 from redis.exceptions import ConnectionError as RedisConnectionError
-from redis.exceptions import RedisError
+from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from service.errors import ServiceError
@@ -34,45 +38,51 @@ from service.stores.base import SessionRecord, expired_error, not_found_error
 
 TOMBSTONE_GRACE_MS = 3_600_000
 
-# KEYS: s, known, index   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, ver, seq, meta,
-# state, last
+# KEYS: s, known, index, blob   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, seq, meta,
+# last, blob_id
 _CREATE = """
 redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[2])
-if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[5]) then return 0 end
-redis.call('HSET', KEYS[1], 'ver', ARGV[6], 'seq', ARGV[7], 'meta', ARGV[8], 'state', ARGV[9],
-           'last', ARGV[10], 'processed', 1, 'dropped', 0)
+if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[5]) then
+  redis.call('DEL', KEYS[4])
+  return 0
+end
+redis.call('HSET', KEYS[1], 'ver', 1, 'seq', ARGV[6], 'meta', ARGV[7], 'last', ARGV[8],
+           'processed', 1, 'dropped', 0, 'blob', ARGV[9])
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[3]) + tonumber(ARGV[4]))
 redis.call('ZADD', KEYS[3], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
 return 1
 """
 
-# KEYS: s, lock, known, index   ARGV: token, ver, seq, state, last, meta ('' = keep), dropped,
-# ttl_ms, grace_ms, sid, now_ms
+# KEYS: s, lock, known, index, new blob   ARGV: token, ver, seq, last, meta ('' = keep),
+# dropped, ttl_ms, grace_ms, sid, now_ms, new blob id, blob key prefix
 _COMMIT = """
 if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
-local ver = redis.call('HGET', KEYS[1], 'ver')
-if not ver then return -2 end
-if tonumber(ver) ~= tonumber(ARGV[2]) then return -3 end
-local new_ver = tonumber(ver) + 1
-redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'state', ARGV[4], 'last', ARGV[5])
-if ARGV[6] ~= '' then redis.call('HSET', KEYS[1], 'meta', ARGV[6]) end
+local f = redis.call('HMGET', KEYS[1], 'ver', 'blob')
+if not f[1] then return -2 end
+if tonumber(f[1]) ~= tonumber(ARGV[2]) then return -3 end
+local new_ver = tonumber(f[1]) + 1
+redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'last', ARGV[4], 'blob', ARGV[11])
+if ARGV[5] ~= '' then redis.call('HSET', KEYS[1], 'meta', ARGV[5]) end
 redis.call('HINCRBY', KEYS[1], 'processed', 1)
-redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[7])
-redis.call('PEXPIRE', KEYS[1], ARGV[8])
-redis.call('SET', KEYS[3], 'created', 'PX', tonumber(ARGV[8]) + tonumber(ARGV[9]))
-redis.call('ZADD', KEYS[4], tonumber(ARGV[11]) + tonumber(ARGV[8]), ARGV[10])
+redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[6])
+if f[2] and f[2] ~= ARGV[11] then redis.call('DEL', ARGV[12] .. f[2]) end
+redis.call('PEXPIRE', KEYS[1], ARGV[7])
+redis.call('PEXPIRE', KEYS[5], ARGV[7])
+redis.call('SET', KEYS[3], 'created', 'PX', tonumber(ARGV[7]) + tonumber(ARGV[8]))
+redis.call('ZADD', KEYS[4], tonumber(ARGV[10]) + tonumber(ARGV[7]), ARGV[9])
 redis.call('DEL', KEYS[2])
 return new_ver
 """
 
-# KEYS: s, known   ARGV: version of the state blob the caller already holds ('' = none).
-# One round trip; the (large) state blob only travels when the caller's copy is out of date.
+# KEYS: s, known   ARGV: version of the state blob the caller already holds ('' = none), blob
+# key prefix. One round trip; the blob only travels when the caller's copy is out of date.
 _READ = """
-local f = redis.call('HMGET', KEYS[1], 'ver', 'seq', 'meta', 'last', 'processed', 'dropped')
+local f = redis.call('HMGET', KEYS[1], 'ver', 'seq', 'meta', 'last', 'processed', 'dropped',
+                     'blob')
 if not f[1] then return {false, redis.call('GET', KEYS[2])} end
 local state = false
-if f[1] ~= ARGV[1] then state = redis.call('HGET', KEYS[1], 'state') end
+if f[1] ~= ARGV[1] then state = redis.call('GET', ARGV[2] .. f[7]) end
 return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', KEYS[1]), state}
 """
 
@@ -82,10 +92,11 @@ if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) 
 return 0
 """
 
-# KEYS: s, lock, known, index   ARGV: sid, grace_ms
+# KEYS: s, lock, known, index   ARGV: sid, grace_ms, blob key prefix
 _DELETE = """
-if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
-redis.call('DEL', KEYS[1], KEYS[2])
+local blob = redis.call('HGET', KEYS[1], 'blob')
+if not blob then return 0 end
+redis.call('DEL', KEYS[1], KEYS[2], ARGV[3] .. blob)
 redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[2])
 redis.call('ZREM', KEYS[4], ARGV[1])
 return 1
@@ -103,11 +114,11 @@ class RedisStore:
                  connect_timeout_s: float = 1.0, health_check_interval_s: float = 5.0,
                  tombstone_grace_ms: int = TOMBSTONE_GRACE_MS, state_cache_entries: int = 256):
         self.prefix = prefix
+        self._grace_ms = tombstone_grace_ms
         # sid -> (ver, state) this replica wrote or read last. `ver` names one immutable state,
         # so a hit is exact; a miss (another replica committed since) just fetches the blob.
         self._cache: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
         self._cache_entries = state_cache_entries
-        self._grace_ms = tombstone_grace_ms
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
         self.redis = aioredis.Redis.from_url(
@@ -124,9 +135,17 @@ class RedisStore:
         self._release = self.redis.register_script(_RELEASE)
         self._delete = self.redis.register_script(_DELETE)
 
+    # ------------------------------------------------------------------ keys and helpers
+
+    def _base(self, sid: str) -> str:
+        return f"{self.prefix}:{{{sid}}}"
+
     def _keys(self, sid: str) -> tuple[str, str, str]:
-        base = f"{self.prefix}:{{{sid}}}"
+        base = self._base(sid)
         return f"{base}:s", f"{base}:lock", f"{base}:known"
+
+    def _blob_prefix(self, sid: str) -> str:
+        return f"{self._base(sid)}:b:"
 
     @property
     def _index(self) -> str:
@@ -136,6 +155,8 @@ class RedisStore:
         """Run one Redis operation; turn every transport failure into a 503."""
         try:
             return await coro
+        except NoScriptError:
+            raise  # handled by the caller: load the script and retry
         except (RedisConnectionError, RedisTimeoutError, OSError) as exc:
             raise ServiceError("state_store_unavailable", f"Redis unreachable: {exc}",
                                retry_after_s=1) from None
@@ -143,13 +164,52 @@ class RedisStore:
             raise ServiceError("state_store_unavailable", f"Redis error: {exc}",
                                retry_after_s=1) from None
 
+    async def _set_then_script(self, blob_key: str, state: bytes, ttl_ms: int, script,
+                               keys: list, args: list):
+        """SET the blob and run `script` in one round trip. EVALSHA directly: redis-py's
+        pipelined scripts check SCRIPT EXISTS first, which costs a second round trip."""
+        for attempt in (1, 2):
+            async with self.redis.pipeline(transaction=False) as pipe:
+                pipe.set(blob_key, state, px=ttl_ms)
+                pipe.evalsha(script.sha, len(keys), *keys, *args)
+                try:
+                    _, result = await self._call(pipe.execute())
+                    return result
+                except NoScriptError:  # Redis restarted and lost its script cache
+                    if attempt == 2:
+                        raise
+                    await self._call(self.redis.script_load(script.script))
+
+    def _remember(self, sid: str, ver: int, state: bytes) -> None:
+        if self._cache_entries <= 0:
+            return
+        self._cache[sid] = (ver, state)
+        self._cache.move_to_end(sid)
+        while len(self._cache) > self._cache_entries:
+            self._cache.popitem(last=False)
+
+    async def _missing(self, sid: str):
+        """The 404 / 410 for a session whose hash is gone."""
+        _s, _lock, known = self._keys(sid)
+        self._cache.pop(sid, None)
+        marker = await self._call(self.redis.get(known))
+        if marker == b"deleted":
+            return expired_error(sid, "deleted")
+        if marker == b"created":
+            return expired_error(sid, "expired")
+        return not_found_error(sid)
+
+    # ------------------------------------------------------------------ the interface
+
     async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
         s, _lock, known = self._keys(sid)
+        blob_id = secrets.token_hex(8)
+        blob_key = self._blob_prefix(sid) + blob_id
         now = _now_ms()
-        ok = await self._call(self._create(
-            keys=[s, known, self._index],
-            args=[sid, now, ttl_ms, self._grace_ms, max_sessions, 1, seq, json.dumps(meta),
-                  bytes(state), json.dumps(last)]))
+        ok = await self._set_then_script(
+            blob_key, bytes(state), ttl_ms, self._create, [s, known, self._index, blob_key],
+            [sid, now, ttl_ms, self._grace_ms, max_sessions, seq, json.dumps(meta),
+             json.dumps(last), blob_id])
         if not ok:
             raise ServiceError("too_many_sessions", f"{max_sessions} sessions are open",
                                retry_after_s=max(1.0, ttl_ms / 1000))
@@ -167,19 +227,11 @@ class RedisStore:
         _s, lock, _known = self._keys(sid)
         await self._call(self._release(keys=[lock], args=[token]))
 
-    def _remember(self, sid: str, ver: int, state: bytes) -> None:
-        if self._cache_entries <= 0:
-            return
-        self._cache[sid] = (ver, state)
-        self._cache.move_to_end(sid)
-        while len(self._cache) > self._cache_entries:
-            self._cache.popitem(last=False)
-
     async def read(self, sid):
         s, _lock, known = self._keys(sid)
         cached = self._cache.get(sid)
-        reply = await self._call(self._read(keys=[s, known],
-                                            args=[str(cached[0]) if cached else ""]))
+        reply = await self._call(self._read(
+            keys=[s, known], args=[str(cached[0]) if cached else "", self._blob_prefix(sid)]))
         if not reply[0]:
             self._cache.pop(sid, None)
             marker = reply[1]
@@ -201,17 +253,21 @@ class RedisStore:
 
     async def commit(self, sid, *, token, ver, seq, state, last, ttl_ms, meta=None, dropped=0):
         s, lock, known = self._keys(sid)
-        result = await self._call(self._commit(
-            keys=[s, lock, known, self._index],
-            args=[token, ver, seq, bytes(state), json.dumps(last),
-                  json.dumps(meta) if meta is not None else "", int(dropped), ttl_ms,
-                  self._grace_ms, sid, _now_ms()]))
+        blob_id = token  # unique per writer, so racing writers never share a blob key
+        blob_key = self._blob_prefix(sid) + blob_id
+        result = await self._set_then_script(
+            blob_key, bytes(state), ttl_ms, self._commit,
+            [s, lock, known, self._index, blob_key],
+            [token, ver, seq, json.dumps(last), json.dumps(meta) if meta is not None else "",
+             int(dropped), ttl_ms, self._grace_ms, sid, _now_ms(), blob_id,
+             self._blob_prefix(sid)])
+        if result < 0:
+            await self._call(self.redis.delete(blob_key))  # the losing writer's blob
         if result == -1:
             raise ServiceError("session_busy", "lease lost before commit; result discarded",
                                session_id=sid)
         if result == -2:
-            await self.read(sid)  # raises the right 404 / 410
-            raise not_found_error(sid)
+            raise await self._missing(sid)
         if result == -3:
             raise ServiceError("session_busy", "session changed during this frame; discarded",
                                session_id=sid)
@@ -222,10 +278,10 @@ class RedisStore:
         s, lock, known = self._keys(sid)
         self._cache.pop(sid, None)
         removed = await self._call(self._delete(keys=[s, lock, known, self._index],
-                                                args=[sid, self._grace_ms]))
+                                                args=[sid, self._grace_ms,
+                                                      self._blob_prefix(sid)]))
         if not removed:
-            await self.read(sid)  # raises the right 404 / 410
-            raise not_found_error(sid)
+            raise await self._missing(sid)
 
     async def count(self):
         await self._call(self.redis.zremrangebyscore(self._index, "-inf", _now_ms()))
