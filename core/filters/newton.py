@@ -55,25 +55,19 @@ def refine_peaks(r_hat: np.ndarray, r: np.ndarray, iterations: int) -> tuple[np.
     py = 2 * np.pi * dy0 / M
     px = 2 * np.pi * dx0 / N
 
-    def evaluate(py, px, derivatives):
-        ey = np.exp(1j * py[:, None] * ky[None, :])            # (S, M)
-        ex = wx[None, :] * np.exp(1j * px[:, None] * kx[None, :])  # (S, Nh)
-        a = np.einsum("sm,smn->sn", ey, R)
-        f = np.einsum("sn,sn->s", a, ex).real / T
-        if not derivatives:
-            return f
-        ay = np.einsum("sm,smn->sn", ey * (1j * ky), R)
-        ayy = np.einsum("sm,smn->sn", ey * (-(ky**2)), R)
-        exx = ex * (1j * kx)
-        fx = np.einsum("sn,sn->s", a, exx).real / T
-        fxx = np.einsum("sn,sn->s", a, ex * (-(kx**2))).real / T
-        fy = np.einsum("sn,sn->s", ay, ex).real / T
-        fyy = np.einsum("sn,sn->s", ayy, ex).real / T
-        fxy = np.einsum("sn,sn->s", ay, exx).real / T
-        return f, fy, fx, fyy, fxx, fxy
+    ky_powers = np.stack([np.ones_like(ky), 1j * ky, -(ky**2)])  # d^0, d^1, d^2 of exp(i ky py)
+    kx_powers = np.stack([np.ones_like(kx), 1j * kx, -(kx**2)], axis=1) * wx[:, None]
+
+    def evaluate(py, px):
+        """(S, 3, 3) table F[a, b] = d^a/dpy^a d^b/dpx^b f, from two batched matrix products."""
+        ey = np.exp(1j * py[:, None] * ky[None, :])[:, None, :] * ky_powers[None]  # (S, 3, M)
+        ex = np.exp(1j * px[:, None] * kx[None, :])[:, :, None] * kx_powers[None]  # (S, Nh, 3)
+        return (ey @ R @ ex).real / T
 
     for _ in range(iterations):
-        _, fy, fx, fyy, fxx, fxy = evaluate(py, px, True)
+        table = evaluate(py, px)
+        fy, fx = table[:, 1, 0], table[:, 0, 1]
+        fyy, fxx, fxy = table[:, 2, 0], table[:, 0, 2], table[:, 1, 1]
         det = fyy * fxx - fxy * fxy
         safe = np.abs(det) > 1e-30
         det = np.where(safe, det, 1.0)
@@ -82,7 +76,7 @@ def refine_peaks(r_hat: np.ndarray, r: np.ndarray, iterations: int) -> tuple[np.
         py = py - step_y
         px = px - step_x
 
-    value = evaluate(py, px, False)
+    value = evaluate(py, px)[:, 0, 0]
     dy = (np.mod(py + np.pi, 2 * np.pi) - np.pi) / (2 * np.pi) * M
     dx = (np.mod(px + np.pi, 2 * np.pi) - np.pi) / (2 * np.pi) * N
     worse = ~(value >= grid_val)  # also catches NaN
