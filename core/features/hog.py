@@ -148,20 +148,24 @@ def _spatial_weights(n_pixels, cell):
 
 @njit(cache=True, nogil=True, fastmath=False)
 def _orientation_histograms(img, cell):
-    """Unnormalised 18-bin histograms, shape (H//cell, W//cell, 18) float32 (steps 1-2).
+    """Unnormalised 18-bin histograms, shape (H//cell, 18, W//cell) float32 - orientation before
+    column, so the normalisation pass works on contiguous rows of cells (steps 1-2).
     img is C-contiguous HxWxC with C = 1 or 3."""
     H, W, C = img.shape
     hb, wb = H // cell, W // cell
     h0, w0 = hb * cell, wb * cell
     n = W * C
     # one padding cell on each side takes the contributions that fall outside the grid
-    hist = np.zeros((hb + 2, (wb + 2) * N_SENSITIVE), np.float32)
+    stride = wb + 2
+    hist = np.zeros((hb + 2, N_SENSITIVE * stride), np.float32)
     col_cell, col_w1 = _spatial_weights(w0, cell)
     row_cell, row_w1 = _spatial_weights(h0, cell)
-    col_offset = (col_cell * N_SENSITIVE).astype(np.uint64)
+    col_index = col_cell.astype(np.uint64)
     col_w1_f = col_w1.astype(np.float32)
     col_w0_f = (1.0 - col_w1).astype(np.float32)
     inv_area = np.float32(1.0 / (cell * cell))
+    bin_stride = np.uint64(stride)
+    next_cell = np.uint64(1)
     rows = img.reshape(H, n)
     dx = np.empty(n, np.float32)
     dy = np.empty(n, np.float32)
@@ -185,16 +189,16 @@ def _orientation_histograms(img, cell):
         top = hist[row_cell[y]]
         bottom = hist[row_cell[y] + 1]
         for x in range(w0):
-            k = col_offset[x] + bins[x]
+            k = np.uint64(bins[x]) * bin_stride + col_index[x]
             m0 = mag[x] * wy0
             m1 = mag[x] * wy1
             w0x = col_w0_f[x]
             w1x = col_w1_f[x]
             top[k] += m0 * w0x
-            top[k + N_SENSITIVE] += m0 * w1x
+            top[k + next_cell] += m0 * w1x
             bottom[k] += m1 * w0x
-            bottom[k + N_SENSITIVE] += m1 * w1x
-    return hist.reshape(hb + 2, wb + 2, N_SENSITIVE)[1:hb + 1, 1:wb + 1, :]
+            bottom[k + next_cell] += m1 * w1x
+    return hist.reshape(hb + 2, N_SENSITIVE, stride)[1:hb + 1, :, 1:wb + 1]
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -223,69 +227,88 @@ def _block_corner_norms(energy, eps):
 
 @njit(cache=True, nogil=True, fastmath=False)
 def _fhog_channels(hist, cell):
-    """Block-normalised, clipped fHOG channels from the 18-bin histograms (steps 2-4)."""
-    hb, wb, _ = hist.shape
-    r1 = np.empty((hb, wb, N_SENSITIVE), np.float32)
-    energy = np.empty((hb, wb), np.float32)
+    """Block-normalised, clipped fHOG channels (hb, wb, 31) from the (hb, 18, wb) histograms
+    (steps 2-4). Each row of cells is computed channel-plane by channel-plane (contiguous, so it
+    vectorises) and interleaved into the output at the end."""
+    hb, _, wb = hist.shape
     border_gain = np.float32(8.0 / 7.0)
+    col_gain = np.ones(wb, np.float32)
+    col_gain[0] *= border_gain
+    col_gain[wb - 1] *= border_gain
+    r1 = np.empty((hb, N_SENSITIVE, wb), np.float32)
+    energy = np.zeros((hb, wb), np.float32)
     for y in range(hb):
         row_gain = np.float32(1.0)
         if y == 0:
             row_gain *= border_gain
         if y == hb - 1:
             row_gain *= border_gain
-        for x in range(wb):
-            gain = row_gain
-            if x == 0:
-                gain *= border_gain
-            if x == wb - 1:
-                gain *= border_gain
-            src = hist[y, x]
-            dst = r1[y, x]
-            for o in range(N_SENSITIVE):
-                dst[o] = src[o] * gain
-            e = np.float32(0.0)
-            for o in range(N_INSENSITIVE):
-                v = dst[o] + dst[o + N_INSENSITIVE]
-                e += v * v
-            energy[y, x] = e
+        for o in range(N_SENSITIVE):
+            src = hist[y, o]
+            dst = r1[y, o]
+            for x in range(wb):
+                dst[x] = src[x] * (row_gain * col_gain[x])
+        e = energy[y]
+        for o in range(N_INSENSITIVE):
+            a = r1[y, o]
+            b = r1[y, o + N_INSENSITIVE]
+            for x in range(wb):
+                v = a[x] + b[x]
+                e[x] += v * v
     norms = _block_corner_norms(energy, 1e-4 / 4.0 / cell ** 4)
 
     clip = np.float32(CLIP)
     half = np.float32(0.5)
     texture_weight = np.float32(TEXTURE_WEIGHT)
+    first_texture = N_SENSITIVE + N_INSENSITIVE
     out = np.empty((hb, wb, FHOG_CHANNELS), np.float32)
-    clipped = np.empty((4, N_SENSITIVE), np.float32)  # t(R1[o], n_k) of the current cell
+    planes = np.empty((FHOG_CHANNELS, wb), np.float32)  # one row of cells, channel-first
     for y in range(hb):
+        # per cell x of this row, the four blocks containing it: down-right, up-right,
+        # down-left, up-left
+        n0 = norms[y + 1, 1:]
+        n1 = norms[y, 1:]
+        n2 = norms[y + 1, :wb]
+        n3 = norms[y, :wb]
+        tex0 = planes[first_texture]
+        tex1 = planes[first_texture + 1]
+        tex2 = planes[first_texture + 2]
+        tex3 = planes[first_texture + 3]
+        tex0[:] = 0.0
+        tex1[:] = 0.0
+        tex2[:] = 0.0
+        tex3[:] = 0.0
+        for o in range(N_SENSITIVE):
+            r = r1[y, o]
+            plane = planes[o]
+            for x in range(wb):
+                v = r[x]
+                t0 = min(v * n0[x], clip)
+                t1 = min(v * n1[x], clip)
+                t2 = min(v * n2[x], clip)
+                t3 = min(v * n3[x], clip)
+                plane[x] = half * (t0 + t1 + t2 + t3)
+                tex0[x] += t0
+                tex1[x] += t1
+                tex2[x] += t2
+                tex3[x] += t3
+        for o in range(N_INSENSITIVE):
+            a = r1[y, o]
+            b = r1[y, o + N_INSENSITIVE]
+            plane = planes[N_SENSITIVE + o]
+            for x in range(wb):
+                v = a[x] + b[x]
+                plane[x] = half * (min(v * n0[x], clip) + min(v * n1[x], clip)
+                                   + min(v * n2[x], clip) + min(v * n3[x], clip))
+        for k in range(first_texture, FHOG_CHANNELS):
+            plane = planes[k]
+            for x in range(wb):
+                plane[x] *= texture_weight
+        out_row = out[y]
         for x in range(wb):
-            # the four blocks containing cell (y, x): down-right, up-right, down-left, up-left
-            n0 = norms[y + 1, x + 1]
-            n1 = norms[y, x + 1]
-            n2 = norms[y + 1, x]
-            n3 = norms[y, x]
-            r = r1[y, x]
-            cell_out = out[y, x]
-            for o in range(N_SENSITIVE):
-                v = r[o]
-                t0 = min(v * n0, clip)
-                t1 = min(v * n1, clip)
-                t2 = min(v * n2, clip)
-                t3 = min(v * n3, clip)
-                clipped[0, o] = t0
-                clipped[1, o] = t1
-                clipped[2, o] = t2
-                clipped[3, o] = t3
-                cell_out[o] = half * (t0 + t1 + t2 + t3)
-            for o in range(N_INSENSITIVE):
-                v = r[o] + r[o + N_INSENSITIVE]
-                cell_out[N_SENSITIVE + o] = half * (min(v * n0, clip) + min(v * n1, clip)
-                                                    + min(v * n2, clip) + min(v * n3, clip))
-            for k in range(4):
-                total = np.float32(0.0)
-                row_k = clipped[k]
-                for o in range(N_SENSITIVE):
-                    total += row_k[o]
-                cell_out[N_SENSITIVE + N_INSENSITIVE + k] = texture_weight * total
+            cell_out = out_row[x]
+            for c in range(FHOG_CHANNELS):
+                cell_out[c] = planes[c, x]
     return out
 
 
