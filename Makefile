@@ -9,7 +9,7 @@ MODELS := models
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: install models run test redis browser bench eval clean
+.PHONY: install models run test redis browser nginx bench eval clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,7 +33,11 @@ redis:
 browser:
 	bash scripts/ensure-browser.sh
 
-test: install models redis browser
+# Debian's nginx to check docker/nginx.conf (those tests skip with a reason if it is absent).
+nginx:
+	bash scripts/ensure-nginx.sh
+
+test: install models redis browser nginx
 	$(BIN)/python -m pytest
 
 eval: install
