@@ -68,8 +68,8 @@ def _colornames_cells(patch_bgr, cell, table):
             a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = np.float32(0.0)
             for y in range(cy * cell, cy * cell + cell):
                 for x in range(cx * cell, cx * cell + cell):
-                    # index on int64 of the shifted values (the uint8 product 32*g overflows,
-                    # P15), RGB order from the BGR pixel
+                    # index in 64-bit arithmetic on the shifted values (the uint8 product 32*g
+                    # overflows, P15), RGB order from the BGR pixel
                     b = np.uint64(patch_bgr[y, x, 0]) >> three
                     g = np.uint64(patch_bgr[y, x, 1]) >> three
                     r = np.uint64(patch_bgr[y, x, 2]) >> three

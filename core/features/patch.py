@@ -3,7 +3,8 @@
 BACF's `get_pixels`: a window of `window_hw` pixels around the target centre, taken by index
 clamping (pixels outside the frame repeat the nearest border pixel), then resized to the
 feature-grid size with OpenCV: INTER_AREA when shrinking, INTER_LINEAR when enlarging
-(`mexResize(..., 'auto')`).
+(`mexResize(..., 'auto')`). Shrinking goes through resize.resize_area, which gives OpenCV's
+INTER_AREA bytes faster.
 """
 from __future__ import annotations
 
