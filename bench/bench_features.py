@@ -1,9 +1,9 @@
 """Benchmark of the hand-crafted feature layer (core.features), single thread.
 
-Prints the median (and 90th percentile) wall-clock milliseconds, and the median thread-CPU
-milliseconds, per call of each feature function on real
-200x200 patches cut around the ground-truth target of a shared sequence, plus the cost of one
-tracker frame's worth of extraction (5 scales of sample_patch + HOG + CN).
+Prints, per feature function on real 200x200 patches cut around the ground-truth target of a
+shared sequence: the median and 90th percentile wall-clock milliseconds, the median thread-CPU
+milliseconds, and the fastest call (on a loaded shared machine the closest to the uncontended
+cost); plus one tracker frame's worth of extraction (5 scales of sample_patch + HOG + CN).
 
     .venv/bin/python bench/bench_features.py [--sequence Couple] [--repeats 300] [--cell 4]
 
@@ -106,16 +106,17 @@ def main() -> int:
           f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each")
     print(f"python {platform.python_version()}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'function':26s} {'median ms':>10s} {'p90 ms':>8s} {'cpu median':>11s}  target")
+    print(f"{'function':26s} {'median ms':>10s} {'p90 ms':>8s} {'cpu median':>11s} {'min ms':>7s}  target")
     results = {}
     for name, fn, inputs in cases:
         wall, cpu = time_calls(fn, inputs, args.repeats)
         med, p90, cpu_med = (float(np.median(wall)), float(np.percentile(wall, 90)),
                              float(np.median(cpu)))
-        results[name] = {"median_ms": med, "p90_ms": p90, "cpu_median_ms": cpu_med}
+        best = float(wall.min())
+        results[name] = {"median_ms": med, "p90_ms": p90, "cpu_median_ms": cpu_med, "min_ms": best}
         target = TARGETS_MS.get(name)
         verdict = "" if target is None else (f"<= {target}" + ("" if med <= target else "  MISSED"))
-        print(f"{name:26s} {med:10.3f} {p90:8.3f} {cpu_med:11.3f}  {verdict}")
+        print(f"{name:26s} {med:10.3f} {p90:8.3f} {cpu_med:11.3f} {best:7.3f}  {verdict}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
