@@ -203,26 +203,35 @@ def test_rotation_by_180_degrees_swaps_contrast(rng, source):
     np.testing.assert_allclose(rot[:, :, TEXTURE], out[:, :, TEXTURE][:, :, ::-1], atol=1e-6)
 
 
+def check_value_bounds(out: np.ndarray) -> None:
+    """The exact bounds and orderings the fHOG definition implies."""
+    assert (out >= 0).all()
+    # each orientation channel sums 4 normalisations clipped at 0.2, weighted 0.5
+    assert out[:, :, :27].max() <= 4 * 0.2 * 0.5 + 1e-6
+    # texture: 0.2357 * sum_o min(R1[o] n, 0.2) <= 0.2357 * sum_o R2[o] n, and by
+    # Cauchy-Schwarz sum_o R2[o] <= 3 |R2| while |R2| n <= 1 (n normalises a block containing
+    # this cell), so the bound is 0.2357 * 3 (tighter than 0.2357 * 18 * 0.2)
+    assert out[:, :, TEXTURE].max() <= 0.2357 * 3 + 1e-6
+    # min(a n, c) <= min((a + b) n, c) <= min(a n, c) + min(b n, c)
+    assert (out[:, :, 0:9] <= out[:, :, INSENS] + 1e-6).all()
+    assert (out[:, :, 9:18] <= out[:, :, INSENS] + 1e-6).all()
+    assert (out[:, :, INSENS] <= out[:, :, 0:9] + out[:, :, 9:18] + 1e-6).all()
+
+
 def test_value_bounds(rng):
-    images = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8), first_frame("Girl"),
-              np.kron(rng.integers(0, 2, (8, 8)), np.ones((8, 8))).astype(np.uint8) * 255]
-    for image in images:
-        out = fhog(image, 4)
-        assert (out >= 0).all()
-        # each orientation channel sums 4 normalisations clipped at 0.2, weighted 0.5
-        assert out[:, :, :27].max() <= 4 * 0.2 * 0.5 + 1e-6
-        # texture: 0.2357 * sum_o min(R1[o] n, 0.2) <= 0.2357 * sum_o R2[o] n, and by
-        # Cauchy-Schwarz sum_o R2[o] <= 3 |R2| while |R2| n <= 1 (n normalises a block containing
-        # this cell), so the bound is 0.2357 * 3 (tighter than 0.2357 * 18 * 0.2)
-        assert out[:, :, TEXTURE].max() <= 0.2357 * 3 + 1e-6
-        # min(a n, c) <= min((a + b) n, c) <= min(a n, c) + min(b n, c)
-        assert (out[:, :, 0:9] <= out[:, :, INSENS] + 1e-6).all()
-        assert (out[:, :, 9:18] <= out[:, :, INSENS] + 1e-6).all()
-        assert (out[:, :, INSENS] <= out[:, :, 0:9] + out[:, :, 9:18] + 1e-6).all()
+    for image in (rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+                  np.kron(rng.integers(0, 2, (8, 8)), np.ones((8, 8))).astype(np.uint8) * 255,
+                  rng.integers(0, 2, (30, 34), dtype=np.uint8) * 255):
+        check_value_bounds(fhog(image, 4))
     # the orientation bound is reached: a clean step edge saturates its bin at 0.4
     step = np.zeros((32, 32), np.uint8)
     step[:, 16:] = 255
     assert fhog(step, 4)[:, 3:5, 0].max() == pytest.approx(0.4, abs=1e-6)
+
+
+def test_value_bounds_on_real_frames():
+    for name in ("Girl", "Dog1", "MotorRolling"):
+        check_value_bounds(fhog(first_frame(name), 4))
 
 
 def test_invariant_to_global_brightness_scaling(rng):
@@ -371,8 +380,9 @@ def test_clamping_replicates_the_border(rng, center, channels):
     np.testing.assert_array_equal(out, clamped_window(frame, center, (40, 33)))
 
 
-def test_resize_uses_area_when_shrinking_and_linear_when_enlarging():
-    frame = first_frame("Crossing")
+def test_resize_uses_area_when_shrinking_and_linear_when_enlarging(rng):
+    smooth = cv2.GaussianBlur(rng.integers(0, 256, (240, 360, 3), dtype=np.uint8), (9, 9), 3)
+    frame = cv2.add(smooth, rng.integers(0, 40, smooth.shape, dtype=np.uint8))  # edges + texture
     center, window = (100.3, 180.6), (120, 120)
     reference = clamped_window(frame, center, window)
     small = sample_patch(frame, center, window, (50, 50))
