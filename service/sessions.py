@@ -118,9 +118,13 @@ class SessionManager:
     async def _compute(self, state, jpeg, params, *, wait: bool) -> tuple[bytes, dict]:
         if self.limits.step_delay_ms:
             params = {**params, "delay_ms": self.limits.step_delay_ms}
+        t0 = time.perf_counter()
         new_state, out = await self.pool.step(state, jpeg, params, wait=wait)
         if "error" in out:
             raise ServiceError(out["error"]["code"], out["error"]["detail"])
+        lat = out["latency_ms"]
+        # the way back from the worker: result pickling, pipe, executor thread, event loop
+        lat["return"] = max(0.0, (time.perf_counter() - t0) * 1000.0 - lat["queue"] - lat["worker"])
         return new_state, out
 
     @staticmethod
@@ -144,6 +148,7 @@ class SessionManager:
         result["latency_ms"] = {
             "queue": round(worker["queue"], 3), "decode": round(worker["decode"], 3),
             "track": round(worker["track"], 3), "state_codec": round(worker["state_codec"], 3),
+            "return": round(worker["return"], 3),
             "lease_wait": round(lease_ms, 3), "state_io": round(io_ms, 3),
             "total": round((time.perf_counter() - t_start) * 1000.0, 3),
         }

@@ -102,7 +102,8 @@ def step(state: bytes | None, jpeg: bytes, params: dict) -> tuple[bytes | None, 
         out["state"] = "reinitialized"
     out["frame_size"] = {"w": int(frame.shape[1]), "h": int(frame.shape[0])}
     out["latency_ms"] = {"queue": queue_ms, "decode": decode_ms, "track": track_ms,
-                         "state_codec": codec_ms}
+                         "state_codec": codec_ms,
+                         "worker": (time.perf_counter() - started) * 1000.0}
     out["state_bytes"] = len(new_state)
     if config_out is not None:
         out["config"] = config_out

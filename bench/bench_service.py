@@ -1,0 +1,230 @@
+"""Service benchmark: a real sequence (frames resized to 640x480 JPEG) streamed through real
+service processes over WebSocket and REST, with the memory and the Redis store.
+
+Prints, per transport x store, p50/p95 of the per-frame latency split the service reports
+(queue / decode / track / state I/O (+ codec) / server total), the client-side round trip, and
+the service overhead (total minus tracking). Then the throughput of 1, 2 and 4 concurrent
+sessions (WebSocket, lossless, one frame in flight per session).
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_service.py [--frames 120] [--sequence bag]
+        [--preset full] [--pool-size 2] [--redis-url redis://127.0.0.1:6379/0] [--json out.json]
+
+It starts its own `python -m api` processes on free ports and stops them afterwards.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import secrets
+import socket
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from service.framing import encode_message  # noqa: E402
+
+DATA = REPO.parent / "shared" / "data" / "sequences"
+WARMUP_FRAMES = 5  # first frames of a session are excluded from latency statistics
+
+
+def load_frames(name: str, n: int, size=(640, 480), quality=90):
+    seq_dir = DATA / name
+    paths = sorted((seq_dir / "img").glob("*.jpg"))[:n]
+    x, y, w, h = (float(v) for v in (seq_dir / "groundtruth_rect.txt").read_text()
+                  .splitlines()[0].replace("\t", ",").split(",")[:4])
+    first = cv2.imread(str(paths[0]))
+    sx, sy = size[0] / first.shape[1], size[1] / first.shape[0]
+    box = ((x - 1) * sx, (y - 1) * sy, w * sx, h * sy)
+    frames = []
+    for p in paths:
+        img = cv2.resize(cv2.imread(str(p)), size, interpolation=cv2.INTER_AREA)
+        frames.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])[1]
+                      .tobytes())
+    return frames, box
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    def __init__(self, env: dict):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        full = {**os.environ, "OMP_NUM_THREADS": "1", **env}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "api", "--port", str(self.port), "--log-level", "warning"],
+            cwd=REPO, env=full, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        self.stop()
+        raise RuntimeError("service did not become ready")
+
+    def stop(self):
+        self.proc.terminate()
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def create(url, jpeg, box, config):
+    r = httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
+                   data={"box": ",".join(f"{v:.3f}" for v in box),
+                         "config": json.dumps(config)}, timeout=120)
+    r.raise_for_status()
+    return r.json()["session_id"]
+
+
+async def stream_rest(url, frames, box, config) -> list[dict]:
+    sid = create(url, frames[0], box, config)
+    rows = []
+    async with httpx.AsyncClient(timeout=120) as client:
+        for i in range(1, len(frames)):
+            t0 = time.perf_counter()
+            r = await client.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": i},
+                                  content=frames[i], headers={"content-type": "image/jpeg"})
+            rtt = (time.perf_counter() - t0) * 1000
+            r.raise_for_status()
+            rows.append({**r.json()["latency_ms"], "rtt": rtt})
+    return rows
+
+
+async def stream_ws(url, frames, box, config) -> list[dict]:
+    from websockets.asyncio.client import connect
+    sid = create(url, frames[0], box, config)
+    ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream?mode=lossless"
+    rows = []
+    async with connect(ws_url, compression=None, max_size=2**23) as ws:
+        json.loads(await ws.recv())  # hello
+        for i in range(1, len(frames)):
+            t0 = time.perf_counter()
+            await ws.send(encode_message({"type": "frame", "seq": i}, frames[i]))
+            msg = json.loads(await ws.recv())
+            rtt = (time.perf_counter() - t0) * 1000
+            if msg["type"] != "result":
+                raise RuntimeError(f"unexpected message {msg}")
+            rows.append({**msg["latency_ms"], "rtt": rtt})
+    return rows
+
+
+def pct(values, q):
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def summarise(rows):
+    rows = rows[WARMUP_FRAMES:]
+    col = lambda k: [r[k] for r in rows]  # noqa: E731
+    stats = {}
+    for r in rows:  # time in the service that no stage accounts for (event loop, scheduling)
+        r["other"] = r["total"] - sum(r.get(k, 0.0) for k in (
+            "queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io"))
+    for key in ("queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io",
+                "other", "total", "rtt"):
+        stats[key] = (pct(col(key), 50), pct(col(key), 95))
+    over = [r["total"] - r["track"] for r in rows]
+    over_rtt = [r["rtt"] - r["track"] for r in rows]
+    stats["overhead"] = (pct(over, 50), pct(over, 95))
+    stats["overhead_rtt"] = (pct(over_rtt, 50), pct(over_rtt, 95))
+    stats["frames"] = len(rows)
+    return stats
+
+
+async def throughput(url, frames, box, config, sessions: int) -> float:
+    """Frames per second over all sessions, each streaming all frames (one in flight)."""
+    sids = [create(url, frames[0], box, config) for _ in range(sessions)]
+    from websockets.asyncio.client import connect
+
+    async def one(sid):
+        ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream?mode=lossless"
+        async with connect(ws_url, compression=None, max_size=2**23) as ws:
+            json.loads(await ws.recv())
+            for i in range(1, len(frames)):
+                await ws.send(encode_message({"type": "frame", "seq": i}, frames[i]))
+                msg = json.loads(await ws.recv())
+                assert msg["type"] == "result", msg
+    t0 = time.perf_counter()
+    await asyncio.gather(*(one(s) for s in sids))
+    elapsed = time.perf_counter() - t0
+    return sessions * (len(frames) - 1) / elapsed
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--sequence", default="bag")
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--throughput-frames", type=int, default=60)
+    ap.add_argument("--preset", default="full")
+    ap.add_argument("--pool-size", type=int, default=2)
+    ap.add_argument("--redis-url", default="redis://127.0.0.1:6379/0")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    config = {"preset": args.preset}
+    frames, box = load_frames(args.sequence, args.frames)
+    print(f"# {args.sequence}: {len(frames)} frames at 640x480, "
+          f"{np.mean([len(f) for f in frames]) / 1024:.0f} KiB JPEG avg, preset {args.preset}, "
+          f"pool {args.pool_size}, cpus {os.cpu_count()}")
+    prefix = f"bench-{secrets.token_hex(3)}"
+    stores = {"memory": {"TRACKER_REDIS_URL": ""},
+              "redis": {"TRACKER_REDIS_URL": args.redis_url, "TRACKER_REDIS_PREFIX": prefix}}
+    base_env = {"TRACKER_POOL_SIZE": str(args.pool_size), "TRACKER_MAX_SESSIONS": "64"}
+    report = {"latency": {}, "throughput": {}, "args": vars(args) | {"json": str(args.json)}}
+    for store, env in stores.items():
+        service = Service({**base_env, **env})
+        try:
+            for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
+                rows = asyncio.run(fn(service.url, frames, box, config))
+                report["latency"][f"{transport}/{store}"] = summarise(rows)
+            tp = {}
+            for n in (1, 2, 4):
+                tp[n] = asyncio.run(throughput(service.url, frames[: args.throughput_frames],
+                                               box, config, n))
+            report["throughput"][store] = tp
+        finally:
+            service.stop()
+    if args.redis_url:
+        import redis
+        client = redis.Redis.from_url(args.redis_url)
+        keys = list(client.scan_iter(match=f"{prefix}:*"))
+        if keys:
+            client.delete(*keys)
+
+    cols = ("queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io", "other",
+            "total", "rtt", "overhead", "overhead_rtt")
+    print("\nper-frame latency, ms, p50 / p95 (server-reported stages; rtt = client round trip;"
+          " overhead = total - track; overhead_rtt = rtt - track)")
+    print("| path | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for path, st in report["latency"].items():
+        cells = [f"{st[c][0]:.1f} / {st[c][1]:.1f}" for c in cols]
+        print(f"| {path} | " + " | ".join(cells) + " |")
+    print("\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each)")
+    print("| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 |")
+    print("|---|---|---|---|---|")
+    for store, tp in report["throughput"].items():
+        print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x |")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
