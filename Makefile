@@ -41,7 +41,7 @@ test: install models redis browser nginx
 	$(BIN)/python -m pytest
 
 eval: install
-	$(BIN)/python -m core.eval --sequences ../shared/data/sequences --preset baseline --preset full \
+	$(BIN)/python -m core.eval --sequences ../shared/data/sequences --preset baseline --preset sr --preset bs --preset full \
 		--peer cv-CSRT --peer cv-KCF --out results/eval
 
 clean:
