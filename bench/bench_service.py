@@ -176,10 +176,13 @@ def main(argv=None):
     ap.add_argument("--preset", default="full")
     ap.add_argument("--pool-size", type=int, default=2)
     ap.add_argument("--redis-url", default="redis://127.0.0.1:6379/0")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="throughput rounds (1, 2, 4 sessions each); the median is reported")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     config = {"preset": args.preset}
     frames, box = load_frames(args.sequence, args.frames)
+    print(f"# load average at start: {os.getloadavg()[0]:.1f}")
     print(f"# {args.sequence}: {len(frames)} frames at 640x480, "
           f"{np.mean([len(f) for f in frames]) / 1024:.0f} KiB JPEG avg, preset {args.preset}, "
           f"pool {args.pool_size}, cpus {os.cpu_count()}")
@@ -194,11 +197,15 @@ def main(argv=None):
             for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
                 rows = asyncio.run(fn(service.url, frames, box, config))
                 report["latency"][f"{transport}/{store}"] = summarise(rows)
-            tp = {}
-            for n in (1, 2, 4):
-                tp[n] = asyncio.run(throughput(service.url, frames[: args.throughput_frames],
-                                               box, config, n))
-            report["throughput"][store] = tp
+            # Rounds of 1, 2, 4 sessions, interleaved so a burst of load from other jobs on the
+            # shared cores hits every session count alike; the median round is reported.
+            rounds = {1: [], 2: [], 4: []}
+            for _ in range(args.repeat):
+                for n in rounds:
+                    rounds[n].append(asyncio.run(throughput(
+                        service.url, frames[: args.throughput_frames], box, config, n)))
+            report["throughput"][store] = {n: statistics.median(v) for n, v in rounds.items()}
+            report["throughput_rounds"] = report.get("throughput_rounds", {}) | {store: rounds}
         finally:
             service.stop()
     if args.redis_url:
@@ -217,11 +224,13 @@ def main(argv=None):
     for path, st in report["latency"].items():
         cells = [f"{st[c][0]:.1f} / {st[c][1]:.1f}" for c in cols]
         print(f"| {path} | " + " | ".join(cells) + " |")
-    print("\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each)")
+    print("\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each;"
+          f" median of {args.repeat} interleaved rounds)")
     print("| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 |")
     print("|---|---|---|---|---|")
     for store, tp in report["throughput"].items():
         print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x |")
+    print(f"\n# load average at end: {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
 

@@ -143,11 +143,16 @@ def warm_worker(max_pixels: int) -> None:
     # Second line of defence behind the header check: cv2 refuses anything bigger.
     os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(max_pixels)
     cv2.setNumThreads(1)
-    import core
-    features = getattr(core, "features", None)
-    warmup = getattr(features, "warmup", None)
-    if warmup is not None:
-        warmup()
+    import core.features
+    core.features.warmup()
+    # One init + update of the default tracker on a synthetic frame compiles and caches every
+    # numba path now, so the first real session does not pay for it.
+    from core import Tracker
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    tracker = Tracker()
+    tracker.init(frame, (60.0, 40.0, 24.0, 30.0))
+    tracker.update(frame)
 
 
 def worker_pid() -> int:
