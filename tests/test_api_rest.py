@@ -162,3 +162,13 @@ def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence)
     assert 'tracker_frames_processed_total{transport="rest"}' in text
     assert 'tracker_stage_latency_ms_bucket{le="1.0",stage="track"}' in text
     assert sid not in text and "session_id" not in text
+
+
+def test_demo_page_served_at_root(service_url):
+    from pathlib import Path
+    index = Path(__file__).resolve().parents[1] / "api" / "static" / "index.html"
+    if not index.is_file():
+        pytest.skip("api/static/index.html is not there (the demo page is shipped separately)")
+    r = httpx.get(f"{service_url}/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert r.text == index.read_text()
