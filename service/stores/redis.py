@@ -242,8 +242,11 @@ class RedisStore:
             raise not_found_error(sid)
         ver, seq, meta, last, processed, dropped, pttl, state = reply
         ver = int(ver)
-        if state is None:  # our cached copy is the current version
-            state = cached[1]
+        if state is None:
+            if cached is None or cached[0] != ver:
+                # the blob expired a moment before its hash: the session is ending anyway
+                raise expired_error(sid, "expired")
+            state = cached[1]  # our cached copy is the current version
         else:
             self._remember(sid, ver, state)
         return SessionRecord(
