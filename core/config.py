@@ -16,8 +16,10 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 FeatureKind = Literal["hog", "cn", "gray", "ic"]
 PresetName = Literal["baseline", "sr", "bs", "full"]
 
-# Values of the official BACF code (ALGORITHM.md §1.1).
+# Values of the official BACF code (ALGORITHM.md §1.1), except where measurement decided otherwise
+# (docs/BENCHMARKS.md, "Design decisions").
 _BACF = {
+    "detect_with": "g",
     "features": ["hog"],
     "learning_rate": 0.013,
     "search_area_scale": 5.0,
@@ -35,7 +37,7 @@ _BACF = {
     "mu_beta": 10.0,
     "mu_max": 1e4,
     "newton_iterations": 5,
-    "fourier_shift_training": False,
+    "fourier_shift_training": True,  # measured: better and faster than re-extraction (BENCHMARKS.md)
     "adaptive_weight": False,
     "background_suppression": False,
     "attention": False,
@@ -48,6 +50,7 @@ _ASTABSCF = {
     "features": ["hog", "cn", "gray"],
     "learning_rate": 0.01,
     "admm_iterations_early": 3,
+    "detect_with": "h",  # measured better than g (BENCHMARKS.md, Design decisions)
 }
 
 PRESETS: dict[str, dict] = {
@@ -114,8 +117,8 @@ class TrackerConfig(BaseModel):
     attention_rate: float = Field(default=0.05, gt=0, le=1)
     lambda_j: float = Field(default=1.0, gt=0)
     eta_j: float = Field(default=0.05, ge=0, le=1)
-    attention_every_iter: bool = True
-    detect_with: Literal["g", "h"] = "g"
+    attention_every_iter: bool = False  # measured: same accuracy as every iteration, faster
+    detect_with: Literal["g", "h"]
 
     # confidence and state machine (see core/tracker.py for the mapping)
     psr_floor: float = Field(default=3.0, ge=0)
