@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import orjson
 from fastapi import APIRouter, WebSocket
-from starlette.websockets import WebSocketDisconnect
+from starlette.websockets import WebSocketDisconnect, WebSocketState
 
-from api.auth import TRACKER_SUBPROTOCOL
+from api.auth import BEARER_SUBPROTOCOL_PREFIX, TRACKER_SUBPROTOCOL
 from api.context import AppContext
 from api.problems import problem_response
 from service.errors import ServiceError
@@ -286,8 +286,47 @@ def _ctx(ws: WebSocket) -> AppContext:
     return ws.app.state.ctx
 
 
+AUTH_MESSAGE_TIMEOUT_S = 2.0
+
+
+def _wants_auth_message(ws: WebSocket, ctx: AppContext) -> bool:
+    """A browser that speaks tracker.v1 but sent no key (no header, no bearer.<key>
+    subprotocol) authenticates with its first message instead (SERVICE.md §2.4)."""
+    offered = ws.scope.get("subprotocols", [])
+    return (ctx.auth.enabled and TRACKER_SUBPROTOCOL in offered
+            and not any(p.startswith(BEARER_SUBPROTOCOL_PREFIX) for p in offered)
+            and not ws.headers.get("authorization") and not ws.headers.get("x-api-key"))
+
+
+async def _authenticate_by_message(ws: WebSocket, ctx: AppContext) -> tuple[bool, str | None]:
+    """Accept, then require {"type": "auth", "token": "<key>"} within 2 s; else close 1008."""
+    await _accept(ws)
+    token = None
+    try:
+        message = await asyncio.wait_for(ws.receive(), AUTH_MESSAGE_TIMEOUT_S)
+        msg = orjson.loads(message["text"]) if message.get("text") is not None else None
+        if isinstance(msg, dict) and msg.get("type") == "auth" and isinstance(msg.get("token"), str):
+            token = msg["token"]
+    except (asyncio.TimeoutError, orjson.JSONDecodeError, WebSocketDisconnect):
+        pass
+    try:
+        if token is None:
+            raise ServiceError("unauthenticated", "first message must be "
+                               '{"type": "auth", "token": "<key>"} within 2 s')
+        return True, ctx.auth.authenticate({"authorization": f"Bearer {token}"})
+    except ServiceError as err:
+        ctx.metrics.errors.labels(err.code).inc()
+        with contextlib.suppress(Exception):
+            await ws.send_text(_json({"type": "error", "code": err.code, "detail": err.detail,
+                                      "seq": None}))
+        await safe_close(ws, CLOSE_POLICY, err.code)
+        return False, None
+
+
 async def _authenticate(ws: WebSocket, ctx: AppContext) -> tuple[bool, str | None]:
     """(ok, owner). Refuses before accept: an HTTP 401 problem where the server supports it."""
+    if _wants_auth_message(ws, ctx):
+        return await _authenticate_by_message(ws, ctx)
     try:
         return True, ctx.auth.authenticate(ws.headers, ws.scope.get("subprotocols", []))
     except ServiceError as err:
@@ -300,6 +339,8 @@ async def _authenticate(ws: WebSocket, ctx: AppContext) -> tuple[bool, str | Non
 
 
 async def _accept(ws: WebSocket) -> None:
+    if ws.application_state is WebSocketState.CONNECTED:
+        return  # already accepted for first-message authentication
     offered = ws.scope.get("subprotocols", [])
     await ws.accept(subprotocol=TRACKER_SUBPROTOCOL if TRACKER_SUBPROTOCOL in offered else None)
 
