@@ -1,0 +1,157 @@
+"""Property-based tests (Hypothesis) of the JPEG path: the event-loop header check, the worker's
+decode+track step, and a live REST session fed mutated JPEGs.
+
+Properties:
+- `check_jpeg` on any bytes either returns the header size (within the pixel cap) or raises a
+  ServiceError with one of the four documented codes; nothing else escapes.
+- a JPEG whose SOF header claims any size is reported with exactly that size or refused; a
+  claim over the cap is never accepted (decompression bombs).
+- the worker's `step` on any bytes that passed the check returns a result or a documented
+  error code; it never raises.
+- over a real socket, a mutated JPEG answers 200 (and the version rises by one) or a 4xx with
+  the documented code (and nothing changes); never a 5xx.
+"""
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from service.errors import ServiceError
+from service.jpeg import check_jpeg
+from service.step import step
+from test_reliability_helpers import FAST_CONFIG, Replica, create_sid, frame, info
+
+CHECK_CODES = {"payload_too_large", "unsupported_media_type", "invalid_image", "image_too_large"}
+STEP_CODES = {"invalid_image", "image_too_large", "invalid_box", "frame_size_mismatch"}
+MAX_PIXELS = 640 * 480
+
+
+def _base_jpeg() -> bytes:
+    rng = np.random.default_rng(3)
+    img = (rng.random((96, 128, 3)) * 255).astype(np.uint8)
+    cv2.rectangle(img, (40, 30), (80, 70), (0, 200, 90), -1)
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()
+
+
+BASE = _base_jpeg()
+
+
+def _sof_offset(data: bytes) -> int:
+    i = 2
+    while i < len(data):
+        marker = data[i + 1]
+        length = struct.unpack(">H", data[i + 2:i + 4])[0]
+        if marker in (0xC0, 0xC1, 0xC2):
+            return i + 5  # height, width follow the precision byte
+        i += 2 + length
+    raise AssertionError("no SOF")
+
+
+SOF = _sof_offset(BASE)
+
+
+@st.composite
+def mutated_jpegs(draw, base: bytes = BASE):
+    """A real JPEG with a few of: byte flips, truncation, a cut-out, junk appended/inserted."""
+    data = bytearray(base)
+    for _ in range(draw(st.integers(0, 8))):
+        pos = draw(st.integers(0, len(data) - 1))
+        data[pos] = draw(st.integers(0, 255))
+    if draw(st.booleans()):
+        data = data[: draw(st.integers(0, len(data)))]
+    if draw(st.booleans()) and len(data) > 10:
+        a = draw(st.integers(2, len(data) - 1))
+        b = draw(st.integers(a, min(len(data), a + 200)))
+        del data[a:b]
+    if draw(st.booleans()):
+        junk = draw(st.binary(max_size=300))
+        at = draw(st.integers(0, len(data)))
+        data[at:at] = junk
+    return bytes(data)
+
+
+any_bytes = st.one_of(st.binary(max_size=4096), mutated_jpegs(),
+                      st.binary(max_size=512).map(lambda b: b"\xff\xd8" + b),
+                      st.binary(max_size=512).map(lambda b: b"\xff\xd8\xff" + b))
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=any_bytes)
+def test_header_check_never_escapes(data):
+    try:
+        info_ = check_jpeg(data, max_bytes=1 << 20, max_pixels=MAX_PIXELS)
+    except ServiceError as err:
+        assert err.code in CHECK_CODES, err.code
+        return
+    assert data.startswith(b"\xff\xd8")
+    assert 0 < info_.width and 0 < info_.height and info_.pixels <= MAX_PIXELS
+
+
+@settings(max_examples=300, deadline=None)
+@given(width=st.integers(0, 65535), height=st.integers(0, 65535))
+def test_claimed_size_is_reported_or_refused(width, height):
+    data = bytearray(BASE)
+    data[SOF:SOF + 4] = struct.pack(">HH", height, width)
+    try:
+        got = check_jpeg(bytes(data), max_bytes=1 << 20, max_pixels=MAX_PIXELS)
+    except ServiceError as err:
+        assert err.code in {"image_too_large", "invalid_image"}, err.code
+        if err.code == "invalid_image":  # unreadable: zero sizes or beyond what libjpeg lays out
+            assert width == 0 or height == 0 or width * height > MAX_PIXELS
+        return
+    assert (got.width, got.height) == (width, height)
+    assert width * height <= MAX_PIXELS
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=mutated_jpegs())
+def test_worker_step_never_raises(data):
+    """What a worker process does with a frame that passed the header check."""
+    try:
+        check_jpeg(data, max_bytes=1 << 20, max_pixels=MAX_PIXELS)
+    except ServiceError:
+        assume(False)
+    state, out = step(None, data, {"op": "init", "box": [40.0, 30.0, 40.0, 40.0],
+                                   "config": FAST_CONFIG})
+    if "error" in out:
+        assert out["error"]["code"] in STEP_CODES, out
+        assert state is None
+    else:
+        assert isinstance(state, bytes) and out["frame_size"]["w"] > 0
+
+
+# ---------------------------------------------------------------- over a real socket
+
+@pytest.fixture(scope="module")
+def svc():
+    replica = Replica({"TRACKER_REDIS_URL": ""})
+    yield replica
+    replica.stop()
+
+
+@pytest.fixture(scope="module")
+def live(svc):
+    """One session on 128x96 frames; the test keeps the expected version and seq."""
+    sid = create_sid(svc.url, BASE, (40.0, 30.0, 40.0, 40.0))
+    return {"sid": sid, "version": 1, "seq": 0}
+
+
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=any_bytes)
+def test_live_session_mutated_jpegs(svc, live, data):
+    next_seq = live["seq"] + 1
+    r = frame(svc.url, live["sid"], next_seq, data)
+    assert r.status_code < 500, r.text
+    if r.status_code == 200:
+        live["version"] += 1
+        live["seq"] = next_seq
+    else:
+        assert r.json()["code"] in CHECK_CODES | STEP_CODES, r.text
+    body = info(svc.url, live["sid"]).json()
+    assert (body["version"], body["last_seq"]) == (live["version"], live["seq"])
