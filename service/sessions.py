@@ -124,12 +124,14 @@ class SessionManager:
             raise ServiceError(out["error"]["code"], out["error"]["detail"])
         lat = out["latency_ms"]
         # the way back from the worker: result pickling, pipe, executor thread, event loop
-        lat["return"] = max(0.0, (time.perf_counter() - t0) * 1000.0 - lat["queue"] - lat["worker"])
+        pool_ms = (time.perf_counter() - t0) * 1000.0
+        lat["return"] = max(0.0, pool_ms - lat["queue"] - lat["worker"])
         return new_state, out
 
     @staticmethod
     def _result(sid: str, seq: int, out: dict, *, previous: dict | None, dropped: int,
-                lease_ms: float, io_ms: float, t_start: float) -> dict:
+                lease_ms: float, t_start: float) -> dict:
+        """The result document; the caller fills in `state_io` once the store has answered."""
         state = out["state"]
         if "frames_since_confident" in out:  # the tracker counts it itself
             since_confident = int(out["frames_since_confident"])
@@ -149,7 +151,7 @@ class SessionManager:
             "queue": round(worker["queue"], 3), "decode": round(worker["decode"], 3),
             "track": round(worker["track"], 3), "state_codec": round(worker["state_codec"], 3),
             "return": round(worker["return"], 3),
-            "lease_wait": round(lease_ms, 3), "state_io": round(io_ms, 3),
+            "lease_wait": round(lease_ms, 3), "state_io": 0.0,
             "total": round((time.perf_counter() - t_start) * 1000.0, 3),
         }
         return result
@@ -185,7 +187,7 @@ class SessionManager:
         meta = {"config": out.get("config", effective), "frame_size": out["frame_size"],
                 "init_box": list(box), "created_at_ms": now_ms, "owner": owner}
         t_io = time.perf_counter()
-        result = self._result(sid, seq, out, previous=None, dropped=0, lease_ms=0.0, io_ms=0.0,
+        result = self._result(sid, seq, out, previous=None, dropped=0, lease_ms=0.0,
                               t_start=t_start)
         rec = await self.store.create(sid, meta=meta, state=state, last=result, seq=seq,
                                       ttl_ms=self.limits.ttl_ms,
@@ -240,7 +242,7 @@ class SessionManager:
             if box is not None:
                 new_meta = {**meta, "frame_size": out["frame_size"], "init_box": list(box)}
             result = self._result(sid, seq, out, previous=rec.last, dropped=dropped,
-                                  lease_ms=lease_ms, io_ms=0.0, t_start=t_start)
+                                  lease_ms=lease_ms, t_start=t_start)
             t_io = time.perf_counter()
             await self.store.commit(sid, token=token, ver=rec.ver, seq=seq, state=state,
                                     last=result, ttl_ms=self.limits.ttl_ms, meta=new_meta,
