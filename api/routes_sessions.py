@@ -12,7 +12,7 @@ from starlette.responses import Response
 from api.context import AppContext, caller, get_ctx
 from api.responses import (BatchModel, CreatedModel, JSONBody, ResultModel, problem_responses)
 from service.errors import ServiceError
-from service.sessions import iso_ms
+from service.sessions import MAX_SEQ, iso_ms
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
@@ -155,7 +155,7 @@ async def delete_session(session_id: str, ctx: AppContext = Depends(get_ctx),
 
 @router.post("/{session_id}/frames", response_model=ResultModel, openapi_extra=_JPEG_DOC,
              responses=problem_responses(*_COMMON), summary="Track one frame (raw image/jpeg)")
-async def push_frame(session_id: str, request: Request, seq: int = Query(..., ge=0),
+async def push_frame(session_id: str, request: Request, seq: int = Query(..., ge=0, le=MAX_SEQ),
                      ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)):
     jpeg = await read_jpeg_body(request, ctx.settings.max_image_bytes)
     t_start = time.perf_counter()
@@ -169,7 +169,8 @@ async def push_frame(session_id: str, request: Request, seq: int = Query(..., ge
 @router.post("/{session_id}/frames:batch", response_model=BatchModel, openapi_extra=_BATCH_DOC,
              responses=problem_responses(*_COMMON),
              summary="Track ordered frames of one session in one call")
-async def push_batch(session_id: str, request: Request, start_seq: int | None = Query(None, ge=0),
+async def push_batch(session_id: str, request: Request,
+                     start_seq: int | None = Query(None, ge=0, le=MAX_SEQ),
                      ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)):
     s = ctx.settings
     cap = s.max_batch_frames * (s.max_image_bytes + 1024)
@@ -211,7 +212,7 @@ async def push_batch(session_id: str, request: Request, start_seq: int | None = 
 @router.put("/{session_id}/target", response_model=ResultModel, openapi_extra=_MULTIPART_DOC,
             responses=problem_responses(*_COMMON),
             summary="Re-initialise the target (new box, optionally a new resolution)")
-async def put_target(session_id: str, request: Request, seq: int = Query(..., ge=0),
+async def put_target(session_id: str, request: Request, seq: int = Query(..., ge=0, le=MAX_SEQ),
                      ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)):
     cap = ctx.settings.max_image_bytes
     form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
