@@ -1,29 +1,81 @@
 """A bounded pool of worker processes running `service.step.step`.
 
-Admission control: at most `max_inflight` frames are submitted at once (running + waiting in the
-executor's queue). A caller that cannot wait (REST, realtime WebSocket) gets 503 `overloaded` at
-once; a lossless stream waits for a slot (it has stopped reading its socket meanwhile, so the
-wait is bounded by the number of connections, not by frames). A worker that dies takes the
-executor down (BrokenProcessPool): the pool is rebuilt and the frames in flight answer 503.
+Each worker is a spawned process reached over its own Unix socket pair (`service.worker`): the
+event loop writes the request and awaits the reply directly, with no executor threads to wake on
+the way (those hops cost 1-1.5 ms each way after a step on this machine, see
+docs/BENCHMARKS.md), and nothing is pickled: headers are JSON, blobs are raw bytes.
+
+Admission control: at most `max_inflight` frames are admitted at once (running + waiting for an
+idle worker). A caller that cannot wait (REST, realtime WebSocket) gets 503 `overloaded` at once;
+a lossless stream waits for a slot (it has stopped reading its socket meanwhile, so the wait is
+bounded by the number of connections, not by frames). A worker that dies or runs past
+`step_timeout_s` is killed and replaced; the frame it had answers 503 and nothing is committed.
 """
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import multiprocessing
 import os
+import socket
+import struct
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 
-from service import step as step_module
 from service.errors import ServiceError
+from service.framing import decode_message
+from service.worker import pack, worker_main
 
 log = logging.getLogger(__name__)
 
 # Inherited by spawned workers: one thread per numeric library, so processes x threads <= cores.
 _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "NUMBA_NUM_THREADS": "1"}
+_LEN = struct.Struct(">I")
+READY_TIMEOUT_S = 180.0  # a cold worker imports the tracker and compiles its numba paths
+
+
+class WorkerDied(Exception):
+    pass
+
+
+class _Worker:
+    """One worker process and the API process's end of its socket."""
+
+    def __init__(self, process, reader: asyncio.StreamReader, writer: asyncio.StreamWriter):
+        self.process = process
+        self.reader = reader
+        self.writer = writer
+        self.tasks_done = 0
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def is_alive(self) -> bool:
+        return self.process.is_alive() and not self.writer.is_closing()
+
+    async def receive(self) -> tuple[dict, bytes]:
+        try:
+            (n,) = _LEN.unpack(await self.reader.readexactly(_LEN.size))
+            return decode_message(await self.reader.readexactly(n))
+        except (asyncio.IncompleteReadError, ConnectionError) as exc:
+            raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
+
+    async def call(self, header: dict, payload: bytes = b"") -> tuple[dict, bytes]:
+        try:
+            self.writer.write(pack(header, payload))
+            await self.writer.drain()
+        except ConnectionError as exc:
+            raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
+        return await self.receive()
+
+    def kill(self) -> None:
+        with contextlib.suppress(Exception):
+            self.writer.close()
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(timeout=5)
 
 
 class WorkerPool:
@@ -35,78 +87,147 @@ class WorkerPool:
         self.max_tasks_per_child = max_tasks_per_child
         self.step_timeout_s = step_timeout_s
         self._slots = asyncio.Semaphore(self.max_inflight)
-        self._executor: ProcessPoolExecutor | None = None
-        self._generation = 0
-        self._rebuild_lock = asyncio.Lock()
+        self._idle: asyncio.Queue[_Worker] = asyncio.Queue()
+        self._workers: set[_Worker] = set()
+        self._replacing: set[asyncio.Task] = set()  # held so the tasks are not collected
+        self._closed = False
         self.inflight = 0
         self.restarts = 0
-        self._rebuilding: asyncio.Task | None = None  # held so the task is not collected
 
     @property
     def alive(self) -> bool:
-        return self._executor is not None
+        """Every worker is up (none is being replaced) and the pool is not shut down."""
+        return not self._closed and len(self._workers) == self.size and not self._replacing
 
-    def _new_executor(self) -> ProcessPoolExecutor:
+    # ------------------------------------------------------------------ lifecycle
+
+    async def _spawn(self) -> _Worker:
         os.environ.update(_WORKER_ENV)
         os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(self.max_pixels)
-        return ProcessPoolExecutor(
-            max_workers=self.size, mp_context=multiprocessing.get_context("spawn"),
-            initializer=step_module.warm_worker, initargs=(self.max_pixels,),
-            max_tasks_per_child=self.max_tasks_per_child)
+        ours, theirs = socket.socketpair()
+        process = multiprocessing.get_context("spawn").Process(
+            target=worker_main, args=(theirs, self.max_pixels), daemon=True,
+            name="tracker-worker")
+        process.start()
+        theirs.close()
+        reader, writer = await asyncio.open_unix_connection(sock=ours, limit=2**20)
+        worker = _Worker(process, reader, writer)
+        try:
+            header, _ = await asyncio.wait_for(worker.receive(), READY_TIMEOUT_S)
+        except (WorkerDied, asyncio.TimeoutError):
+            worker.kill()
+            raise
+        if header.get("op") != "ready":
+            worker.kill()
+            raise WorkerDied(f"worker {worker.pid} said {header!r} instead of ready")
+        return worker
 
     async def start(self) -> None:
         """Start every worker and wait until each has imported and warmed the tracker."""
-        self._executor = self._new_executor()
-        loop = asyncio.get_running_loop()
-        pids = await asyncio.gather(*(loop.run_in_executor(self._executor, step_module.worker_pid)
-                                      for _ in range(self.size)))
-        log.info("worker pool up: %d processes %s", self.size, sorted(set(pids)))
+        workers = await asyncio.gather(*(self._spawn() for _ in range(self.size)))
+        for worker in workers:
+            self._workers.add(worker)
+            self._idle.put_nowait(worker)
+        log.info("worker pool up: %d processes %s", self.size, sorted(w.pid for w in workers))
 
     async def close(self) -> None:
-        if self._executor is not None:
-            executor, self._executor = self._executor, None
-            await asyncio.get_running_loop().run_in_executor(
-                None, lambda: executor.shutdown(wait=True, cancel_futures=True))
+        self._closed = True
+        for task in list(self._replacing):
+            task.cancel()
+        for worker in list(self._workers):
+            worker.kill()
+        self._workers.clear()
 
-    async def _rebuild(self, generation: int) -> None:
-        async with self._rebuild_lock:
-            if generation != self._generation:
-                return  # someone else already rebuilt it
-            self._generation += 1
-            self.restarts += 1
-            broken, self._executor = self._executor, None
-            if broken is not None:
-                broken.shutdown(wait=False, cancel_futures=True)
-            log.warning("worker pool broken; rebuilding (restart %d)", self.restarts)
-            await self.start()
+    def _replace(self, worker: _Worker, why: str) -> None:
+        """Kill `worker` and start a new one in the background."""
+        if worker not in self._workers:
+            return
+        self._workers.discard(worker)
+        worker.kill()
+        if self._closed:
+            return
+        self.restarts += 1
+        log.warning("replacing worker %s (%s); restart %d", worker.pid, why, self.restarts)
+        task = asyncio.get_running_loop().create_task(self._respawn())
+        self._replacing.add(task)
+        task.add_done_callback(self._replacing.discard)
 
-    async def run(self, fn, *args, wait: bool = False):
-        """Run fn(*args) in a worker. wait=False: 503 overloaded when every slot is taken."""
-        if self._executor is None:
-            raise ServiceError("overloaded", "worker pool is restarting", retry_after_s=1)
+    async def _respawn(self) -> None:
+        while not self._closed:
+            try:
+                worker = await self._spawn()
+            except (WorkerDied, asyncio.TimeoutError, OSError) as exc:
+                log.error("worker failed to start (%s); retrying", exc)
+                await asyncio.sleep(1.0)
+                continue
+            self._workers.add(worker)
+            self._idle.put_nowait(worker)
+            return
+
+    # ------------------------------------------------------------------ calls
+
+    async def _idle_worker(self) -> _Worker:
+        while True:
+            worker = await self._idle.get()
+            if worker in self._workers and worker.is_alive():
+                return worker
+            self._replace(worker, "found dead while idle")
+
+    async def call(self, header: dict, payload: bytes = b"", *, wait: bool = False):
+        """One request to one worker. wait=False: 503 overloaded when every slot is taken."""
+        if self._closed:
+            raise ServiceError("overloaded", "the worker pool is shut down", retry_after_s=1)
         if not wait and self._slots.locked():
             raise ServiceError("overloaded", f"all {self.max_inflight} worker slots are busy",
                                retry_after_s=1)
-        await self._slots.acquire()
-        self.inflight += 1
-        generation = self._generation
-        try:
-            executor = self._executor
-            if executor is None:
-                raise ServiceError("overloaded", "worker pool is restarting", retry_after_s=1)
-            future = asyncio.get_running_loop().run_in_executor(executor, fn, *args)
-            return await asyncio.wait_for(future, self.step_timeout_s)
-        except BrokenProcessPool:
-            self._rebuilding = asyncio.get_running_loop().create_task(self._rebuild(generation))
-            raise ServiceError("overloaded", "a worker process died; the pool is being rebuilt",
-                               retry_after_s=1) from None
-        except asyncio.TimeoutError:
-            raise ServiceError("overloaded", f"frame took longer than {self.step_timeout_s} s",
-                               retry_after_s=1) from None
-        finally:
-            self.inflight -= 1
-            self._slots.release()
+        async with self._slots:
+            self.inflight += 1
+            try:
+                worker = await self._idle_worker()
+                # The exchange runs in its own task: a caller that goes away (a WebSocket
+                # closed mid-frame) must not leave a reply unread on the worker's socket.
+                exchange = asyncio.get_running_loop().create_task(worker.call(header, payload))
+                try:
+                    reply = await asyncio.wait_for(asyncio.shield(exchange),
+                                                   self.step_timeout_s)
+                except WorkerDied:
+                    self._replace(worker, "died during a frame")
+                    raise ServiceError("overloaded", "a worker process died; it is being "
+                                       "replaced", retry_after_s=1) from None
+                except asyncio.TimeoutError:
+                    self._replace(worker, "step timeout")
+                    raise ServiceError("overloaded", f"frame took longer than "
+                                       f"{self.step_timeout_s} s", retry_after_s=1) from None
+                except asyncio.CancelledError:
+                    exchange.add_done_callback(lambda task: self._finished(worker, task))
+                    raise
+                self._finished(worker, exchange)
+                return reply
+            finally:
+                self.inflight -= 1
+
+    def _finished(self, worker: _Worker, exchange: asyncio.Task) -> None:
+        """Back to the idle queue after an exchange, unless it failed or the worker is due."""
+        if exchange.cancelled() or exchange.exception() is not None:
+            self._replace(worker, "exchange failed")
+            return
+        worker.tasks_done += 1
+        if self.max_tasks_per_child and worker.tasks_done >= self.max_tasks_per_child:
+            self._replace(worker, "recycled after max_tasks_per_child")
+        elif worker in self._workers:
+            self._idle.put_nowait(worker)
 
     async def step(self, state: bytes | None, jpeg: bytes, params: dict, *, wait: bool = False):
+        """step(state, jpeg, params) in a worker -> (new state, result dict)."""
         params = {**params, "submitted": time.perf_counter()}
-        return await self.run(step_module.step, state, jpeg, params, wait=wait)
+        state = state or b""
+        header, new_state = await self.call(
+            {"op": "step", "params": params, "state_len": len(state)}, state + jpeg, wait=wait)
+        if not header.get("ok"):
+            raise ServiceError("internal", f"worker refused the request: {header.get('error')}")
+        return (new_state or None), header["result"]
+
+    async def ping(self, *, wait: bool = True) -> int:
+        """The pid of the worker that answered (tests, health checks)."""
+        header, _ = await self.call({"op": "ping"}, wait=wait)
+        return header["pid"]

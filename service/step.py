@@ -153,14 +153,3 @@ def warm_worker(max_pixels: int) -> None:
     tracker = Tracker()
     tracker.init(frame, (60.0, 40.0, 24.0, 30.0))
     tracker.update(frame)
-
-
-def worker_pid() -> int:
-    import os
-    return os.getpid()
-
-
-def crash_worker() -> None:
-    """Test-only: kill this worker the way a native crash would (BrokenProcessPool upstream)."""
-    import os
-    os._exit(70)

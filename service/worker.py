@@ -1,0 +1,75 @@
+"""A worker process and the messages it exchanges with the API process.
+
+The API process talks to each worker over its own Unix socket pair, without threads in between
+and without pickle: every message is
+
+    [u32 big-endian length][u32 header length][UTF-8 JSON header][raw payload]
+
+(`service.framing` for the part after the first length). A step request carries the tracker
+state blob and the JPEG as the payload; the reply carries the new state blob. The worker serves
+one request at a time, so a session's state is only ever touched by one process at once.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import time
+
+from service.framing import decode_message, encode_message
+
+_LEN = struct.Struct(">I")
+
+
+def pack(header: dict, payload: bytes = b"") -> bytes:
+    body = encode_message(header, payload)
+    return _LEN.pack(len(body)) + body
+
+
+def _recv_exactly(sock: socket.socket, n: int) -> bytes:
+    buf = bytearray(n)
+    view, got = memoryview(buf), 0
+    while got < n:
+        k = sock.recv_into(view[got:], n - got)
+        if k == 0:
+            raise EOFError("API process went away")
+        got += k
+    return bytes(buf)
+
+
+def _recv_message(sock: socket.socket) -> tuple[dict, bytes]:
+    (n,) = _LEN.unpack(_recv_exactly(sock, _LEN.size))
+    return decode_message(_recv_exactly(sock, n))
+
+
+def _handle(header: dict, payload: bytes) -> tuple[dict, bytes]:
+    from service.step import step
+    op = header.get("op")
+    if op == "step":
+        state_len = header["state_len"]
+        state = payload[:state_len] if state_len else None
+        jpeg = payload[state_len:]
+        new_state, result = step(state, jpeg, header["params"])
+        new_state = new_state or b""
+        return {"ok": True, "result": result, "state_len": len(new_state)}, new_state
+    if op == "ping":
+        return {"ok": True, "pid": os.getpid()}, b""
+    if op == "crash":  # test-only: die the way a native crash would
+        os._exit(70)
+    return {"ok": False, "error": f"unknown op {op!r}"}, b""
+
+
+def worker_main(sock: socket.socket, max_pixels: int) -> None:
+    """Entry point of a worker process (multiprocessing spawn target)."""
+    from service.step import warm_worker
+    warm_worker(max_pixels)
+    sock.sendall(pack({"op": "ready", "pid": os.getpid()}))
+    while True:
+        try:
+            header, payload = _recv_message(sock)
+        except EOFError:
+            return
+        started = time.perf_counter()
+        reply, out = _handle(header, payload)
+        reply["busy_ms"] = (time.perf_counter() - started) * 1000.0
+        sock.sendall(pack(reply, out))
