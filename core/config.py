@@ -107,6 +107,8 @@ class TrackerConfig(BaseModel):
     lambda_ref: float = Field(default=0.001, gt=0)
     w_init: float = Field(default=7.0, ge=0)
     w_mode: Literal["asrcf", "exact"] = "asrcf"
+    # 2: ASRCF's h -> w -> h every frame; 1: one h-run per frame with last frame's w, then w
+    weight_alternations: Literal[1, 2] = 2
 
     # background suppression (§3.1-3.4, §3.7)
     gamma: float = Field(default=0.71, ge=0)

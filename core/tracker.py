@@ -398,12 +398,19 @@ class Tracker:
             return train_filter(model, label, grid, schedule, ridge, label_weight, attention, sxx)
 
         if cfg.adaptive_weight:
-            w = np.full((grid.crop_h, grid.crop_w), cfg.w_init, dtype=np.float32)
             if first:
                 self._a["w_ref"] = reference_bowl(grid, self.target_cells)
-            g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-            w = update_weight(h, self._a["w_ref"], grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
-            g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
+            if cfg.weight_alternations == 2:
+                # ASRCF schedule (§3.6): h with w = w_init, then w, then h again
+                w = np.full((grid.crop_h, grid.crop_w), cfg.w_init, dtype=np.float32)
+                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
+                w = update_weight(h, self._a["w_ref"], grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
+                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
+            else:
+                # one alternation per frame: h with last frame's w (the bowl at frame 1), then w
+                w = self._a["w_ref"]
+                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
+                w = update_weight(h, w, grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
             self._a["w_ref"] = w
         else:
             g, h = h_run(lam)

@@ -217,3 +217,26 @@ def test_tampered_state_raises_typed_error(clip, tamper):
     tamper(header, arrays)
     with pytest.raises(StateFormatError):
         Tracker.from_state(encode(header, arrays))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"scale_filter": True},
+        {"detect_with": "g", "attention_every_iter": True},
+        {"weight_alternations": 1, "w_mode": "exact"},
+        {"update_interval": 2, "fourier_shift_training": False},
+        {"fast_fft_grid": False, "newton_iterations": 0},
+    ],
+)
+def test_optional_switches_track_and_roundtrip(clip, overrides):
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="full", **overrides))
+    tracker.init(frames[0], boxes[0])
+    for frame in frames[1:8]:
+        tracker.update(frame)
+    clone = Tracker.from_state(tracker.state_bytes())
+    for frame, truth in zip(frames[8:20], boxes[8:20]):
+        a, b = tracker.update(frame), clone.update(frame)
+        assert a == b
+    assert _iou(a.box, truth) > 0.5
