@@ -138,9 +138,15 @@ class SessionStats:
 
 
 async def create_session(client: httpx.AsyncClient, frames, box, preset) -> str:
-    r = await client.post("/v1/sessions", data={"box": ",".join(map(str, box)),
-                                                "config": json.dumps({"preset": preset})},
-                          files={"image": ("f.jpg", frames[0], "image/jpeg")})
+    """Create a session, retrying on 503 after Retry-After as a well-behaved client does (all
+    sessions start at once, so the pool's admission control refuses some creates at first)."""
+    for _ in range(30):
+        r = await client.post("/v1/sessions", data={"box": ",".join(map(str, box)),
+                                                    "config": json.dumps({"preset": preset})},
+                              files={"image": ("f.jpg", frames[0], "image/jpeg")})
+        if r.status_code != 503:
+            break
+        await asyncio.sleep(float(r.headers.get("retry-after", "1")))
     r.raise_for_status()
     return r.json()["session_id"]
 
@@ -181,7 +187,7 @@ async def ws_session(client, frames, box, args, stop: asyncio.Event, measure: as
 
     sid = await create_session(client, frames, box, args.preset)
     url = client.base_url.copy_with(scheme="ws", path=f"/v1/sessions/{sid}/stream")
-    sent_at: dict[int, float] = {}
+    sent_at: dict[int, tuple[float, bool]] = {}  # seq -> (send time, sent while measuring)
     async with connect(str(url), compression=None, max_size=None) as ws:
         hello = json.loads(await ws.recv())
         assert hello["type"] == "hello", hello
@@ -189,13 +195,12 @@ async def ws_session(client, frames, box, args, stop: asyncio.Event, measure: as
         async def reader():
             async for raw in ws:
                 msg = json.loads(raw)
-                t_sent = sent_at.pop(msg.get("seq"), None)
-                if not measure.is_set():
-                    continue
+                t_sent, measured = sent_at.pop(msg.get("seq"), (None, False))
+                if not measured:
+                    continue  # answers to warm-up frames (or to unknown seqs) are not counted
                 if msg["type"] == "result":
                     stats.results += 1
-                    if t_sent is not None:
-                        stats.latencies_ms.append((time.perf_counter() - t_sent) * 1000.0)
+                    stats.latencies_ms.append((time.perf_counter() - t_sent) * 1000.0)
                 elif msg["type"] == "dropped":
                     stats.dropped += 1
                 elif msg["type"] == "error":
@@ -207,7 +212,7 @@ async def ws_session(client, frames, box, args, stop: asyncio.Event, measure: as
             while not stop.is_set():
                 t_next = time.perf_counter() + period
                 seq += 1
-                sent_at[seq] = time.perf_counter()
+                sent_at[seq] = (time.perf_counter(), measure.is_set())
                 if len(sent_at) > 1000:  # bounded: forget frames never answered
                     sent_at.pop(next(iter(sent_at)))
                 await ws.send(encode_message({"type": "frame", "seq": seq},
@@ -307,8 +312,8 @@ def report(r: dict) -> str:
                      f"{r['rss_growth_pct'].get(name, float('nan')):+.2f} %")
     lines.append(f"pool restarts {r['server_pool_restarts']:.0f}, internal errors "
                  f"{r['server_errors_internal']:.0f}, service alive: {r['service_alive']}")
-    lines.append(f"verdict: {'PASS' if passed(r) else 'FAIL'} (no errors, every process grew "
-                 f"< {100 * RSS_GROWTH_LIMIT:.0f} %)")
+    lines.append(f"verdict: {'PASS' if passed(r) else 'FAIL'} (needs: no errors, service alive, "
+                 f"every process grew < {100 * RSS_GROWTH_LIMIT:.0f} %)")
     return "\n".join(lines)
 
 
