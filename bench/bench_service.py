@@ -106,7 +106,7 @@ async def stream_rest(url, frames, box, config) -> list[dict]:
             rtt = (time.perf_counter() - t0) * 1000
             r.raise_for_status()
             rows.append({**r.json()["latency_ms"], "rtt": rtt})
-    return rows
+    return rows[WARMUP_FRAMES:]
 
 
 async def stream_ws(url, frames, box, config) -> list[dict]:
@@ -124,7 +124,54 @@ async def stream_ws(url, frames, box, config) -> list[dict]:
             if msg["type"] != "result":
                 raise RuntimeError(f"unexpected message {msg}")
             rows.append({**msg["latency_ms"], "rtt": rtt})
-    return rows
+    return rows[WARMUP_FRAMES:]
+
+
+def _proc_cpu_s(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def _tree(pid: int) -> list[int]:
+    out = [pid]
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            for child in (task / "children").read_text().split():
+                out += _tree(int(child))
+        except OSError:
+            pass
+    return out
+
+
+def _machine_busy_s() -> float:
+    cpu = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    values = [int(v) for v in cpu]
+    idle = values[3] + values[4]  # idle + iowait
+    return (sum(values[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuMeter:
+    """Cores used during a measurement: by the service's processes, by this client, by the rest
+    of the machine (other jobs on the shared cores)."""
+
+    def __init__(self, service_pid: int):
+        self.pids = _tree(service_pid)
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        self.svc0 = sum(_proc_cpu_s(p) for p in self.pids)
+        self.me0 = sum(os.times()[:2])
+        self.all0 = _machine_busy_s()
+        return self
+
+    def __exit__(self, *exc):
+        wall = time.perf_counter() - self.t0
+        self.service = (sum(_proc_cpu_s(p) for p in self.pids) - self.svc0) / wall
+        self.client = (sum(os.times()[:2]) - self.me0) / wall
+        self.others = max(0.0, (_machine_busy_s() - self.all0) / wall - self.service - self.client)
 
 
 def pct(values, q):
@@ -132,7 +179,6 @@ def pct(values, q):
 
 
 def summarise(rows):
-    rows = rows[WARMUP_FRAMES:]
     col = lambda k: [r[k] for r in rows]  # noqa: E731
     stats = {}
     for r in rows:  # time in the service that no stage accounts for (event loop, scheduling)
@@ -177,7 +223,7 @@ def main(argv=None):
     ap.add_argument("--pool-size", type=int, default=2)
     ap.add_argument("--redis-url", default="redis://127.0.0.1:6379/0")
     ap.add_argument("--repeat", type=int, default=3,
-                    help="throughput rounds (1, 2, 4 sessions each); the median is reported")
+                    help="rounds: latency rows are pooled over rounds, throughput is the median")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     config = {"preset": args.preset}
@@ -191,22 +237,35 @@ def main(argv=None):
               "redis": {"TRACKER_REDIS_URL": args.redis_url, "TRACKER_REDIS_PREFIX": prefix}}
     base_env = {"TRACKER_POOL_SIZE": str(args.pool_size), "TRACKER_MAX_SESSIONS": "64"}
     report = {"latency": {}, "throughput": {}, "args": vars(args) | {"json": str(args.json)}}
-    for store, env in stores.items():
-        service = Service({**base_env, **env})
-        try:
-            for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
-                rows = asyncio.run(fn(service.url, frames, box, config))
-                report["latency"][f"{transport}/{store}"] = summarise(rows)
-            # Rounds of 1, 2, 4 sessions, interleaved so a burst of load from other jobs on the
-            # shared cores hits every session count alike; the median round is reported.
-            rounds = {1: [], 2: [], 4: []}
-            for _ in range(args.repeat):
-                for n in rounds:
-                    rounds[n].append(asyncio.run(throughput(
-                        service.url, frames[: args.throughput_frames], box, config, n)))
-            report["throughput"][store] = {n: statistics.median(v) for n, v in rounds.items()}
-            report["throughput_rounds"] = report.get("throughput_rounds", {}) | {store: rounds}
-        finally:
+    # Both services run side by side (an idle one costs no CPU), so the rounds below can
+    # interleave stores as well as session counts: a burst of load from other jobs on the
+    # shared cores then hits every configuration alike. The median round is reported.
+    services = {}
+    try:
+        for store, env in stores.items():
+            services[store] = Service({**base_env, **env})
+        for _ in range(args.repeat):
+            for store, service in services.items():
+                for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
+                    rows = asyncio.run(fn(service.url, frames, box, config))
+                    report["latency"].setdefault(f"{transport}/{store}", []).extend(rows)
+        report["latency"] = {path: summarise(rows) for path, rows in report["latency"].items()}
+        rounds = {store: {1: [], 2: [], 4: []} for store in services}
+        others = {store: {1: [], 2: [], 4: []} for store in services}
+        for _ in range(args.repeat):
+            for store, service in services.items():
+                for n in (1, 2, 4):
+                    with CpuMeter(service.proc.pid) as meter:
+                        fps = asyncio.run(throughput(
+                            service.url, frames[: args.throughput_frames], box, config, n))
+                    rounds[store][n].append(fps)
+                    others[store][n].append(meter.others)
+        report["throughput"] = {store: {n: statistics.median(v) for n, v in r.items()}
+                                for store, r in rounds.items()}
+        report["throughput_rounds"] = rounds
+        report["other_jobs_cores"] = others
+    finally:
+        for service in services.values():
             service.stop()
     if args.redis_url:
         import redis
@@ -217,7 +276,8 @@ def main(argv=None):
 
     cols = ("queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io", "other",
             "total", "rtt", "overhead", "overhead_rtt")
-    print("\nper-frame latency, ms, p50 / p95 (server-reported stages; rtt = client round trip;"
+    print(f"\nper-frame latency, ms, p50 / p95 over {args.repeat} rounds (server-reported stages;"
+          " rtt = client round trip;"
           " overhead = total - track; overhead_rtt = rtt - track)")
     print("| path | " + " | ".join(cols) + " |")
     print("|---|" + "---|" * len(cols))
@@ -226,10 +286,14 @@ def main(argv=None):
         print(f"| {path} | " + " | ".join(cells) + " |")
     print("\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each;"
           f" median of {args.repeat} interleaved rounds)")
-    print("| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 |")
-    print("|---|---|---|---|---|")
+    print("| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 | cores taken by other jobs "
+          "(median, per session count) |")
+    print("|---|---|---|---|---|---|")
     for store, tp in report["throughput"].items():
-        print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x |")
+        busy = " / ".join(f"{statistics.median(v):.2f}"
+                          for v in report["other_jobs_cores"][store].values())
+        print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x "
+              f"| {busy} |")
     print(f"\n# load average at end: {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))

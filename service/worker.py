@@ -61,6 +61,10 @@ def _handle(header: dict, payload: bytes) -> tuple[dict, bytes]:
 
 def worker_main(sock: socket.socket, max_pixels: int) -> None:
     """Entry point of a worker process (multiprocessing spawn target)."""
+    import signal
+    # Ctrl-C in a terminal reaches the whole process group: let the API process shut down
+    # gracefully and finish the frames in flight instead of losing its workers first.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     from service.step import warm_worker
     warm_worker(max_pixels)
     sock.sendall(pack({"op": "ready", "pid": os.getpid()}))
