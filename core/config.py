@@ -20,6 +20,7 @@ PresetName = Literal["baseline", "sr", "bs", "full"]
 # (docs/BENCHMARKS.md, "Design decisions").
 _BACF = {
     "detect_with": "g",
+    "weight_alternations": 2,
     "features": ["hog"],
     "learning_rate": 0.013,
     "search_area_scale": 5.0,
@@ -49,8 +50,11 @@ _ASTABSCF = {
     **_BACF,
     "features": ["hog", "cn", "gray"],
     "learning_rate": 0.01,
-    "admm_iterations_early": 3,
-    "detect_with": "h",  # measured better than g (BENCHMARKS.md, Design decisions)
+    # measured (BENCHMARKS.md, Design decisions): 3 early iterations buy nothing, detecting with h
+    # beats g, and one w/h alternation per frame keeps full at >= 1.5x CSRT's speed
+    "admm_iterations_early": 2,
+    "detect_with": "h",
+    "weight_alternations": 1,
 }
 
 PRESETS: dict[str, dict] = {
@@ -108,7 +112,7 @@ class TrackerConfig(BaseModel):
     w_init: float = Field(default=7.0, ge=0)
     w_mode: Literal["asrcf", "exact"] = "asrcf"
     # 2: ASRCF's h -> w -> h every frame; 1: one h-run per frame with last frame's w, then w
-    weight_alternations: Literal[1, 2] = 2
+    weight_alternations: Literal[1, 2]
 
     # background suppression (§3.1-3.4, §3.7)
     gamma: float = Field(default=0.71, ge=0)

@@ -224,7 +224,7 @@ def test_tampered_state_raises_typed_error(clip, tamper):
     [
         {"scale_filter": True},
         {"detect_with": "g", "attention_every_iter": True},
-        {"weight_alternations": 1, "w_mode": "exact"},
+        {"weight_alternations": 2, "w_mode": "exact", "admm_iterations_early": 3},
         {"update_interval": 2, "fourier_shift_training": False},
         {"fast_fft_grid": False, "newton_iterations": 0},
     ],
