@@ -6,7 +6,7 @@ Properties:
 - decode of any bytes returns (dict, bytes) or raises FramingError, nothing else;
 - on a live lossless stream, every binary or text message gets exactly one reply (`result` or
   `error` with a documented code), the stream stays open, and the session's version rises only
-  with `result`s. Afterwards the service is ready and counted no internal error.
+  with `result`s for new seqs (the last seq again is a replay of the stored result). Afterwards the service is ready and counted no internal error.
 """
 from __future__ import annotations
 
@@ -117,9 +117,11 @@ def test_live_stream_answers_every_message_and_survives(svc, stream, kind_messag
     ws.send(message)
     reply = json.loads(ws.recv(timeout=30))
     assert reply["type"] in ("result", "error"), reply
-    if reply["type"] == "result":
-        stream["results"] += 1
+    if reply["type"] == "result" and reply["seq"] > stream["seq"]:
+        stream["results"] += 1  # a new frame applied
         stream["seq"] = reply["seq"]
+    elif reply["type"] == "result":
+        assert reply["seq"] == stream["seq"], reply  # the last seq again: a stored replay
     else:
         assert reply["code"] in WS_CODES, reply
     body = info(svc.url, stream["sid"]).json()
