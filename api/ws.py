@@ -278,8 +278,39 @@ class StreamConnection:
 
 
 async def safe_close(ws: WebSocket, code: int, reason: str = "") -> None:
-    with contextlib.suppress(Exception):
+    try:
         await asyncio.wait_for(ws.close(code=code, reason=reason[:120]), 2.0)
+    except asyncio.TimeoutError:
+        _abort_transport(ws)  # not even the close frame goes out: the client stopped reading
+    except Exception:  # noqa: BLE001 - the connection is already gone
+        pass
+
+
+SERVER_SEND_KEY = "astabscf.server_send"
+
+
+class KeepServerSend:
+    """ASGI middleware: remember, for WebSocket scopes, the server's own `send` callable (the
+    app's is wrapped by Starlette), so that `_abort_transport` can reach the connection."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "websocket":
+            scope[SERVER_SEND_KEY] = send
+        await self.app(scope, receive, send)
+
+
+def _abort_transport(ws: WebSocket) -> None:
+    """Drop the TCP connection of a client that stopped reading. ASGI has no message for this,
+    and uvicorn only closes transports gracefully, which waits for the unsent bytes forever and
+    keeps the socket and its kernel buffers. uvicorn's `send` is a method of its protocol
+    object, which holds the transport; under any other server this does nothing."""
+    protocol = getattr(ws.scope.get(SERVER_SEND_KEY), "__self__", None)
+    transport = getattr(protocol, "transport", None)
+    if transport is not None and hasattr(transport, "abort"):
+        transport.abort()
 
 
 def _ctx(ws: WebSocket) -> AppContext:
