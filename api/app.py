@@ -61,6 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Single-object tracking sessions over REST and WebSocket. Wire contract: "
                     "docs/api.md. Errors are application/problem+json with a stable `code`.")
     install_problem_handlers(app, on_error=lambda code: metrics.errors.labels(code).inc())
+    app.add_middleware(ws.KeepServerSend)  # lets a stalled WebSocket client be disconnected
     app.include_router(routes_ops.router)
     app.include_router(routes_sessions.router)
     app.include_router(ws.router)
