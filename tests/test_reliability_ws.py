@@ -79,6 +79,19 @@ def _flood(svc, ws: RawWebSocket, make_message, max_s: float) -> tuple[int, int,
     return n, sent_bytes, time.monotonic() - t0, ended
 
 
+def _peer_closed(sock: socket.socket) -> bool:
+    """True once the server has closed or reset the connection, read from /proc/net/tcp so that
+    no data is read from the socket (FIN: we are no longer ESTABLISHED; RST: we left the table)."""
+    local = "%08X:%04X" % (int.from_bytes(socket.inet_aton("127.0.0.1"), "little"),
+                           sock.getsockname()[1])
+    with open("/proc/net/tcp") as fh:
+        for line in fh.readlines()[1:]:
+            parts = line.split()
+            if parts[1] == local:
+                return parts[3] != "01"  # 01 = ESTABLISHED
+    return True
+
+
 def _wait_ws_gone(svc, deadline_s=10.0):
     deadline = time.monotonic() + deadline_s
     while svc.metrics().get("tracker_ws_connections", 0) != 0:
@@ -135,9 +148,8 @@ def test_client_whose_socket_fills_is_dropped_by_send_timeout(svc, jpeg_sequence
     second; the sender then blocks, and after ws_send_timeout_s the server gives up on the
     client: the stream is torn down (counted as ws_send_timeout), the session is free again.
 
-    Known limit (docs/RELIABILITY.md): uvicorn then closes the TCP socket gracefully, which waits
-    for the unread bytes to drain, so the kernel socket of a client that never reads again stays
-    open until that client goes away; behind the compose nginx, proxy_send_timeout closes it."""
+    The close frame cannot be sent either, so the server aborts the TCP connection: the socket
+    and its kernel buffers do not outlive the stream."""
     seq = jpeg_sequence
     victim = create_sid(svc.url, seq.frames[0], seq.first_box)
     before = svc.metrics().get('tracker_errors_total{code="ws_send_timeout"}', 0)
@@ -153,12 +165,18 @@ def test_client_whose_socket_fills_is_dropped_by_send_timeout(svc, jpeg_sequence
                 n += 1
             except socket.timeout:
                 pass  # the server stopped reading us: its replies back up
+            except OSError:  # reset: the server gave up on us and aborted the connection
+                break
         deadline = time.monotonic() + 10
         while svc.metrics().get('tracker_errors_total{code="ws_send_timeout"}', 0) == before:
             assert time.monotonic() < deadline, f"send timeout never fired ({n} messages)"
             time.sleep(0.2)
         rss_peak = svc.process_rss_kib()["api"]
         _wait_ws_gone(svc)
+        deadline = time.monotonic() + 10  # the 2 s close attempt, then the abort
+        while not _peer_closed(ws.sock):
+            assert time.monotonic() < deadline, "the server kept the TCP connection open"
+            time.sleep(0.2)
         assert svc.metrics()['tracker_errors_total{code="ws_send_timeout"}'] - before == 1
         assert rss_peak - rss_before < 40_000, (rss_before, rss_peak)
         # the session is not held by the dead stream: REST and a new stream both work
