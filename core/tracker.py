@@ -13,6 +13,11 @@ State machine (hysteresis): from tracking, a frame with confidence < min_confide
 state 'uncertain'; from uncertain/lost, only confidence >= recover_confidence returns to
 'tracking'; more than max_uncertain_frames consecutive non-tracking frames make it 'lost'.
 
+Feature blocks: this tracker has one block, the hand-crafted (HC) features on the BACF grid. A
+second block (deep features, ALGORITHM.md §4.3 design A) belongs beside it with its own grid,
+label, filters and state arrays under its own name prefix, fused into the HC response spectrum
+before Newton (§3.7); ``_features``/``_learn``/``_respond`` are the per-block steps to mirror.
+
 Learning policy: the model (feature model and filters) is updated only on frames whose confidence
 is >= min_confidence, so the tracker does not learn the occluder or the background while the
 target is lost; it keeps searching around the last confident position.
