@@ -102,7 +102,9 @@ def test_claimed_size_is_reported_or_refused(width, height):
     except ServiceError as err:
         assert err.code in {"image_too_large", "invalid_image"}, err.code
         if err.code == "invalid_image":  # unreadable: zero sizes or beyond what libjpeg lays out
-            assert width == 0 or height == 0 or width * height > MAX_PIXELS
+            # libjpeg refuses any side above JPEG_MAX_DIMENSION (65500) whatever the pixel count
+            assert (width == 0 or height == 0 or width * height > MAX_PIXELS
+                    or max(width, height) > 65500)
         return
     assert (got.width, got.height) == (width, height)
     assert width * height <= MAX_PIXELS
