@@ -6,7 +6,8 @@ Properties:
 - decode of any bytes returns (dict, bytes) or raises FramingError, nothing else;
 - on a live lossless stream, every binary or text message gets exactly one reply (`result` or
   `error` with a documented code), the stream stays open, and the session's version rises only
-  with `result`s for new seqs (the last seq again is a replay of the stored result). Afterwards the service is ready and counted no internal error.
+  with `result`s for new seqs (the last seq again is a replay of the stored result).
+  Afterwards the service is ready and counted no internal error.
 """
 from __future__ import annotations
 

@@ -214,7 +214,7 @@ def assert_problem(r, status: int, code: str) -> dict:
     return body
 
 
-# ---------------------------------------------------------------- a WebSocket client that never reads
+# ---------------------------------------------------------------- a WS client that never reads
 
 class RawWebSocket:
     """A minimal RFC 6455 client over a plain socket with a tiny receive buffer. Unlike a library

@@ -15,8 +15,8 @@ import httpx
 import numpy as np
 import pytest
 
-from test_reliability_helpers import (FAST_CONFIG, Replica, assert_problem, box_text, create,
-                                      create_sid, frame, info)
+from test_reliability_helpers import (Replica, assert_problem, box_text, create, create_sid,
+                                      frame, info)
 
 MAX_IMAGE_BYTES = 256 * 1024
 

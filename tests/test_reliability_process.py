@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -20,8 +19,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from service.framing import encode_message
-from test_reliability_helpers import (FAST_CONFIG, Replica, assert_problem, create_sid, frame,
-                                      info)
+from test_reliability_helpers import Replica, assert_problem, create_sid, frame, info
 
 pytestmark = pytest.mark.slow
 

@@ -21,8 +21,8 @@ from websockets.sync.client import connect
 from api.auth import ApiKeyAuth
 from api.settings import Settings
 from service.framing import encode_message
-from test_reliability_helpers import (FAST_CONFIG, Replica, assert_problem, box_text, create,
-                                      create_sid, frame, info)
+from test_reliability_helpers import (FAST_CONFIG, Replica, assert_problem, create, create_sid,
+                                      frame, info)
 
 KEY_A = "ka-" + secrets.token_hex(12)
 KEY_B = "kb-" + secrets.token_hex(12)
@@ -111,7 +111,8 @@ def test_ops_endpoints_need_no_key(svc):
 def test_both_header_forms_work(svc, sid_a, jpeg_sequence):
     r = frame(svc.url, sid_a, 1, jpeg_sequence.frames[1], headers={"X-API-Key": KEY_A})
     assert r.status_code == 200, r.text
-    r = frame(svc.url, sid_a, 2, jpeg_sequence.frames[2], headers={"authorization": f"bearer {KEY_A}"})
+    r = frame(svc.url, sid_a, 2, jpeg_sequence.frames[2],
+              headers={"authorization": f"bearer {KEY_A}"})
     assert r.status_code == 200, r.text
 
 
