@@ -1,5 +1,5 @@
 # Redis + two API replicas + nginx in front.
-#   docker compose up --build        then open http://127.0.0.1:8080/
+#   TRACKER_API_KEYS=key1,key2 docker compose up --build     then open http://127.0.0.1:8080/
 # Any replica can serve any session: tracker state lives in Redis as explicit arrays.
 name: astabscf
 
@@ -24,6 +24,8 @@ services:
     image: astabscf-tracking:latest
     environment:
       TRACKER_REDIS_URL: redis://redis:6379/0
+      # Shared deployments always authenticate: compose refuses to start without keys.
+      TRACKER_API_KEYS: ${TRACKER_API_KEYS:?set TRACKER_API_KEYS to a comma-separated list of API keys}
       OMP_NUM_THREADS: "1"
     depends_on:
       redis:
