@@ -21,6 +21,7 @@ import os
 import socket
 import struct
 import time
+from collections import OrderedDict
 
 from service.errors import ServiceError
 from service.framing import decode_message
@@ -32,11 +33,18 @@ log = logging.getLogger(__name__)
 _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "NUMBA_NUM_THREADS": "1"}
 _LEN = struct.Struct(">I")
-READY_TIMEOUT_S = 180.0  # a cold worker imports the tracker and compiles its numba paths
+READY_TIMEOUT_S = 180.0
+HOLDERS_MAX = 4096  # sessions whose worker affinity is remembered  # a cold worker imports the tracker and compiles its numba paths
 
 
 class WorkerDied(Exception):
     pass
+
+
+def _retrieve(task: asyncio.Task) -> None:
+    """Mark a finished exchange's exception as seen (its caller may have left already)."""
+    if not task.cancelled():
+        task.exception()
 
 
 class _Worker:
@@ -87,12 +95,19 @@ class WorkerPool:
         self.max_tasks_per_child = max_tasks_per_child
         self.step_timeout_s = step_timeout_s
         self._slots = asyncio.Semaphore(self.max_inflight)
-        self._idle: asyncio.Queue[_Worker] = asyncio.Queue()
+        self._idle: list[_Worker] = []
+        self._idle_changed = asyncio.Event()
         self._workers: set[_Worker] = set()
+        # Session affinity: sid -> (worker, tag, ver) when that worker holds, under `tag`, the
+        # tracker of the state committed as version `ver`; `_pending` has the same for frames
+        # not yet committed (`committed()` promotes them).
+        self._holders: OrderedDict[str, tuple[_Worker, str, int]] = OrderedDict()
+        self._pending: dict[str, tuple[_Worker, str, int]] = {}
         self._replacing: set[asyncio.Task] = set()  # held so the tasks are not collected
         self._closed = False
         self.inflight = 0
         self.restarts = 0
+        self.affinity_hits = 0  # frames sent without their state blob
 
     @property
     def alive(self) -> bool:
@@ -127,7 +142,7 @@ class WorkerPool:
         workers = await asyncio.gather(*(self._spawn() for _ in range(self.size)))
         for worker in workers:
             self._workers.add(worker)
-            self._idle.put_nowait(worker)
+            self._release(worker)
         log.info("worker pool up: %d processes %s", self.size, sorted(w.pid for w in workers))
 
     async def close(self) -> None:
@@ -143,6 +158,9 @@ class WorkerPool:
         if worker not in self._workers:
             return
         self._workers.discard(worker)
+        for table in (self._holders, self._pending):
+            for sid in [sid for sid, held in table.items() if held[0] is worker]:
+                del table[sid]
         worker.kill()
         if self._closed:
             return
@@ -161,20 +179,37 @@ class WorkerPool:
                 await asyncio.sleep(1.0)
                 continue
             self._workers.add(worker)
-            self._idle.put_nowait(worker)
+            self._release(worker)
             return
 
     # ------------------------------------------------------------------ calls
 
-    async def _idle_worker(self) -> _Worker:
+    def _release(self, worker: _Worker) -> None:
+        self._idle.append(worker)
+        self._idle_changed.set()
+
+    async def _idle_worker(self, prefer: _Worker | None = None) -> _Worker:
+        """An idle worker, `prefer` if it is idle (it holds the session's tracker)."""
         while True:
-            worker = await self._idle.get()
+            if prefer is not None and prefer in self._idle:
+                worker = prefer
+            elif self._idle:
+                worker = self._idle[0]
+            else:
+                self._idle_changed.clear()
+                await self._idle_changed.wait()
+                continue
+            self._idle.remove(worker)
             if worker in self._workers and worker.is_alive():
                 return worker
             self._replace(worker, "found dead while idle")
 
-    async def call(self, header: dict, payload: bytes = b"", *, wait: bool = False):
-        """One request to one worker. wait=False: 503 overloaded when every slot is taken."""
+    async def call(self, header: dict, payload: bytes = b"", *, wait: bool = False,
+                   prefer: _Worker | None = None, fallback=None):
+        """One request to one worker; returns (reply header, payload, worker).
+        wait=False: 503 overloaded when every slot is taken. `prefer`: the worker to use if idle;
+        `fallback(worker) -> (header, payload) | None`: the request to send when another worker
+        is taken instead, or when the preferred one answers `cache_miss`."""
         if self._closed:
             raise ServiceError("overloaded", "the worker pool is shut down", retry_after_s=1)
         if not wait and self._slots.locked():
@@ -183,10 +218,14 @@ class WorkerPool:
         async with self._slots:
             self.inflight += 1
             try:
-                worker = await self._idle_worker()
+                worker = await self._idle_worker(prefer)
+                if prefer is not None and worker is not prefer and fallback is not None:
+                    header, payload = fallback()
                 # The exchange runs in its own task: a caller that goes away (a WebSocket
                 # closed mid-frame) must not leave a reply unread on the worker's socket.
-                exchange = asyncio.get_running_loop().create_task(worker.call(header, payload))
+                exchange = asyncio.get_running_loop().create_task(
+                    self._exchange(worker, header, payload, fallback))
+                exchange.add_done_callback(_retrieve)
                 try:
                     reply = await asyncio.wait_for(asyncio.shield(exchange),
                                                    self.step_timeout_s)
@@ -202,9 +241,16 @@ class WorkerPool:
                     exchange.add_done_callback(lambda task: self._finished(worker, task))
                     raise
                 self._finished(worker, exchange)
-                return reply
+                return (*reply, worker)
             finally:
                 self.inflight -= 1
+
+    @staticmethod
+    async def _exchange(worker: _Worker, header: dict, payload: bytes, fallback):
+        reply = await worker.call(header, payload)
+        if reply[0].get("error") == "cache_miss" and fallback is not None:
+            reply = await worker.call(*fallback())
+        return reply
 
     def _finished(self, worker: _Worker, exchange: asyncio.Task) -> None:
         """Back to the idle queue after an exchange, unless it failed or the worker is due."""
@@ -215,19 +261,56 @@ class WorkerPool:
         if self.max_tasks_per_child and worker.tasks_done >= self.max_tasks_per_child:
             self._replace(worker, "recycled after max_tasks_per_child")
         elif worker in self._workers:
-            self._idle.put_nowait(worker)
+            self._release(worker)
 
-    async def step(self, state: bytes | None, jpeg: bytes, params: dict, *, wait: bool = False):
-        """step(state, jpeg, params) in a worker -> (new state, result dict)."""
+    async def step(self, state: bytes | None, jpeg: bytes, params: dict, *, wait: bool = False,
+                   session: tuple[str, int] | None = None):
+        """step(state, jpeg, params) in a worker -> (new state, result dict).
+
+        `session=(sid, ver)` names the session and the version `state` belongs to: a worker that
+        holds exactly that committed state gets the frame without the blob. Call
+        `committed(sid, new_ver)` after the store accepted the result."""
         params = {**params, "submitted": time.perf_counter()}
         state = state or b""
-        header, new_state = await self.call(
-            {"op": "step", "params": params, "state_len": len(state)}, state + jpeg, wait=wait)
+        sid, ver = session if session is not None else (None, None)
+
+        def full_request():
+            return {"op": "step", "params": params, "state_len": len(state), "sid": sid}, \
+                state + jpeg
+
+        held = self._holders.get(sid) if sid is not None else None
+        if held is not None and held[2] == ver and state:
+            request = ({"op": "step", "params": params, "state_len": 0, "sid": sid,
+                        "cached": held[1]}, jpeg)
+            prefer = held[0]
+        else:
+            request, prefer = full_request(), None
+        header, new_state, worker = await self.call(*request, wait=wait, prefer=prefer,
+                                                    fallback=full_request)
         if not header.get("ok"):
             raise ServiceError("internal", f"worker refused the request: {header.get('error')}")
+        if header.get("cached_hit"):
+            self.affinity_hits += 1
+        if sid is not None:
+            self._holders.pop(sid, None)  # whatever was held is superseded by this frame
+            if header.get("tag"):
+                self._pending[sid] = (worker, header["tag"], (ver or 0) + 1)
         return (new_state or None), header["result"]
+
+    def committed(self, sid: str, ver: int) -> None:
+        """The store accepted the frame just stepped for `sid` as version `ver`."""
+        pending = self._pending.pop(sid, None)
+        if pending is not None and pending[2] == ver and pending[0] in self._workers:
+            self._holders[sid] = pending
+            self._holders.move_to_end(sid)
+            while len(self._holders) > HOLDERS_MAX:
+                self._holders.popitem(last=False)
+
+    def forget(self, sid: str) -> None:
+        self._holders.pop(sid, None)
+        self._pending.pop(sid, None)
 
     async def ping(self, *, wait: bool = True) -> int:
         """The pid of the worker that answered (tests, health checks)."""
-        header, _ = await self.call({"op": "ping"}, wait=wait)
+        header, _, _ = await self.call({"op": "ping"}, wait=wait)
         return header["pid"]

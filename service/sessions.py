@@ -115,11 +115,12 @@ class SessionManager:
             await asyncio.sleep(pause)
             pause = min(pause * 2, 0.05)
 
-    async def _compute(self, state, jpeg, params, *, wait: bool) -> tuple[bytes, dict]:
+    async def _compute(self, state, jpeg, params, *, wait: bool,
+                       session: tuple[str, int]) -> tuple[bytes, dict]:
         if self.limits.step_delay_ms:
             params = {**params, "delay_ms": self.limits.step_delay_ms}
         t0 = time.perf_counter()
-        new_state, out = await self.pool.step(state, jpeg, params, wait=wait)
+        new_state, out = await self.pool.step(state, jpeg, params, wait=wait, session=session)
         if "error" in out:
             raise ServiceError(out["error"]["code"], out["error"]["detail"])
         lat = out["latency_ms"]
@@ -180,9 +181,10 @@ class SessionManager:
             raise ServiceError("too_many_sessions",
                                f"{self.limits.max_sessions} sessions are open",
                                retry_after_s=max(1.0, self.limits.session_ttl_s))
-        state, out = await self._compute(None, jpeg, {"op": "init", "box": list(box),
-                                                      "config": effective}, wait=False)
         sid = "s_" + secrets.token_hex(12)
+        state, out = await self._compute(None, jpeg, {"op": "init", "box": list(box),
+                                                      "config": effective}, wait=False,
+                                         session=(sid, 0))
         now_ms = int(time.time() * 1000)
         meta = {"config": out.get("config", effective), "frame_size": out["frame_size"],
                 "init_box": list(box), "created_at_ms": now_ms, "owner": owner}
@@ -192,6 +194,7 @@ class SessionManager:
         rec = await self.store.create(sid, meta=meta, state=state, last=result, seq=seq,
                                       ttl_ms=self.limits.ttl_ms,
                                       max_sessions=self.limits.max_sessions)
+        self.pool.committed(sid, rec.ver)
         result["latency_ms"]["state_io"] = round((time.perf_counter() - t_io) * 1000.0, 3)
         result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
         return rec, result
@@ -237,17 +240,20 @@ class SessionManager:
                 params = {"op": "update"}
             else:
                 params = {"op": "reinit", "box": list(box), "config": meta["config"]}
-            state, out = await self._compute(rec.state, jpeg, params, wait=wait)
+            state, out = await self._compute(rec.state, jpeg, params, wait=wait,
+                                             session=(sid, rec.ver))
             new_meta = None
             if box is not None:
                 new_meta = {**meta, "frame_size": out["frame_size"], "init_box": list(box)}
             result = self._result(sid, seq, out, previous=rec.last, dropped=dropped,
                                   lease_ms=lease_ms, t_start=t_start)
             t_io = time.perf_counter()
-            await self.store.commit(sid, token=token, ver=rec.ver, seq=seq, state=state,
-                                    last=result, ttl_ms=self.limits.ttl_ms, meta=new_meta,
-                                    dropped=dropped)
+            new_ver = await self.store.commit(sid, token=token, ver=rec.ver, seq=seq,
+                                              state=state, last=result,
+                                              ttl_ms=self.limits.ttl_ms, meta=new_meta,
+                                              dropped=dropped)
             committed = True
+            self.pool.committed(sid, new_ver)
             io_ms += (time.perf_counter() - t_io) * 1000.0
             # The stored copy carries the pre-commit timings; the live reply the full ones.
             result["latency_ms"]["state_io"] = round(io_ms, 3)
@@ -274,3 +280,4 @@ class SessionManager:
         rec = await self.store.read(sid)
         self._check_owner(rec, owner)
         await self.store.delete(sid)
+        self.pool.forget(sid)

@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 
 
-def _error(code: str, detail: str) -> tuple[None, dict]:
-    return None, {"error": {"code": code, "detail": detail}}
+def _error(code: str, detail: str) -> tuple[None, dict, None]:
+    return None, {"error": {"code": code, "detail": detail}}, None
 
 
 def decode_jpeg(jpeg: bytes) -> np.ndarray | None:
@@ -33,6 +33,16 @@ def decode_jpeg(jpeg: bytes) -> np.ndarray | None:
 
 
 def step(state: bytes | None, jpeg: bytes, params: dict) -> tuple[bytes | None, dict]:
+    """The pure function: state blob in, state blob out."""
+    new_state, result, _tracker = advance(state, jpeg, params)
+    return new_state, result
+
+
+def advance(state, jpeg: bytes, params: dict):
+    """`step` that also accepts, and hands back, the live Tracker (a worker's cache of the
+    state it produced last, which spares `from_state`). Returns (state blob, result, tracker);
+    on failure (None, {"error": ...}, None). A tracker passed in may be left half-updated by a
+    failure: callers must not reuse it then."""
     started = time.perf_counter()
     queue_ms = (started - params["submitted"]) * 1000.0 if "submitted" in params else 0.0
     if params.get("delay_ms"):
@@ -68,7 +78,7 @@ def step(state: bytes | None, jpeg: bytes, params: dict) -> tuple[bytes | None, 
             result = tracker.init(frame, tuple(params["box"]))
             config_out = config.model_dump(mode="json")
         else:
-            tracker = Tracker.from_state(state)
+            tracker = state if isinstance(state, Tracker) else Tracker.from_state(state)
             track_t0 = time.perf_counter()
             codec_ms += (track_t0 - t1) * 1000.0
             if op == "update":
@@ -107,7 +117,7 @@ def step(state: bytes | None, jpeg: bytes, params: dict) -> tuple[bytes | None, 
     out["state_bytes"] = len(new_state)
     if config_out is not None:
         out["config"] = config_out
-    return new_state, out
+    return new_state, out, tracker
 
 
 def _validation_detail(exc) -> str:

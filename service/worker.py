@@ -8,13 +8,17 @@ and without pickle: every message is
 (`service.framing` for the part after the first length). A step request carries the tracker
 state blob and the JPEG as the payload; the reply carries the new state blob. The worker serves
 one request at a time, so a session's state is only ever touched by one process at once.
+It keeps the trackers it produced last (`TrackerCache`), so the next frame of a session that
+comes back to it needs neither the state blob on the socket nor `Tracker.from_state`.
 """
 from __future__ import annotations
 
 import os
+import secrets
 import socket
 import struct
 import time
+from collections import OrderedDict
 
 from service.framing import decode_message, encode_message
 
@@ -42,16 +46,54 @@ def _recv_message(sock: socket.socket) -> tuple[dict, bytes]:
     return decode_message(_recv_exactly(sock, n))
 
 
-def _handle(header: dict, payload: bytes) -> tuple[dict, bytes]:
-    from service.step import step
+class TrackerCache:
+    """The live trackers this worker produced last, by session, each under a fresh tag.
+
+    The API process sends a frame without its state blob when it knows this worker holds the
+    committed state of that session (it names the tag); a miss is answered with `cache_miss` and
+    the request comes again with the blob. An entry is taken out while a frame runs on it, so a
+    failure half-way can never leave a half-updated tracker behind.
+    """
+
+    def __init__(self, entries: int = 64):
+        self._entries = entries
+        self._trackers: OrderedDict[str, tuple[str, object]] = OrderedDict()
+
+    def take(self, sid: str, tag: str):
+        entry = self._trackers.pop(sid, None)
+        return entry[1] if entry is not None and entry[0] == tag else None
+
+    def put(self, sid: str, tracker) -> str:
+        tag = secrets.token_hex(8)
+        self._trackers[sid] = (tag, tracker)
+        while len(self._trackers) > self._entries:
+            self._trackers.popitem(last=False)
+        return tag
+
+
+def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
+    from service.step import advance
     op = header.get("op")
     if op == "step":
-        state_len = header["state_len"]
-        state = payload[:state_len] if state_len else None
-        jpeg = payload[state_len:]
-        new_state, result = step(state, jpeg, header["params"])
+        sid, tag = header.get("sid"), header.get("cached")
+        if tag:
+            state = cache.take(sid, tag)
+            if state is None:
+                return {"ok": False, "error": "cache_miss"}, b""
+            jpeg = payload
+        else:
+            state_len = header["state_len"]
+            state = payload[:state_len] if state_len else None
+            jpeg = payload[state_len:]
+            if sid:
+                cache.take(sid, "")  # whatever this worker held for sid is superseded
+        new_state, result, tracker = advance(state, jpeg, header["params"])
         new_state = new_state or b""
-        return {"ok": True, "result": result, "state_len": len(new_state)}, new_state
+        reply = {"ok": True, "result": result, "state_len": len(new_state),
+                 "cached_hit": bool(tag)}
+        if sid and tracker is not None:
+            reply["tag"] = cache.put(sid, tracker)
+        return reply, new_state
     if op == "ping":
         return {"ok": True, "pid": os.getpid()}, b""
     if op == "crash":  # test-only: die the way a native crash would
@@ -68,12 +110,13 @@ def worker_main(sock: socket.socket, max_pixels: int) -> None:
     from service.step import warm_worker
     warm_worker(max_pixels)
     sock.sendall(pack({"op": "ready", "pid": os.getpid()}))
+    cache = TrackerCache()
     while True:
         try:
             header, payload = _recv_message(sock)
         except EOFError:
             return
         started = time.perf_counter()
-        reply, out = _handle(header, payload)
+        reply, out = _handle(header, payload, cache)
         reply["busy_ms"] = (time.perf_counter() - started) * 1000.0
         sock.sendall(pack(reply, out))

@@ -80,3 +80,64 @@ async def test_cancelled_caller_leaves_the_worker_usable(pool, jpeg_frame):
     task.cancel()
     pid = await pool.ping(wait=True)  # the orphaned reply was drained, not read by us
     assert pid > 0 and pool.restarts == 0
+
+
+async def test_affinity_cache_gives_the_pure_results(pool, jpeg_sequence):
+    """Frames that come back to the worker holding the session's tracker travel without the
+    state blob; the results equal the pure step(), and a frame whose commit was lost is never
+    stepped from the worker's newer, uncommitted tracker."""
+    from service.step import step
+    seq = jpeg_sequence
+    init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
+    ref_states, ref = [None], []
+    for i in range(4):
+        st, out = step(ref_states[-1], seq.frames[i], init if i == 0 else {"op": "update"})
+        ref_states.append(st)
+        ref.append(out["box"])
+
+    s0, o0 = await pool.step(None, seq.frames[0], init, session=("a", 0))
+    pool.committed("a", 1)
+    s1, o1 = await pool.step(s0, seq.frames[1], {"op": "update"}, session=("a", 1))
+    pool.committed("a", 2)
+    assert pool.affinity_hits == 1
+    # frame 2 is stepped (from the cache) but its commit is lost, e.g. another replica won
+    await pool.step(s1, seq.frames[2], {"op": "update"}, session=("a", 2))
+    assert pool.affinity_hits == 2
+    # the retry of frame 2 starts again from committed version 2: it must carry the blob
+    s2, o2 = await pool.step(s1, seq.frames[2], {"op": "update"}, session=("a", 2))
+    assert pool.affinity_hits == 2
+    pool.committed("a", 3)
+    _, o3 = await pool.step(s2, seq.frames[3], {"op": "update"}, session=("a", 3))
+    assert pool.affinity_hits == 3
+    assert [o["box"] for o in (o0, o1, o2, o3)] == ref
+    assert s1 == ref_states[2] and s2 == ref_states[3]
+
+
+async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_sequence):
+    """Sessions hop between workers (whichever is idle); cached or not, every result equals the
+    pure step() on the committed states."""
+    from service.step import step
+    seq = jpeg_sequence
+    init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
+    ref_state, ref = None, []
+    for i in range(6):
+        ref_state, out = step(ref_state, seq.frames[i], init if i == 0 else {"op": "update"})
+        ref.append(out["box"])
+    pool = WorkerPool(2, max_pixels=10**7)
+    await pool.start()
+    try:
+        states, boxes = {"a": None, "b": None}, {"a": [], "b": []}
+
+        async def one(sid, i, delay_ms):
+            params = init if i == 0 else {"op": "update"}
+            st, out = await pool.step(states[sid], seq.frames[i], {**params, "delay_ms": delay_ms},
+                                      session=(sid, i))
+            states[sid] = st
+            boxes[sid].append(out["box"])
+            pool.committed(sid, i + 1)
+        for i in range(6):  # uneven delays shuffle which worker is idle for whom
+            await asyncio.gather(one("a", i, 30 * (i % 2)), one("b", i, 30 * ((i + 1) % 2)))
+        assert boxes["a"] == ref and boxes["b"] == ref
+        assert pool.affinity_hits > 0
+    finally:
+        await pool.close()
