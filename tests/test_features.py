@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from core.features import (HC_CHANNELS, colornames, extract_hc, fhog, gray_cells, hc_channel_count,
                            intensity_channels, is_grey_frame, sample_patch, warmup)
 from core.features.color import CN_TABLE, IC_TABLE
-from core.features.resize import resize_area
+from core.features.resize import resize_area, resize_area_window
 
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SENS = slice(0, 18)
@@ -406,6 +406,50 @@ def test_resize_area_is_bit_identical_to_opencv(rng):
         image = rng.integers(0, 256, shape, dtype=np.uint8)[1:h + 1, 2:w + 2]  # a view, as sampled
         expected = cv2.resize(image, (ow, oh), interpolation=cv2.INTER_AREA)
         np.testing.assert_array_equal(resize_area(image, (oh, ow)), expected, err_msg=f"{(h, w)} -> {(oh, ow)}")
+
+
+def test_windows_past_the_border_are_bit_identical_to_opencv(rng):
+    """Large targets' windows reach far past the frame: the border is read in place, never built,
+    and the bytes still equal INTER_AREA of the explicitly replicated window."""
+    cases = [((200, 200), (90.0, 60.0), (3, 3))]  # fully inside, integer-free shrink
+    for _ in range(60):
+        side_h, side_w = (int(v) for v in rng.integers(2, 400, 2))
+        out_h, out_w = int(rng.integers(1, side_h + 1)), int(rng.integers(1, side_w + 1))
+        center = (float(rng.uniform(-60, 150)), float(rng.uniform(-60, 180)))
+        cases.append(((side_h, side_w), center, (out_h, out_w)))
+    for i, (window, center, out_hw) in enumerate(cases):
+        shape = (90, 120, 3) if i % 2 else (90, 120)
+        frame = rng.integers(0, 256, shape, dtype=np.uint8)
+        if i % 3 == 0:
+            frame = np.ascontiguousarray(np.pad(frame, [(4, 4), (3, 3)] + [(0, 0)] * (frame.ndim - 2)))[4:-4, 3:-3]
+        expected = cv2.resize(clamped_window(frame, center, window), out_hw[::-1], interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(sample_patch(frame, center, window, out_hw), expected,
+                                      err_msg=f"{window} at {center} -> {out_hw}")
+
+
+@pytest.mark.parametrize("grey", [False, True])
+def test_large_target_window_on_a_real_frame(grey):
+    # bag's first box is 146x132: its search window (5x) is about 695 pixels on a 480x360 frame
+    frame = first_frame("bag")
+    if grey:
+        frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    center = (128.36 - 1 + 132 // 2, 292.23 - 1 + 146 // 2)
+    for side in (688, 695, 702, 303):
+        expected = cv2.resize(clamped_window(frame, center, (side, side)), (200, 200),
+                              interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(sample_patch(frame, center, (side, side), (200, 200)), expected)
+
+
+def test_resize_area_window_needs_an_overlap(rng):
+    frame = rng.integers(0, 256, (20, 30, 3), dtype=np.uint8)
+    with pytest.raises(ValueError):
+        resize_area_window(frame, (20, 0), (9, 9), (4, 4))
+    with pytest.raises(ValueError):
+        resize_area_window(frame, (0, -9), (9, 9), (4, 4))
+    # a window wholly outside the frame is still sampled (every pixel clamps to one border pixel)
+    out = sample_patch(frame, (-50.0, 10.0), (9, 9), (4, 4))
+    np.testing.assert_array_equal(out, cv2.resize(clamped_window(frame, (-50.0, 10.0), (9, 9)), (4, 4),
+                                                  interpolation=cv2.INTER_AREA))
 
 
 def test_tiny_window_is_at_least_one_pixel(rng):

@@ -3,8 +3,9 @@
 BACF's `get_pixels`: a window of `window_hw` pixels around the target centre, taken by index
 clamping (pixels outside the frame repeat the nearest border pixel), then resized to the
 feature-grid size with OpenCV: INTER_AREA when shrinking, INTER_LINEAR when enlarging
-(`mexResize(..., 'auto')`). Shrinking goes through resize.resize_area, which gives OpenCV's
-INTER_AREA bytes faster.
+(`mexResize(..., 'auto')`). Non-integer shrinking goes through resize.resize_area_window,
+which gives OpenCV's INTER_AREA bytes faster and reads the replicated border straight from the
+frame instead of building the window first (large targets' windows reach far past the frame).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import math
 import cv2
 import numpy as np
 
-from .resize import resize_area
+from .resize import is_integer_factor, resize_area, resize_area_window
 
 
 def window_origin(center: float, size: int) -> int:
@@ -57,11 +58,21 @@ def sample_patch(frame: np.ndarray, center_yx: tuple[float, float], window_hw: t
         raise ValueError(f"out_hw must be positive, got {out_hw}")
     r0 = window_origin(center_yx[0], wh)
     c0 = window_origin(center_yx[1], ww)
+    # Square windows scale both sides alike; for the general case decide by area, which is what
+    # "shrinking" means for the anti-aliasing INTER_AREA provides.
+    shrinking = oh * ow < wh * ww
+    if (shrinking and frame.dtype == np.uint8 and oh <= wh and ow <= ww
+            and not (is_integer_factor(wh, oh) and is_integer_factor(ww, ow))
+            and _overlaps(frame, r0, c0, wh, ww)):
+        return resize_area_window(frame, (r0, c0), (wh, ww), (oh, ow))
     window = _crop_clamped(frame, r0, c0, wh, ww)
     if (wh, ww) == (oh, ow):
         return window.copy()  # never hand out a view into the caller's frame
-    # Square windows scale both sides alike; for the general case decide by area, which is what
-    # "shrinking" means for the anti-aliasing INTER_AREA provides.
-    if oh * ow < wh * ww:
-        return resize_area(window, (oh, ow))  # = cv2.resize INTER_AREA, faster
+    if shrinking:
+        return resize_area(window, (oh, ow))  # = cv2.resize INTER_AREA
     return cv2.resize(window, (ow, oh), interpolation=cv2.INTER_LINEAR)
+
+
+def _overlaps(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int) -> bool:
+    H, W = frame.shape[:2]
+    return r0 < H and c0 < W and r0 + wh > 0 and c0 + ww > 0
