@@ -29,7 +29,11 @@ class ServiceMetrics:
                                     registry=r)
         self.inflight = Gauge("tracker_pool_inflight", "Frames in the worker pool", registry=r)
         self.pool_size = Gauge("tracker_pool_size", "Worker processes", registry=r)
-        self.pool_restarts = Gauge("tracker_pool_restarts", "Worker pool rebuilds", registry=r)
+        self.pool_restarts = Gauge("tracker_pool_restarts", "Worker processes replaced",
+                                   registry=r)
+        self.pool_affinity_hits = Gauge("tracker_pool_affinity_hits",
+                                        "Frames sent to the worker that already held their "
+                                        "session's tracker (no state blob transfer)", registry=r)
 
     def observe_result(self, result: dict, transport: str, state_bytes: int | None = None):
         self.frames_processed.labels(transport).inc()

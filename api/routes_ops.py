@@ -32,6 +32,7 @@ async def metrics(ctx: AppContext = Depends(get_ctx)):
     m.inflight.set(ctx.pool.inflight)
     m.pool_size.set(ctx.pool.size)
     m.pool_restarts.set(ctx.pool.restarts)
+    m.pool_affinity_hits.set(ctx.pool.affinity_hits)
     m.ws_connections.set(len(ctx.streams))
     return Response(m.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
 

@@ -161,6 +161,8 @@ def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence)
     text = httpx.get(f"{service_url}/metrics").text
     assert 'tracker_frames_processed_total{transport="rest"}' in text
     assert 'tracker_stage_latency_ms_bucket{le="1.0",stage="track"}' in text
+    hits = [line for line in text.splitlines() if line.startswith("tracker_pool_affinity_hits ")]
+    assert hits and float(hits[0].split()[1]) >= 1  # frame 1 went to the worker holding seq 0
     assert sid not in text and "session_id" not in text
 
 
