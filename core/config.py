@@ -2,7 +2,8 @@
 
 A preset mirrors the paper's ablation: ``baseline`` (BACF, ALGORITHM.md §1), ``sr`` (+ adaptive
 spatial weight, §2/§3.6), ``bs`` (+ background suppression: saliency mask, target filter, coupled
-global filter, response fusion, §3.1-3.4/§3.7), ``full`` (+ channel-wise binary attention, §3.5).
+global filter, response fusion, §3.1-3.4/§3.7), ``full`` (+ channel-wise binary attention, §3.5); ``deep`` (baseline + a deep-feature block, §4) and
+``full-deep`` (full + the deep block: ASTABSCF with deep features, the most accurate mode).
 The preset only supplies defaults; any field given explicitly wins. ``model_dump()`` contains every
 field, so ``TrackerConfig(**cfg.model_dump()) == cfg``.
 """
@@ -14,7 +15,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 FeatureKind = Literal["hog", "cn", "gray", "ic"]
-PresetName = Literal["baseline", "sr", "bs", "full"]
+PresetName = Literal["baseline", "sr", "bs", "full", "deep", "full-deep"]
 
 # Values of the official BACF code (ALGORITHM.md §1.1), except where measurement decided otherwise
 # (docs/BENCHMARKS.md, "Design decisions").
@@ -57,12 +58,21 @@ _ASTABSCF = {
     "weight_alternations": 1,
 }
 
+# The deep block (ALGORITHM.md §4, design A of §4.3; measured in docs/BENCHMARKS.md "Deep features").
+_DEEP = {
+    "deep_backbone": "efficientnet_lite0_s8",
+    "deep_layer": "block4",
+    "deep_cells": 25,
+}
+
 PRESETS: dict[str, dict] = {
     "baseline": _BACF,
     "sr": {**_ASTABSCF, "adaptive_weight": True},
     "bs": {**_ASTABSCF, "adaptive_weight": True, "background_suppression": True},
     "full": {**_ASTABSCF, "adaptive_weight": True, "background_suppression": True, "attention": True},
 }
+PRESETS["deep"] = {**PRESETS["baseline"], **_DEEP}
+PRESETS["full-deep"] = {**PRESETS["full"], **_DEEP}
 
 
 class TrackerConfig(BaseModel):
@@ -126,6 +136,19 @@ class TrackerConfig(BaseModel):
     attention_every_iter: bool = False  # measured: same accuracy as every iteration, faster
     detect_with: Literal["g", "h"]
 
+    # deep-feature block (§4, design A): None = hand-crafted features only
+    # a name of core.deep.SHIPPED or of another spec in the models directory (never a path: configs
+    # come from service clients)
+    deep_backbone: str | None = None
+    deep_layer: str | None = None  # one of the backbone's outputs (default: its last)
+    deep_cells: int = Field(default=25, ge=3, le=63)  # odd grid side; the patch is cells * stride px
+    deep_channels: int | None = Field(default=None, ge=1, le=1024)  # fixed PCA basis from frame 1
+    deep_threads: int = Field(default=1, ge=1, le=16)  # onnxruntime intra-op threads
+    deep_learning_rate: float = Field(default=0.008, ge=0, le=1)  # η_DEEP (seed value)
+    deep_weight: float = Field(default=0.5, ge=0, le=1)  # 1 - β: weight of the deep response
+    deep_sigma_factor: float = Field(default=0.125, gt=0, le=1)  # label σ / target size (measured)
+    deep_attention_rate: float = Field(default=0.2, gt=0, le=1)  # ρ_DEEP (A3DCF)
+
     # confidence and state machine (see core/tracker.py for the mapping)
     psr_floor: float = Field(default=3.0, ge=0)
     psr_full: float = Field(default=12.0, gt=0)
@@ -154,4 +177,24 @@ class TrackerConfig(BaseModel):
             raise ValueError("num_scales must be odd (scales are symmetric around 1)")
         if len(set(self.features)) != len(self.features):
             raise ValueError("features must not repeat")
+        if self.deep_backbone is not None:
+            self._check_deep()
         return self
+
+    def _check_deep(self) -> None:
+        # names and layers of the shipped backbones are known without their files, so a typo is a
+        # config error here; a shipped backbone whose files are missing fails when the tracker
+        # opens it (core.deep.ModelFileError, naming `make models`)
+        from core.deep.registry import SHIPPED, available
+
+        name = self.deep_backbone
+        if self.deep_cells % 2 == 0:
+            raise ValueError("deep_cells must be odd (ALGORITHM.md §4.2: the target sits on a cell)")
+        if self.deep_channels is not None and self.deep_channels > self.deep_cells**2:
+            raise ValueError("deep_channels (the PCA size) cannot exceed deep_cells**2 samples")
+        if name in SHIPPED:
+            layers = SHIPPED[name][0]
+            if self.deep_layer is not None and self.deep_layer not in layers:
+                raise ValueError(f"deep_layer {self.deep_layer!r} is not an output of {name} (outputs: {', '.join(layers)})")
+        elif name not in available():  # a user's own spec in the models directory, by name only
+            raise ValueError(f"unknown deep_backbone {name!r}; shipped: {', '.join(sorted(SHIPPED))}")

@@ -13,10 +13,12 @@ State machine (hysteresis): from tracking, a frame with confidence < min_confide
 state 'uncertain'; from uncertain/lost, only confidence >= recover_confidence returns to
 'tracking'; more than max_uncertain_frames consecutive non-tracking frames make it 'lost'.
 
-Feature blocks: this tracker has one block, the hand-crafted (HC) features on the BACF grid. A
-second block (deep features, ALGORITHM.md §4.3 design A) belongs beside it with its own grid,
-label, filters and state arrays under its own name prefix, fused into the HC response spectrum
-before Newton (§3.7); ``_features``/``_learn``/``_respond`` are the per-block steps to mirror.
+Feature blocks: the hand-crafted (HC) features on the BACF grid, and, when the config names a
+``deep_backbone``, a deep block (ALGORITHM.md §4.3 design A, core/filters/deep_block.py) with its
+own grid, label, filters and state arrays (prefix ``deep_``). Its one CNN forward per frame runs at
+the centre scale; its response spectrum is resized onto the HC grid and fused into the HC response
+of every scale before Newton (§3.7), and its training sample is that detection sample
+Fourier-shifted to the new position.
 
 Learning policy: the model (feature model and filters) is updated only on frames whose confidence
 is >= min_confidence, so the tracker does not learn the occluder or the background while the
@@ -44,6 +46,7 @@ from core.features import extract_hc, hc_channel_count
 from core.features.color import is_grey_frame
 from core.features.patch import sample_patch
 from core.filters.attention import ChannelAttention
+from core.filters.deep_block import DeepBlock
 from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, irfft2, rfft2, train_filter
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
@@ -120,6 +123,9 @@ _SCALARS = (
 class Tracker:
     def __init__(self, config: TrackerConfig | None = None):
         self.config = config if config is not None else TrackerConfig()
+        # open the backbone now, so a missing model fails at construction (ModelFileError)
+        self._extractor = _open_backbone(self.config)
+        self.deep: DeepBlock | None = None
         self._initialized = False
         self._s: dict = {}
         self._a: dict[str, np.ndarray] = {}
@@ -213,7 +219,8 @@ class Tracker:
         self._derive()
         image = self._working_image(frame)
         sample = self._features(image, [self._s["scale"]])[0]
-        self._learn(image, sample, first=True)
+        deep_sample = self._deep_features(image, first=True) if self.deep is not None else None
+        self._learn(image, sample, first=True, deep_sample=deep_sample)
         self._initialized = True
         return TrackResult(box=(x, y, w, h), confidence=1.0, psr=0.0, state=state, scale=1.0,
                            model_updated=True, age=0, frames_since_confident=0)
@@ -240,6 +247,8 @@ class Tracker:
         self.label = rfft2(label).astype(np.complex64)
         half = cfg.num_scales // 2
         self.scale_factors = cfg.scale_step ** np.arange(-half, half + 1, dtype=np.float64)
+        if self._extractor is not None:
+            self.deep = DeepBlock(cfg, self._extractor, s["window_px"], (s["base_h"], s["base_w"]), self.grid)
 
     def _array_shapes(self) -> dict[str, tuple[np.dtype, tuple]]:
         cfg, g = self.config, self.grid
@@ -256,6 +265,8 @@ class Tracker:
             shapes["h_prev"] = (np.dtype(np.float32), crop)
         if cfg.adaptive_weight:
             shapes["w_ref"] = (np.dtype(np.float32), (g.crop_h, g.crop_w))
+        if self.deep is not None:
+            shapes.update(self.deep.array_shapes())
         return shapes
 
     # ------------------------------------------------------------------ features
@@ -280,6 +291,12 @@ class Tracker:
             np.multiply(cells.transpose(2, 0, 1), self.window, out=windowed[i])  # channel-first, one pass
         return rfft2(windowed)  # (S, K, M, N//2+1)
 
+    def _deep_features(self, image: np.ndarray, first: bool = False) -> np.ndarray:
+        """The deep block's spectrum at the current position and scale (one CNN forward)."""
+        s = self._s
+        side = int(round(s["window_px"] * s["scale"]))
+        return self.deep.features(image, (s["pos_y"], s["pos_x"]), side, self._a, first)
+
     # ------------------------------------------------------------------ detection
 
     def _detection_filter(self, name_g: str, name_h: str) -> np.ndarray:
@@ -287,8 +304,12 @@ class Tracker:
             return self._a[name_g]
         return crop_forward(self._a[name_h], self.grid)
 
-    def _respond(self, filt: np.ndarray, x: np.ndarray):
+    def _respond(self, filt: np.ndarray, x: np.ndarray, deep_r_hat: np.ndarray | None = None):
         r_hat = np.einsum("kmn,skmn->smn", filt.conj(), x)
+        if deep_r_hat is not None:
+            # §3.7: r = beta r_HC + (1 - beta) r_DEEP, the deep spectrum already on the HC grid
+            weight = np.float32(self.config.deep_weight)
+            r_hat = ((1 - weight) * r_hat + weight * deep_r_hat).astype(np.complex64)
         return r_hat, irfft2(r_hat, self.grid)
 
     def _track(self, image: np.ndarray) -> TrackResult:
@@ -296,17 +317,24 @@ class Tracker:
         scales = s["scale"] * self.scale_factors
         x = self._features(image, scales)
         detector = self._detection_filter("g_det", "h_det")
+        deep_x = deep_r_hat = None
+        if self.deep is not None:
+            # one forward at the centre scale; its response joins every HC scale (they differ by
+            # 1 %, and the scale choice stays with the HC responses)
+            deep_x = self._deep_features(image)
+            deep_r_hat = self.deep.response_on_hc_grid(self._a, deep_x)
+            detect_pos, detect_scale = (s["pos_y"], s["pos_x"]), s["scale"]
         if cfg.scale_filter:
             r_hat, r = self._respond(self._a["g_scale"], x)
             _, _, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             centre = len(scales) // 2
-            r_hat, r = self._respond(detector, x[centre : centre + 1])
+            r_hat, r = self._respond(detector, x[centre : centre + 1], deep_r_hat)
             dy, dx, _ = refine_peaks(r_hat, r, cfg.newton_iterations)
             dy, dx, response = float(dy[0]), float(dx[0]), r[0]
             translation_scale, measured = scales[centre], centre
         else:
-            r_hat, r = self._respond(detector, x)
+            r_hat, r = self._respond(detector, x, deep_r_hat)
             dys, dxs, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             dy, dx, response = float(dys[best]), float(dxs[best]), r[best]
@@ -332,7 +360,14 @@ class Tracker:
                 sample = _shift_spectrum(x[measured], move_y / step_px, move_x / step_px, self.grid)
             else:
                 sample = self._features(image, [s["scale"]])[0]
-            self._learn(image, sample, first=False)
+            deep_sample = None
+            if self.deep is not None:
+                if cfg.fourier_shift_training:
+                    deep_sample = self.deep.training_sample(
+                        deep_x, s["pos_y"] - detect_pos[0], s["pos_x"] - detect_pos[1], detect_scale)
+                else:
+                    deep_sample = self._deep_features(image)
+            self._learn(image, sample, first=False, deep_sample=deep_sample)
         return TrackResult(box=self._box(), confidence=confidence, psr=float(psr), state=state,
                            scale=float(s["scale"] / s["init_scale"]),
                            model_updated=updated, age=s["age"], frames_since_confident=s["frames_since_confident"])
@@ -360,7 +395,15 @@ class Tracker:
 
     # ------------------------------------------------------------------ learning
 
-    def _learn(self, image: np.ndarray, sample: np.ndarray, first: bool) -> None:
+    def _learn(self, image: np.ndarray, sample: np.ndarray, first: bool, deep_sample: np.ndarray | None = None) -> None:
+        self._learn_hc(image, sample, first)
+        if self.deep is not None:
+            deep_mask = None
+            if self.config.background_suppression:
+                deep_mask = self._mask(image, self.deep.grid, self.deep.target_cells)
+            self.deep.learn(self._a, deep_sample, first, self._s["age"] + 1, deep_mask)
+
+    def _learn_hc(self, image: np.ndarray, sample: np.ndarray, first: bool) -> None:
         cfg, s, grid = self.config, self._s, self.grid
         if first:
             model = sample
@@ -435,12 +478,15 @@ class Tracker:
         else:
             self._a["h_det"] = h
 
-    def _mask(self, image: np.ndarray) -> np.ndarray:
+    def _mask(self, image: np.ndarray, grid: Grid | None = None, cells=None) -> np.ndarray:
+        """Saliency mask on a block's crop (default: the HC block, target size in HC cells)."""
         s = self._s
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         target_px = (s["base_h"] * s["scale"], s["base_w"] * s["scale"])
-        cells = (target_px[0] / (s["scale"] * s["cell"]), target_px[1] / (s["scale"] * s["cell"]))
-        return saliency_mask(gray, (s["pos_y"], s["pos_x"]), target_px, cells, self.grid, self.config.saliency_threshold)
+        if grid is None:
+            grid = self.grid
+            cells = (target_px[0] / (s["scale"] * s["cell"]), target_px[1] / (s["scale"] * s["cell"]))
+        return saliency_mask(gray, (s["pos_y"], s["pos_x"]), target_px, cells, grid, self.config.saliency_threshold)
 
 
 _INT_SCALARS = ("frame_h", "frame_w", "cell", "window_px", "M", "N", "crop_h", "crop_w", "age",
@@ -464,6 +510,22 @@ def _check_scalars(s: dict) -> None:
         raise StateFormatError("state geometry is inconsistent")
     if min(s["base_h"], s["base_w"], s["scale"], s["init_scale"], s["scale_min"], s["scale_max"]) <= 0:
         raise StateFormatError("state sizes and scales must be positive")
+
+
+def _open_backbone(config: TrackerConfig):
+    """The process's extractor for the config's deep backbone (None without a deep block).
+
+    A missing or corrupt model raises core.deep.ModelFileError (a TrackerError naming `make models`).
+    """
+    if config.deep_backbone is None:
+        return None
+    from core.deep import DeepConfigError, get_extractor
+
+    extractor = get_extractor(config.deep_backbone, threads=config.deep_threads)
+    layers = [o.name for o in extractor.spec.outputs]
+    if config.deep_layer is not None and config.deep_layer not in layers:  # a user's own spec
+        raise DeepConfigError(f"backbone {config.deep_backbone} has no output {config.deep_layer!r} (outputs: {layers})")
+    return extractor
 
 
 def _nearest_fast_size(n: int) -> int:

@@ -5,7 +5,7 @@
     features["layer3"].shape  # (ceil(H/16), ceil(W/16), 512)
 """
 
-from core.deep.errors import BUILD_COMMAND, ModelFileError
+from core.deep.errors import BUILD_COMMAND, DeepConfigError, ModelFileError
 from core.deep.extractor import FeatureExtractor, get_extractor
 from core.deep.registry import SHIPPED, available, models_dir, resolve_backbone
 from core.deep.spec import BackboneSpec, OutputSpec, load_spec
@@ -13,6 +13,7 @@ from core.deep.spec import BackboneSpec, OutputSpec, load_spec
 __all__ = [
     "BUILD_COMMAND",
     "BackboneSpec",
+    "DeepConfigError",
     "FeatureExtractor",
     "ModelFileError",
     "OutputSpec",

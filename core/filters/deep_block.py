@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from core.features.patch import sample_patch
 from core.filters.attention import ChannelAttention
 from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, rfft2, train_filter
 from core.filters.solver import energy
@@ -74,8 +75,8 @@ class DeepBlock:
     def __init__(self, config, extractor, window_px: int, base_hw: tuple[float, float], hc_grid: Grid):
         self.config = config
         self.extractor = extractor
-        out = extractor.spec.output(config.deep_layer)
-        self.layer = config.deep_layer
+        self.layer = config.deep_layer or extractor.spec.outputs[-1].name
+        out = extractor.spec.output(self.layer)
         self.channels_in = out.channels
         n = config.deep_cells
         self.patch_px = n * out.stride
@@ -116,8 +117,6 @@ class DeepBlock:
 
     def features(self, image: np.ndarray, center_yx, side_px: int, arrays: dict, first: bool) -> np.ndarray:
         """Windowed, normalised deep spectrum (K, n, n//2+1) of the patch of ``side_px`` at center."""
-        from core.features.patch import sample_patch
-
         patch = sample_patch(image, center_yx, (side_px, side_px), (self.patch_px, self.patch_px))
         cells = self.extractor.extract(patch)[self.layer]  # (n, n, C)
         if self.config.deep_channels:
