@@ -105,6 +105,9 @@ def advance(state, jpeg: bytes, params: dict):
     except StateFormatError as exc:
         return _error("internal", f"stored tracker state is unreadable: {exc}")
     except TrackerError as exc:
+        from core.deep.errors import DeepConfigError, ModelFileError
+        if isinstance(exc, (ModelFileError, DeepConfigError)):  # a deep preset this install cannot run
+            return _error("invalid_config", str(exc))
         return _error("internal", f"{type(exc).__name__}: {exc}")
 
     out = result.to_dict()

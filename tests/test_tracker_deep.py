@@ -154,3 +154,16 @@ def test_full_deep_tracks_a_real_sequence():
         x, y, w, h = tracker.update(cv2.imread(str(f))).box
         errors.append(math.hypot(x + w / 2 - t[0] - t[2] / 2, y + h / 2 - t[1] - t[3] / 2))
     assert np.mean(np.array(errors) <= 20) > 0.9, f"centre errors {np.round(errors, 1)}"
+
+
+def test_service_step_reports_a_missing_model_as_invalid_config(clip, tmp_path, monkeypatch):
+    import core.deep.extractor as extractor_module
+    from service.step import step
+
+    monkeypatch.setenv("ASTABSCF_MODELS_DIR", str(tmp_path))
+    monkeypatch.setattr(extractor_module, "_extractors", {})
+    frames, boxes = clip
+    ok, jpeg = cv2.imencode(".jpg", frames[0])
+    result = step(None, jpeg.tobytes(), {"op": "init", "box": list(boxes[0]), "config": {"preset": "full-deep"}})
+    error = result[1]["error"]
+    assert error["code"] == "invalid_config" and "make models" in error["detail"]
