@@ -4,8 +4,12 @@ Prints, per feature function on real 200x200 patches cut around the ground-truth
 shared sequence: the median and 90th percentile wall-clock milliseconds, the median thread-CPU
 milliseconds, and the fastest call (on a loaded shared machine the closest to the uncontended
 cost); plus one tracker frame's worth of extraction (5 scales of sample_patch + HOG + CN).
+The "large" rows use a second sequence with a big target (default bag: a 146x132 box whose
+5x search window, ~695 pixels, reaches far past its 480x360 frames), window sized as the tracker
+sizes it (search_area_scale * sqrt(w * h)), each call on the next frame as in tracking.
 
-    .venv/bin/python bench/bench_features.py [--sequence Couple] [--repeats 300] [--cell 4]
+    .venv/bin/python bench/bench_features.py [--sequence Couple] [--large-sequence bag]
+                                             [--repeats 300] [--cell 4]
 
 Targets (issue 2): fhog <= 0.5 ms, colornames <= 0.3 ms, sample_patch <= 0.2 ms.
 """
@@ -33,6 +37,7 @@ from core.features import (colornames, extract_hc, fhog, gray_cells, intensity_c
 
 DATA_DIR = REPO.parent / "shared" / "data"
 PATCH = 200
+SEARCH_AREA_SCALE = 5.0  # TrackerConfig's default: the window is 5x the target's side
 TARGETS_MS = {"fhog colour": 0.5, "colornames": 0.3, "sample_patch shrink": 0.2,
               "sample_patch enlarge": 0.2}
 
@@ -66,13 +71,15 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sequence", default="Couple")
     parser.add_argument("--repeats", type=int, default=300)
+    parser.add_argument("--large-sequence", default="bag", help="sequence with a big target")
     parser.add_argument("--frames", type=int, default=20, help="frames to cut patches from")
     parser.add_argument("--cell", type=int, default=4)
     parser.add_argument("--json", type=Path, help="also write the numbers here")
     args = parser.parse_args()
-    if not (DATA_DIR / "sequences" / args.sequence).is_dir():
-        print(f"shared data not found at {DATA_DIR / 'sequences' / args.sequence}", file=sys.stderr)
-        return 2
+    for name in (args.sequence, args.large_sequence):
+        if not (DATA_DIR / "sequences" / name).is_dir():
+            print(f"shared data not found at {DATA_DIR / 'sequences' / name}", file=sys.stderr)
+            return 2
     cv2.setNumThreads(1)
     warmup()
 
@@ -89,6 +96,18 @@ def main() -> int:
             side = round(240 * s)
             extract_hc(sample_patch(im, c, (side, side), (PATCH, PATCH)), cell, ("hog", "cn"))
 
+    big_images, big_centres = load_patches(args.large_sequence, args.frames)
+    big = list(zip(big_images, big_centres))
+    x, y, w, h = np.loadtxt(DATA_DIR / "sequences" / args.large_sequence / "groundtruth_rect.txt",
+                            delimiter=",")[0]
+    big_side = round(SEARCH_AREA_SCALE * float(np.sqrt(w * h)))
+
+    def one_frame_large(arg):
+        im, c = arg
+        for s in scales:
+            side = round(big_side * s)
+            extract_hc(sample_patch(im, c, (side, side), (PATCH, PATCH)), cell, ("hog", "cn"))
+
     cases = [
         ("sample_patch shrink", lambda a: sample_patch(a[0], a[1], (240, 240), (PATCH, PATCH)), shrink),
         ("sample_patch enlarge", lambda a: sample_patch(a[0], a[1], (160, 160), (PATCH, PATCH)), shrink),
@@ -100,13 +119,17 @@ def main() -> int:
         ("extract_hc hog+cn", lambda p: extract_hc(p, cell, ("hog", "cn")), colour),
         ("is_grey_frame", is_grey_frame, images),
         ("frame: 5 scales hog+cn", one_frame, shrink),
+        (f"sample_patch large {big_side}", lambda a: sample_patch(a[0], a[1], (big_side, big_side), (PATCH, PATCH)), big),
+        ("frame large: 5 scales", one_frame_large, big),
     ]
-    h, w = images[0].shape[:2]
-    print(f"core.features on {args.sequence} ({w}x{h} frames, {len(images)} of them), "
-          f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each")
+    fh, fw = images[0].shape[:2]
+    bh, bw = big_images[0].shape[:2]
+    print(f"core.features on {args.sequence} ({fw}x{fh} frames, {len(images)} of them), "
+          f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each; "
+          f"large: {args.large_sequence} ({bw}x{bh} frames, window {big_side})")
     print(f"python {platform.python_version()}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'function':26s} {'median ms':>10s} {'p90 ms':>8s} {'cpu median':>11s} {'min ms':>7s}  target")
+    print(f"{'function':28s} {'median ms':>10s} {'p90 ms':>8s} {'cpu median':>11s} {'min ms':>7s}  target")
     results = {}
     for name, fn, inputs in cases:
         wall, cpu = time_calls(fn, inputs, args.repeats)
@@ -116,7 +139,7 @@ def main() -> int:
         results[name] = {"median_ms": med, "p90_ms": p90, "cpu_median_ms": cpu_med, "min_ms": best}
         target = TARGETS_MS.get(name)
         verdict = "" if target is None else (f"<= {target}" + ("" if med <= target else "  MISSED"))
-        print(f"{name:26s} {med:10.3f} {p90:8.3f} {cpu_med:11.3f} {best:7.3f}  {verdict}")
+        print(f"{name:28s} {med:10.3f} {p90:8.3f} {cpu_med:11.3f} {best:7.3f}  {verdict}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
