@@ -100,16 +100,19 @@ class SessionManager:
             raise ServiceError("forbidden", "this session belongs to another API key",
                                session_id=rec.session_id)
 
-    async def _acquire(self, sid: str) -> tuple[str, float]:
-        """The session's lease, waiting up to lease_wait_ms; 409 session_busy otherwise."""
+    async def _acquire_read(self, sid: str) -> tuple[str, SessionRecord, float, float]:
+        """Lease + record, waiting up to lease_wait_ms for the lease (409 session_busy after).
+        Returns (token, record, ms spent waiting for the lease, ms of the successful call)."""
         t0 = time.perf_counter()
         deadline = t0 + self.limits.lease_wait_ms / 1000.0
         pause = 0.002
         while True:
-            token = await self.store.acquire(sid, self.limits.lease_ms)
-            if token is not None:
-                return token, (time.perf_counter() - t0) * 1000.0
-            if time.perf_counter() >= deadline:
+            t_call = time.perf_counter()
+            got = await self.store.acquire_read(sid, self.limits.lease_ms)
+            now = time.perf_counter()
+            if got is not None:
+                return got[0], got[1], (t_call - t0) * 1000.0, (now - t_call) * 1000.0
+            if now >= deadline:
                 raise ServiceError("session_busy", "another request holds this session",
                                    session_id=sid, retry_after_s=1)
             await asyncio.sleep(pause)
@@ -222,12 +225,9 @@ class SessionManager:
         if box is not None:
             box = parse_box(box)
             check_box_in_frame(box, info)
-        token, lease_ms = await self._acquire(sid)
+        token, rec, lease_ms, io_ms = await self._acquire_read(sid)
         committed = False
         try:
-            t_io = time.perf_counter()
-            rec = await self.store.read(sid)
-            io_ms = (time.perf_counter() - t_io) * 1000.0
             self._check_owner(rec, owner)
             if seq == rec.seq and rec.last is not None:
                 return rec.last, True  # idempotent replay: the stored result, not tracked twice

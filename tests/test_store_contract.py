@@ -199,3 +199,23 @@ async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url,
     finally:
         await raw.aclose()
         await store.close()
+
+
+async def test_acquire_read_takes_lease_and_record_together(store):
+    await _create(store)
+    got = await store.acquire_read("s1", 2000)
+    assert got is not None
+    token, rec = got
+    assert (rec.ver, rec.state) == (1, b"\x00state-0")
+    assert await store.acquire_read("s1", 2000) is None  # the lease is held
+    await store.commit("s1", token=token, ver=1, seq=1, state=b"n", last={}, ttl_ms=TTL_MS)
+    token2, rec2 = await store.acquire_read("s1", 2000)
+    assert (rec2.ver, rec2.state) == (2, b"n")
+    await store.release("s1", token2)
+    with pytest.raises(ServiceError) as err:
+        await store.acquire_read("nope", 2000)
+    assert err.value.code == "session_not_found"
+    await store.delete("s1")
+    with pytest.raises(ServiceError) as err:
+        await store.acquire_read("s1", 2000)
+    assert err.value.code == "session_expired"

@@ -4,8 +4,8 @@ A session is one record: `ver` (rises by one per commit; the fencing token), `se
 client frame counter), `meta` (config, frame size, owner, created), `state` (tracker state blob),
 `last` (last result, for idempotent replay) and counters. Writers follow one protocol:
 
-    token = await store.acquire(sid, lease_ms)        # None: another writer holds the lease
-    rec = await store.read(sid)                       # 404 / 410 raised as ServiceError
+    token, rec = await store.acquire_read(sid, lease_ms)  # None: another writer holds the lease
+                                                      # 404 / 410 raised as ServiceError
     ... compute ...
     await store.commit(sid, token=token, ver=rec.ver, ...)   # CAS on lease token AND ver
     await store.release(sid, token)                   # on failure paths (commit releases itself)
@@ -41,6 +41,10 @@ class SessionStore(Protocol):
 
     async def acquire(self, sid: str, lease_ms: int) -> str | None:
         """Take the per-session lease; return its token, or None when someone else holds it."""
+
+    async def acquire_read(self, sid: str, lease_ms: int) -> tuple[str, SessionRecord] | None:
+        """Lease and record in one step (one round trip for Redis): (token, record), None when
+        someone else holds the lease; 404 / 410 (and no lease taken) when the session is gone."""
 
     async def release(self, sid: str, token: str) -> None:
         """Drop the lease if (and only if) it is still ours."""

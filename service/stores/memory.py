@@ -78,6 +78,13 @@ class MemoryStore:
         self._leases[sid] = _Lease(token, now + lease_ms)
         return token
 
+    async def acquire_read(self, sid, lease_ms):
+        rec = self._live(sid)
+        if rec is None:
+            raise self._missing(sid)  # no lease is taken for a session that is gone
+        token = await self.acquire(sid, lease_ms)
+        return None if token is None else (token, self._copy(rec))
+
     async def release(self, sid, token):
         lease = self._leases.get(sid)
         if lease is not None and lease.token == token:

@@ -86,6 +86,19 @@ if f[1] ~= ARGV[1] then state = redis.call('GET', ARGV[2] .. f[7]) end
 return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', KEYS[1]), state}
 """
 
+# KEYS: s, known, lock   ARGV: token, lease_ms, cached ver ('' = none), blob key prefix.
+# _READ plus the lease, in one round trip: {0} when someone else holds the lease; no lease is
+# taken for a session that is gone.
+_ACQUIRE_READ = """
+local f = redis.call('HMGET', KEYS[1], 'ver', 'seq', 'meta', 'last', 'processed', 'dropped',
+                     'blob')
+if not f[1] then return {false, redis.call('GET', KEYS[2])} end
+if not redis.call('SET', KEYS[3], ARGV[1], 'NX', 'PX', ARGV[2]) then return {0} end
+local state = false
+if f[1] ~= ARGV[3] then state = redis.call('GET', ARGV[4] .. f[7]) end
+return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', KEYS[1]), state}
+"""
+
 # KEYS: lock   ARGV: token
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
@@ -132,6 +145,7 @@ class RedisStore:
         self._create = self.redis.register_script(_CREATE)
         self._commit = self.redis.register_script(_COMMIT)
         self._read = self.redis.register_script(_READ)
+        self._acquire_read = self.redis.register_script(_ACQUIRE_READ)
         self._release = self.redis.register_script(_RELEASE)
         self._delete = self.redis.register_script(_DELETE)
 
@@ -232,6 +246,21 @@ class RedisStore:
         cached = self._cache.get(sid)
         reply = await self._call(self._read(
             keys=[s, known], args=[str(cached[0]) if cached else "", self._blob_prefix(sid)]))
+        return self._record(sid, reply, cached)
+
+    async def acquire_read(self, sid, lease_ms):
+        s, lock, known = self._keys(sid)
+        cached = self._cache.get(sid)
+        token = secrets.token_hex(16)
+        reply = await self._call(self._acquire_read(
+            keys=[s, known, lock],
+            args=[token, lease_ms, str(cached[0]) if cached else "", self._blob_prefix(sid)]))
+        if reply[0] == 0:
+            return None
+        return token, self._record(sid, reply, cached)
+
+    def _record(self, sid: str, reply: list, cached) -> SessionRecord:
+        """A SessionRecord from a _READ / _ACQUIRE_READ reply (404 / 410 raised)."""
         if not reply[0]:
             self._cache.pop(sid, None)
             marker = reply[1]
