@@ -12,10 +12,13 @@ Integer factors and enlarging keep OpenCV's own code paths.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import cv2
 import numpy as np
 from numba import njit
+
+_EPS = float(np.finfo(np.float64).eps)
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -51,35 +54,43 @@ def _area_taps(src_size, dst_size):
     return start, count, weight
 
 
+@njit(cache=True, nogil=True, fastmath=False, inline="always")
+def _source_row(i, first, lo, hi, base):
+    """Row of src_rows holding window index i: the window starts at `first`, indices clamp to
+    [lo, hi) (replicated borders) and src_rows starts at `base`."""
+    return min(max(first + i, lo), hi - 1) - base
+
+
 @njit(cache=True, nogil=True, fastmath=False)
-def _combine_rows(src_rows, row_of, start, count, weight, out_rows):
-    """out_rows[d] = sum_t weight[d, t] * src_rows[row_of[start[d] + t]], accumulated in
-    increasing t in float32 (OpenCV's order). `row_of` maps window indices to rows of
-    `src_rows`, which is how clamped (replicated) borders are read without being copied."""
+def _combine_rows(src_rows, rows, start, count, weight, out_rows):
+    """out_rows[d] = sum_t weight[d, t] * src_rows[source row of window index start[d] + t],
+    accumulated in increasing t in float32 (OpenCV's order). `rows` = (first, lo, hi, base) of
+    _source_row: clamped (replicated) borders are read as repeated rows, never copied."""
+    first, lo, hi, base = rows
     n = src_rows.shape[1]
     for d in range(out_rows.shape[0]):
         s0 = start[d]
         w = weight[d]
         out = out_rows[d]
-        first = src_rows[row_of[s0]]
+        src = src_rows[_source_row(s0, first, lo, hi, base)]
         w0 = w[0]
         for j in range(n):
-            out[j] = np.float32(first[j]) * w0
+            out[j] = np.float32(src[j]) * w0
         for t in range(1, count[d]):
-            row = src_rows[row_of[s0 + t]]
+            src = src_rows[_source_row(s0 + t, first, lo, hi, base)]
             wt = w[t]
             for j in range(n):
-                out[j] += np.float32(row[j]) * wt
+                out[j] += np.float32(src[j]) * wt
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def _combine_rows_to_uint8(src_rows, row_of, start, count, weight, out_rows):
+def _combine_rows_to_uint8(src_rows, rows, start, count, weight, out_rows):
     """_combine_rows, then saturate_cast<uchar> (round half to even, clamp to 0..255), one output
     row at a time so the float row stays in cache."""
     n = src_rows.shape[1]
     acc = np.empty((1, n), np.float32)
     for d in range(out_rows.shape[0]):
-        _combine_rows(src_rows, row_of, start[d:d + 1], count[d:d + 1], weight[d:d + 1], acc)
+        _combine_rows(src_rows, rows, start[d:d + 1], count[d:d + 1], weight[d:d + 1], acc)
         row = acc[0]
         out = out_rows[d]
         for j in range(n):
@@ -89,44 +100,65 @@ def _combine_rows_to_uint8(src_rows, row_of, start, count, weight, out_rows):
 def is_integer_factor(src: int, dst: int) -> bool:
     """Whether OpenCV treats src -> dst as an integer shrink (its own, different, code path)."""
     scale = 1.0 / (dst / src)
-    return abs(scale - round(scale)) < np.finfo(np.float64).eps
+    return abs(scale - round(scale)) < _EPS
 
 
-def _clamped_index(first: int, size: int, lo: int, hi: int) -> np.ndarray:
-    """clip(first + i, lo, hi - 1) - lo for i < size: window index -> index into frame[lo:hi]."""
-    return np.clip(np.arange(first, first + size), lo, hi - 1) - lo
+@lru_cache(maxsize=256)
+def _taps(src_size: int, dst_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """_area_taps, remembered: a tracker asks for the same few window sizes frame after frame."""
+    tables = _area_taps(src_size, dst_size)
+    for table in tables:
+        table.flags.writeable = False
+    return tables
+
+
+def _overlap(frame_hw, origin_yx, window_hw) -> tuple[int, int, int, int]:
+    """Rows [rs, re) and columns [cs, ce) of the frame that a window covers."""
+    (H, W), (r0, c0), (wh, ww) = frame_hw, origin_yx, window_hw
+    rs, re, cs, ce = max(r0, 0), min(r0 + wh, H), max(c0, 0), min(c0 + ww, W)
+    if rs >= re or cs >= ce:
+        raise ValueError("the window does not overlap the frame")
+    return rs, re, cs, ce
+
+
+def resize_area_windows(frame: np.ndarray, origins_yx, windows_hw, out_hw: tuple[int, int]) -> list[np.ndarray]:
+    """INTER_AREA shrink of each window (`windows_hw[i]` pixels starting at `origins_yx[i]`, with
+    replicated borders: rows and columns outside the frame repeat the nearest border) to
+    `out_hw`, i.e. cv2.resize(copyMakeBorder-ed window, INTER_AREA) byte for byte, without
+    building the windows.
+
+    The part of the frame the windows overlap is transposed once (the transpose lets the
+    horizontal pass combine whole contiguous rows, as in resize_area) and shared by all windows,
+    e.g. a tracker's scales around one centre; window rows and columns past the frame edge
+    become repeated indices into it. Each window must shrink (non-integer factor on at least
+    one side, no side enlarging) and overlap the frame.
+    """
+    H, W = frame.shape[:2]
+    C = 1 if frame.ndim == 2 else frame.shape[2]
+    oh, ow = out_hw
+    boxes = [_overlap((H, W), o, w) for o, w in zip(origins_yx, windows_hw)]
+    RS, RE = min(b[0] for b in boxes), max(b[1] for b in boxes)
+    CS, CE = min(b[2] for b in boxes), max(b[3] for b in boxes)
+    rh, cw = RE - RS, CE - CS
+    transposed = cv2.transpose(frame[RS:RE, CS:CE]).reshape(cw, rh * C)  # contiguous
+    outs = []
+    for (r0, c0), (wh, ww), (rs, re, cs, ce) in zip(origins_yx, windows_hw, boxes):
+        xs, xn, xw = _taps(ww, ow)
+        ys, yn, yw = _taps(wh, oh)
+        horiz_t = np.empty((ow, rh * C), np.float32)
+        _combine_rows(transposed, (c0, cs, ce, CS), xs, xn, xw, horiz_t)
+        horiz = cv2.transpose(horiz_t.reshape(ow, rh, C) if C > 1 else horiz_t)  # (rh, ow[, C])
+        out = np.empty((oh, ow, C) if frame.ndim == 3 else (oh, ow), np.uint8)
+        _combine_rows_to_uint8(horiz.reshape(rh, ow * C), (r0, rs, re, RS),
+                               ys, yn, yw, out.reshape(oh, ow * C))
+        outs.append(out)
+    return outs
 
 
 def resize_area_window(frame: np.ndarray, origin_yx: tuple[int, int], window_hw: tuple[int, int],
                        out_hw: tuple[int, int]) -> np.ndarray:
-    """INTER_AREA shrink of the window of `window_hw` pixels starting at `origin_yx` with
-    replicated borders (rows and columns outside the frame repeat the nearest border), i.e.
-    cv2.resize(copyMakeBorder-ed window, INTER_AREA) byte for byte, without building the window.
-
-    Only the part of the frame the window overlaps is read (and transposed); window rows and
-    columns past the frame edge become repeated indices into it. Needs a non-integer shrink on
-    at least one side, both sides not enlarging, and a window that overlaps the frame.
-    """
-    (r0, c0), (wh, ww), (oh, ow) = origin_yx, window_hw, out_hw
-    H, W = frame.shape[:2]
-    rs, re = max(r0, 0), min(r0 + wh, H)
-    cs, ce = max(c0, 0), min(c0 + ww, W)
-    if rs >= re or cs >= ce:
-        raise ValueError("the window does not overlap the frame")
-    inner = frame[rs:re, cs:ce]  # a view
-    rh, cw = re - rs, ce - cs
-    C = 1 if frame.ndim == 2 else frame.shape[2]
-    xs, xn, xw = _area_taps(ww, ow)
-    ys, yn, yw = _area_taps(wh, oh)
-    # horizontal pass on the transposed overlap so that it combines whole contiguous rows
-    transposed = cv2.transpose(inner)  # (cw, rh[, C]), contiguous
-    horiz_t = np.empty((ow, rh * C), np.float32)
-    _combine_rows(transposed.reshape(cw, rh * C), _clamped_index(c0, ww, cs, ce), xs, xn, xw, horiz_t)
-    horiz = cv2.transpose(horiz_t.reshape(ow, rh, C) if C > 1 else horiz_t)  # (rh, ow[, C])
-    out = np.empty((oh, ow, C) if frame.ndim == 3 else (oh, ow), np.uint8)
-    _combine_rows_to_uint8(horiz.reshape(rh, ow * C), _clamped_index(r0, wh, rs, re), ys, yn, yw,
-                           out.reshape(oh, ow * C))
-    return out
+    """resize_area_windows for one window."""
+    return resize_area_windows(frame, [origin_yx], [window_hw], out_hw)[0]
 
 
 def resize_area(image: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
