@@ -13,7 +13,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from core.features import (HC_CHANNELS, colornames, extract_hc, fhog, gray_cells, hc_channel_count,
-                           intensity_channels, is_grey_frame, sample_patch, warmup)
+                           intensity_channels, is_grey_frame, sample_patch, sample_patches, warmup)
 from core.features.color import CN_TABLE, IC_TABLE
 from core.features.resize import resize_area, resize_area_window
 
@@ -450,6 +450,25 @@ def test_resize_area_window_needs_an_overlap(rng):
     out = sample_patch(frame, (-50.0, 10.0), (9, 9), (4, 4))
     np.testing.assert_array_equal(out, cv2.resize(clamped_window(frame, (-50.0, 10.0), (9, 9)), (4, 4),
                                                   interpolation=cv2.INTER_AREA))
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_sample_patches_equals_one_call_per_window(rng, channels):
+    shape = (90, 120) if channels == 1 else (90, 120, 3)
+    frame = rng.integers(0, 256, shape, dtype=np.uint8)
+    scales_around = [(round(150 * 1.01 ** k), round(150 * 1.01 ** k)) for k in (-2, -1, 0, 1, 2)]
+    mixed = [(150, 150), (100, 100), (40, 40), (33, 61), (300, 17), (1, 1), (50, 50), (149, 152)]
+    for center in [(45.0, 60.0), (-20.5, 130.2), (88.0, 3.0), (-300.0, 40.0)]:
+        for windows in (scales_around, mixed):
+            patches = sample_patches(frame, center, windows, (50, 50))
+            assert len(patches) == len(windows)
+            for window, patch in zip(windows, patches):
+                np.testing.assert_array_equal(patch, sample_patch(frame, center, window, (50, 50)))
+                reference = clamped_window(frame, center, window)
+                method = cv2.INTER_AREA if 50 * 50 < window[0] * window[1] else cv2.INTER_LINEAR
+                if window != (50, 50):
+                    np.testing.assert_array_equal(patch, cv2.resize(reference, (50, 50), interpolation=method))
+    assert sample_patches(frame, (45.0, 60.0), [], (50, 50)) == []
 
 
 def test_tiny_window_is_at_least_one_pixel(rng):

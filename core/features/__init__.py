@@ -12,12 +12,12 @@ import numpy as np
 
 from .color import colornames, gray_cells, intensity_channels, is_grey_frame, to_gray
 from .hog import fhog
-from .patch import sample_patch
+from .patch import sample_patch, sample_patches
 
 HC_CHANNELS = {"hog": 31, "cn": 10, "gray": 1, "ic": 5}
 
 __all__ = ["HC_CHANNELS", "colornames", "extract_hc", "fhog", "gray_cells", "hc_channel_count",
-           "intensity_channels", "is_grey_frame", "sample_patch", "to_gray", "warmup"]
+           "intensity_channels", "is_grey_frame", "sample_patch", "sample_patches", "to_gray", "warmup"]
 
 
 def hc_channel_count(kinds: Iterable[str]) -> int:

@@ -3,9 +3,10 @@
 BACF's `get_pixels`: a window of `window_hw` pixels around the target centre, taken by index
 clamping (pixels outside the frame repeat the nearest border pixel), then resized to the
 feature-grid size with OpenCV: INTER_AREA when shrinking, INTER_LINEAR when enlarging
-(`mexResize(..., 'auto')`). Non-integer shrinking goes through resize.resize_area_window,
+(`mexResize(..., 'auto')`). Non-integer shrinking goes through resize.resize_area_windows,
 which gives OpenCV's INTER_AREA bytes faster and reads the replicated border straight from the
-frame instead of building the window first (large targets' windows reach far past the frame).
+frame instead of building the window first (large targets' windows reach far past the frame);
+sample_patches samples several windows around one centre (the scales) from one shared read.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import math
 import cv2
 import numpy as np
 
-from .resize import is_integer_factor, resize_area, resize_area_window
+from .resize import is_integer_factor, resize_area, resize_area_windows
 
 
 def window_origin(center: float, size: int) -> int:
@@ -45,34 +46,60 @@ def _crop_clamped(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int) -> np.n
     return frame[rows][:, cols]
 
 
-def sample_patch(frame: np.ndarray, center_yx: tuple[float, float], window_hw: tuple[int, int],
-                 out_hw: tuple[int, int]) -> np.ndarray:
-    """The window of `window_hw` pixels centred at `center_yx` (0-based image coordinates), with
-    replicated borders, resized to `out_hw`. Works for HxW and HxWx3 uint8; returns a new uint8
-    array of shape `out_hw` (+ channels)."""
+def _checked_sizes(frame: np.ndarray, window_hw, out_hw) -> tuple[int, int, int, int]:
     if frame.ndim not in (2, 3):
         raise ValueError(f"frame must be HxW or HxWxC, got shape {frame.shape}")
     wh, ww = max(1, int(window_hw[0])), max(1, int(window_hw[1]))  # get_pixels: sz(sz < 1) = 1
     oh, ow = int(out_hw[0]), int(out_hw[1])
     if oh < 1 or ow < 1:
         raise ValueError(f"out_hw must be positive, got {out_hw}")
-    r0 = window_origin(center_yx[0], wh)
-    c0 = window_origin(center_yx[1], ww)
-    # Square windows scale both sides alike; for the general case decide by area, which is what
-    # "shrinking" means for the anti-aliasing INTER_AREA provides.
-    shrinking = oh * ow < wh * ww
-    if (shrinking and frame.dtype == np.uint8 and oh <= wh and ow <= ww
+    return wh, ww, oh, ow
+
+
+def _fused_shrink(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int, oh: int, ow: int) -> bool:
+    """Whether resize_area_windows handles this window: a non-integer INTER_AREA shrink of a
+    uint8 window that overlaps the frame (integer factors and enlarging keep OpenCV's paths)."""
+    H, W = frame.shape[:2]
+    return (oh * ow < wh * ww and oh <= wh and ow <= ww and frame.dtype == np.uint8
             and not (is_integer_factor(wh, oh) and is_integer_factor(ww, ow))
-            and _overlaps(frame, r0, c0, wh, ww)):
-        return resize_area_window(frame, (r0, c0), (wh, ww), (oh, ow))
+            and r0 < H and c0 < W and r0 + wh > 0 and c0 + ww > 0)
+
+
+def _sample_one(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int, oh: int, ow: int) -> np.ndarray:
+    """The window by index clamping, then OpenCV's resize (the cases _fused_shrink leaves out)."""
     window = _crop_clamped(frame, r0, c0, wh, ww)
     if (wh, ww) == (oh, ow):
         return window.copy()  # never hand out a view into the caller's frame
-    if shrinking:
+    # Square windows scale both sides alike; for the general case decide by area, which is what
+    # "shrinking" means for the anti-aliasing INTER_AREA provides.
+    if oh * ow < wh * ww:
         return resize_area(window, (oh, ow))  # = cv2.resize INTER_AREA
     return cv2.resize(window, (ow, oh), interpolation=cv2.INTER_LINEAR)
 
 
-def _overlaps(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int) -> bool:
-    H, W = frame.shape[:2]
-    return r0 < H and c0 < W and r0 + wh > 0 and c0 + ww > 0
+def sample_patch(frame: np.ndarray, center_yx: tuple[float, float], window_hw: tuple[int, int],
+                 out_hw: tuple[int, int]) -> np.ndarray:
+    """The window of `window_hw` pixels centred at `center_yx` (0-based image coordinates), with
+    replicated borders, resized to `out_hw`. Works for HxW and HxWx3 uint8; returns a new uint8
+    array of shape `out_hw` (+ channels)."""
+    return sample_patches(frame, center_yx, [window_hw], out_hw)[0]
+
+
+def sample_patches(frame: np.ndarray, center_yx: tuple[float, float], windows_hw,
+                   out_hw: tuple[int, int]) -> list[np.ndarray]:
+    """[sample_patch(frame, center_yx, w, out_hw) for w in windows_hw], the same bytes, faster
+    for several windows around one centre (a tracker's scales): the frame region they overlap
+    is read and transposed once for all of them."""
+    fused, patches = [], {}
+    for i, window_hw in enumerate(windows_hw):
+        wh, ww, oh, ow = _checked_sizes(frame, window_hw, out_hw)
+        r0, c0 = window_origin(center_yx[0], wh), window_origin(center_yx[1], ww)
+        if _fused_shrink(frame, r0, c0, wh, ww, oh, ow):
+            fused.append((i, (r0, c0), (wh, ww)))
+        else:
+            patches[i] = _sample_one(frame, r0, c0, wh, ww, oh, ow)
+    if fused:
+        outs = resize_area_windows(frame, [f[1] for f in fused], [f[2] for f in fused],
+                                   (int(out_hw[0]), int(out_hw[1])))
+        patches.update((f[0], out) for f, out in zip(fused, outs))
+    return [patches[i] for i in range(len(patches))]
