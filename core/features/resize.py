@@ -12,6 +12,7 @@ Integer factors and enlarging keep OpenCV's own code paths.
 from __future__ import annotations
 
 import math
+import threading
 from functools import lru_cache
 
 import cv2
@@ -112,6 +113,21 @@ def _taps(src_size: int, dst_size: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return tables
 
 
+_scratch = threading.local()
+
+
+def _scratch_array(name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A reused per-thread work array of `shape`. The intermediate images of a large window run
+    to about a megabyte; allocating them afresh on every call costs page faults (the allocator
+    hands such blocks back to the system), which measured as much as the arithmetic."""
+    size = math.prod(shape)
+    buf = getattr(_scratch, name, None)
+    if buf is None or buf.size < size or buf.dtype != dtype:
+        buf = np.empty(size, dtype)
+        setattr(_scratch, name, buf)
+    return buf[:size].reshape(shape)
+
+
 def _overlap(frame_hw, origin_yx, window_hw) -> tuple[int, int, int, int]:
     """Rows [rs, re) and columns [cs, ce) of the frame that a window covers."""
     (H, W), (r0, c0), (wh, ww) = frame_hw, origin_yx, window_hw
@@ -140,14 +156,17 @@ def resize_area_windows(frame: np.ndarray, origins_yx, windows_hw, out_hw: tuple
     RS, RE = min(b[0] for b in boxes), max(b[1] for b in boxes)
     CS, CE = min(b[2] for b in boxes), max(b[3] for b in boxes)
     rh, cw = RE - RS, CE - CS
-    transposed = cv2.transpose(frame[RS:RE, CS:CE]).reshape(cw, rh * C)  # contiguous
+    transposed = cv2.transpose(frame[RS:RE, CS:CE],
+                               dst=_scratch_array("transposed", (cw, rh, C) if C > 1 else (cw, rh), np.uint8))
+    transposed = transposed.reshape(cw, rh * C)
     outs = []
     for (r0, c0), (wh, ww), (rs, re, cs, ce) in zip(origins_yx, windows_hw, boxes):
         xs, xn, xw = _taps(ww, ow)
         ys, yn, yw = _taps(wh, oh)
-        horiz_t = np.empty((ow, rh * C), np.float32)
+        horiz_t = _scratch_array("horiz_t", (ow, rh * C), np.float32)
         _combine_rows(transposed, (c0, cs, ce, CS), xs, xn, xw, horiz_t)
-        horiz = cv2.transpose(horiz_t.reshape(ow, rh, C) if C > 1 else horiz_t)  # (rh, ow[, C])
+        horiz = cv2.transpose(horiz_t.reshape(ow, rh, C) if C > 1 else horiz_t,
+                              dst=_scratch_array("horiz", (rh, ow, C) if C > 1 else (rh, ow), np.float32))
         out = np.empty((oh, ow, C) if frame.ndim == 3 else (oh, ow), np.uint8)
         _combine_rows_to_uint8(horiz.reshape(rh, ow * C), (r0, rs, re, RS),
                                ys, yn, yw, out.reshape(oh, ow * C))
