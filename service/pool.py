@@ -208,8 +208,9 @@ class WorkerPool:
                    prefer: _Worker | None = None, fallback=None):
         """One request to one worker; returns (reply header, payload, worker).
         wait=False: 503 overloaded when every slot is taken. `prefer`: the worker to use if idle;
-        `fallback(worker) -> (header, payload) | None`: the request to send when another worker
-        is taken instead, or when the preferred one answers `cache_miss`."""
+        `fallback() -> (header, payload)`: the self-contained request (state blob included) to
+        send when another worker is taken instead, or when the preferred one answers
+        `cache_miss`."""
         if self._closed:
             raise ServiceError("overloaded", "the worker pool is shut down", retry_after_s=1)
         if not wait and self._slots.locked():
