@@ -32,8 +32,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from core.features import (colornames, extract_hc, fhog, gray_cells, intensity_channels,  # noqa: E402
-                           is_grey_frame, sample_patch, warmup)
+from core.features import (colornames, extract_hc, extract_hc_windowed, fhog, gray_cells, intensity_channels,  # noqa: E402
+                           is_grey_frame, sample_patch, sample_patches, warmup)
 
 DATA_DIR = REPO.parent / "shared" / "data"
 PATCH = 200
@@ -108,6 +108,22 @@ def main() -> int:
             side = round(big_side * s)
             extract_hc(sample_patch(im, c, (side, side), (PATCH, PATCH)), cell, ("hog", "cn"))
 
+    def scales_large_one_call(arg):  # sample_patches: the 5 windows from one read of the frame
+        im, c = arg
+        sample_patches(im, c, [(round(big_side * s),) * 2 for s in scales], (PATCH, PATCH))
+
+    def scales_large_per_window(arg):
+        im, c = arg
+        for s in scales:
+            sample_patch(im, c, (round(big_side * s),) * 2, (PATCH, PATCH))
+
+    grid = PATCH // cell
+    window = np.outer(np.hanning(grid), np.hanning(grid)).astype(np.float32)
+    planes = np.empty((41, grid, grid), np.float32)
+
+    def windowed_by_hand(p):  # what core/tracker.py does per scale with extract_hc
+        np.multiply(extract_hc(p, cell, ("hog", "cn")).transpose(2, 0, 1), window, out=planes)
+
     cases = [
         ("sample_patch shrink", lambda a: sample_patch(a[0], a[1], (240, 240), (PATCH, PATCH)), shrink),
         ("sample_patch enlarge", lambda a: sample_patch(a[0], a[1], (160, 160), (PATCH, PATCH)), shrink),
@@ -117,9 +133,13 @@ def main() -> int:
         ("intensity_channels", lambda p: intensity_channels(p, cell), grey),
         ("gray_cells", lambda p: gray_cells(p, cell), grey),
         ("extract_hc hog+cn", lambda p: extract_hc(p, cell, ("hog", "cn")), colour),
+        ("  + transpose * window", windowed_by_hand, colour),
+        ("extract_hc_windowed hog+cn", lambda p: extract_hc_windowed(p, cell, ("hog", "cn"), window, planes), colour),
         ("is_grey_frame", is_grey_frame, images),
         ("frame: 5 scales hog+cn", one_frame, shrink),
         (f"sample_patch large {big_side}", lambda a: sample_patch(a[0], a[1], (big_side, big_side), (PATCH, PATCH)), big),
+        ("5 x sample_patch large", scales_large_per_window, big),
+        ("sample_patches large x5", scales_large_one_call, big),
         ("frame large: 5 scales", one_frame_large, big),
     ]
     fh, fw = images[0].shape[:2]

@@ -12,9 +12,11 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from core.features import (HC_CHANNELS, colornames, extract_hc, fhog, gray_cells, hc_channel_count,
-                           intensity_channels, is_grey_frame, sample_patch, sample_patches, warmup)
+from core.features import (HC_CHANNELS, colornames, extract_hc, extract_hc_windowed, fhog, gray_cells,
+                           hc_channel_count, intensity_channels, is_grey_frame, sample_patch,
+                           sample_patches, warmup)
 from core.features.color import CN_TABLE, IC_TABLE
+from core.features.hog import fhog_windowed
 from core.features.resize import resize_area, resize_area_window
 
 DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -506,6 +508,46 @@ def test_extract_hc_errors_and_counts(rng):
     assert HC_CHANNELS == {"hog": 31, "cn": 10, "gray": 1, "ic": 5}
     with pytest.raises(ValueError):
         hc_channel_count(("deep",))
+
+
+@pytest.mark.parametrize("kinds,grey", [(("hog", "cn"), False), (("cn", "hog", "gray"), False),
+                                         (("hog", "ic"), True), (("ic", "gray", "hog"), True),
+                                         (("cn",), False), (("hog",), True)])
+@pytest.mark.parametrize("cell", [1, 3, 4])
+def test_extract_hc_windowed_is_the_windowed_channel_first_extract_hc(rng, kinds, grey, cell):
+    """What the tracker computes per scale, np.multiply(cells.transpose(2, 0, 1), window), byte
+    for byte, on a real patch and on noise."""
+    frame = first_frame("Couple") if DATA_DIR.is_dir() else rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    for patch in (sample_patch(frame, (100.0, 150.0), (61, 86), (57, 82)),
+                  rng.integers(0, 256, (40, 52, 3), dtype=np.uint8)):
+        if grey:
+            patch = cv2.cvtColor(patch, cv2.COLOR_BGR2GRAY)
+        hb, wb = patch.shape[0] // cell, patch.shape[1] // cell
+        window = np.outer(np.hanning(hb), np.hanning(wb)).astype(np.float32)
+        expected = np.empty((hc_channel_count(kinds), hb, wb), np.float32)
+        np.multiply(extract_hc(patch, cell, kinds).transpose(2, 0, 1), window, out=expected)
+        out = np.full_like(expected, np.nan)
+        assert extract_hc_windowed(patch, cell, kinds, window, out) is out
+        np.testing.assert_array_equal(out, expected)
+        assert not np.array_equal(out, extract_hc(patch, cell, kinds).transpose(2, 0, 1))  # windowed
+
+
+def test_extract_hc_windowed_rejects_mismatched_arrays(rng):
+    patch = rng.integers(0, 256, (40, 40, 3), dtype=np.uint8)
+    window = np.ones((10, 10), np.float32)
+    good = np.empty((41, 10, 10), np.float32)
+    extract_hc_windowed(patch, 4, ("hog", "cn"), window, good)
+    for out, win in [(np.empty((41, 10, 9), np.float32), window), (np.empty((40, 10, 10), np.float32), window),
+                     (np.empty((41, 10, 10), np.float64), window), (np.empty((10, 10, 41), np.float32).transpose(2, 0, 1), window),
+                     (good, np.ones((10, 10), np.float64)), (good, np.ones((9, 10), np.float32))]:
+        with pytest.raises(ValueError):
+            extract_hc_windowed(patch, 4, ("hog", "cn"), win, out)
+    with pytest.raises(ValueError):
+        extract_hc_windowed(patch[:, :, 0].copy(), 4, ("cn",), window, np.empty((10, 10, 10), np.float32))
+    # a grid too small for one cell: fhog's zeros, still written
+    empty = np.full((31, 0, 10), np.nan, np.float32)
+    fhog_windowed(patch[:3], 4, np.ones((0, 10), np.float32), empty)
+    assert empty.shape == (31, 0, 10)
 
 
 def test_warmup_runs():

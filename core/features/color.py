@@ -17,6 +17,8 @@ import cv2
 import numpy as np
 from numba import njit
 
+from .hog import NO_WINDOW, check_planes
+
 _DATA = Path(__file__).resolve().parent / "data"
 CN_TABLE = np.load(_DATA / "colornames_cnnorm_32768x10.npy", allow_pickle=False)
 IC_TABLE = np.load(_DATA / "intensity_channels_256x5.npy", allow_pickle=False)
@@ -57,10 +59,11 @@ def to_gray(patch: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def _colornames_cells(patch_bgr, cell, table):
+def _colornames_cells(patch_bgr, cell, table, out, window, channel_first):
+    """Cell means of the table rows into `out`: (hb, wb, 10), or with `channel_first`
+    (10, hb, wb) multiplied by the (hb, wb) `window` (one float32 product, as numpy's)."""
     H, W, _ = patch_bgr.shape
     hb, wb = H // cell, W // cell
-    out = np.empty((hb, wb, 10), np.float32)
     scale = np.float32(1.0 / (cell * cell))
     three = np.uint64(3)
     for cy in range(hb):
@@ -84,18 +87,30 @@ def _colornames_cells(patch_bgr, cell, table):
                     a7 += row[7]
                     a8 += row[8]
                     a9 += row[9]
-            o = out[cy, cx]
-            o[0] = a0 * scale
-            o[1] = a1 * scale
-            o[2] = a2 * scale
-            o[3] = a3 * scale
-            o[4] = a4 * scale
-            o[5] = a5 * scale
-            o[6] = a6 * scale
-            o[7] = a7 * scale
-            o[8] = a8 * scale
-            o[9] = a9 * scale
-    return out
+            if channel_first:
+                w = window[cy, cx]
+                out[0, cy, cx] = (a0 * scale) * w
+                out[1, cy, cx] = (a1 * scale) * w
+                out[2, cy, cx] = (a2 * scale) * w
+                out[3, cy, cx] = (a3 * scale) * w
+                out[4, cy, cx] = (a4 * scale) * w
+                out[5, cy, cx] = (a5 * scale) * w
+                out[6, cy, cx] = (a6 * scale) * w
+                out[7, cy, cx] = (a7 * scale) * w
+                out[8, cy, cx] = (a8 * scale) * w
+                out[9, cy, cx] = (a9 * scale) * w
+            else:
+                o = out[cy, cx]
+                o[0] = a0 * scale
+                o[1] = a1 * scale
+                o[2] = a2 * scale
+                o[3] = a3 * scale
+                o[4] = a4 * scale
+                o[5] = a5 * scale
+                o[6] = a6 * scale
+                o[7] = a7 * scale
+                o[8] = a8 * scale
+                o[9] = a9 * scale
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -154,7 +169,20 @@ def _check(patch: np.ndarray, ndim: int, cell: int, what: str) -> np.ndarray:
 def colornames(patch_bgr: np.ndarray, cell: int) -> np.ndarray:
     """ColorNames of an HxWx3 BGR uint8 patch: (H//cell, W//cell, 10) float32."""
     patch = _check(patch_bgr, 3, cell, "colornames")
-    return _colornames_cells(patch, int(cell), CN_TABLE)
+    cell = int(cell)
+    out = np.empty((patch.shape[0] // cell, patch.shape[1] // cell, 10), np.float32)
+    _colornames_cells(patch, cell, CN_TABLE, out, NO_WINDOW, False)
+    return out
+
+
+def colornames_windowed(patch_bgr: np.ndarray, cell: int, window: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """colornames(patch_bgr, cell).transpose(2, 0, 1) * window written into `out` (10, hb, wb)
+    float32, the same bytes without the interleaved intermediate."""
+    patch = _check(patch_bgr, 3, cell, "colornames")
+    cell = int(cell)
+    check_planes(out, 10, patch.shape[0] // cell, patch.shape[1] // cell, window)
+    _colornames_cells(patch, cell, CN_TABLE, out, window, True)
+    return out
 
 
 def intensity_channels(patch_gray: np.ndarray, cell: int) -> np.ndarray:

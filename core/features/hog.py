@@ -226,10 +226,12 @@ def _block_corner_norms(energy, eps):
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def _fhog_channels(hist, cell):
-    """Block-normalised, clipped fHOG channels (hb, wb, 31) from the (hb, 18, wb) histograms
-    (steps 2-4). Each row of cells is computed channel-plane by channel-plane (contiguous, so it
-    vectorises) and interleaved into the output at the end."""
+def _fhog_channels(hist, cell, out, window, channel_first):
+    """Block-normalised, clipped fHOG channels from the (hb, 18, wb) histograms (steps 2-4) into
+    `out`: (hb, wb, 31), or with `channel_first` (31, hb, wb) multiplied by the (hb, wb) `window`
+    (the tracker's cosine window; one float32 product per value, as numpy's). Each row of cells
+    is computed channel-plane by channel-plane (contiguous, so it vectorises), then interleaved
+    into (or, channel-first, written plane by plane to) the output."""
     hb, _, wb = hist.shape
     border_gain = np.float32(8.0 / 7.0)
     col_gain = np.ones(wb, np.float32)
@@ -261,7 +263,6 @@ def _fhog_channels(hist, cell):
     half = np.float32(0.5)
     texture_weight = np.float32(TEXTURE_WEIGHT)
     first_texture = N_SENSITIVE + N_INSENSITIVE
-    out = np.empty((hb, wb, FHOG_CHANNELS), np.float32)
     planes = np.empty((FHOG_CHANNELS, wb), np.float32)  # one row of cells, channel-first
     for y in range(hb):
         # per cell x of this row, the four blocks containing it: down-right, up-right,
@@ -304,17 +305,23 @@ def _fhog_channels(hist, cell):
             plane = planes[k]
             for x in range(wb):
                 plane[x] *= texture_weight
-        out_row = out[y]
-        for x in range(wb):
-            cell_out = out_row[x]
+        if channel_first:
+            window_row = window[y]
             for c in range(FHOG_CHANNELS):
-                cell_out[c] = planes[c, x]
-    return out
+                plane = planes[c]
+                dst = out[c, y]
+                for x in range(wb):
+                    dst[x] = plane[x] * window_row[x]
+        else:
+            out_row = out[y]
+            for x in range(wb):
+                cell_out = out_row[x]
+                for c in range(FHOG_CHANNELS):
+                    cell_out[c] = planes[c, x]
 
 
-def fhog(image: np.ndarray, cell: int) -> np.ndarray:
-    """fHOG of an HxW or HxWx3 image (uint8, or float32 on the 0..255 scale; colour in BGR
-    order, which only decides ties between channels): (H // cell, W // cell, 31) float32."""
+def _histograms(image: np.ndarray, cell: int):
+    """Checked input -> (hist or None when the grid is empty, hb, wb)."""
     img = np.asarray(image)
     if img.ndim == 2:
         img = img[:, :, None]
@@ -327,6 +334,39 @@ def fhog(image: np.ndarray, cell: int) -> np.ndarray:
         raise ValueError(f"cell must be >= 1, got {cell}")
     hb, wb = img.shape[0] // cell, img.shape[1] // cell
     if hb == 0 or wb == 0:
+        return None, hb, wb
+    return _orientation_histograms(np.ascontiguousarray(img), cell), hb, wb
+
+
+NO_WINDOW = np.ones((1, 1), np.float32)  # the window argument when a kernel writes (hb, wb, K)
+
+
+def fhog(image: np.ndarray, cell: int) -> np.ndarray:
+    """fHOG of an HxW or HxWx3 image (uint8, or float32 on the 0..255 scale; colour in BGR
+    order, which only decides ties between channels): (H // cell, W // cell, 31) float32."""
+    hist, hb, wb = _histograms(image, cell)
+    if hist is None:
         return np.zeros((hb, wb, FHOG_CHANNELS), np.float32)
-    hist = _orientation_histograms(np.ascontiguousarray(img), cell)
-    return _fhog_channels(hist, cell)
+    out = np.empty((hb, wb, FHOG_CHANNELS), np.float32)
+    _fhog_channels(hist, int(cell), out, NO_WINDOW, False)
+    return out
+
+
+def fhog_windowed(image: np.ndarray, cell: int, window: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """fhog(image, cell).transpose(2, 0, 1) * window written into `out` (31, hb, wb) float32,
+    the same bytes without the interleaved intermediate. `window` is (hb, wb) float32."""
+    hist, hb, wb = _histograms(image, cell)
+    check_planes(out, FHOG_CHANNELS, hb, wb, window)
+    if hist is None:
+        out[...] = 0.0
+    else:
+        _fhog_channels(hist, int(cell), out, window, True)
+    return out
+
+
+def check_planes(out: np.ndarray, channels: int, hb: int, wb: int, window: np.ndarray) -> None:
+    """Channel-first outputs must be exactly what the kernels write into."""
+    if out.shape != (channels, hb, wb) or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be C-contiguous float32 {(channels, hb, wb)}, got {out.dtype} {out.shape}")
+    if window.shape != (hb, wb) or window.dtype != np.float32:
+        raise ValueError(f"window must be float32 {(hb, wb)}, got {window.dtype} {window.shape}")
