@@ -11,6 +11,13 @@ from api.responses import JSONBody
 router = APIRouter(tags=["operations"])
 
 
+class PrometheusText(Response):
+    """The Prometheus text exposition format; as the response class it also puts this media
+    type (not application/json) into the OpenAPI document."""
+    media_type = "text/plain; version=0.0.4"
+    charset = "utf-8"
+
+
 @router.get("/healthz", summary="Liveness: the event loop runs (never touches the store)")
 async def healthz():
     return JSONBody({"status": "ok"})
@@ -26,7 +33,8 @@ async def readyz(ctx: AppContext = Depends(get_ctx)):
                     headers=None if ready else {"Retry-After": "1"})
 
 
-@router.get("/metrics", summary="Prometheus metrics (text exposition format)")
+@router.get("/metrics", summary="Prometheus metrics (text exposition format)",
+            response_class=PrometheusText)
 async def metrics(ctx: AppContext = Depends(get_ctx)):
     m = ctx.metrics
     m.inflight.set(ctx.pool.inflight)
@@ -34,7 +42,7 @@ async def metrics(ctx: AppContext = Depends(get_ctx)):
     m.pool_restarts.set(ctx.pool.restarts)
     m.pool_affinity_hits.set(ctx.pool.affinity_hits)
     m.ws_connections.set(len(ctx.streams))
-    return Response(m.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+    return PrometheusText(m.render())
 
 
 @router.get("/v1/info", summary="Version, store kind, limits")
