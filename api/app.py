@@ -8,7 +8,6 @@ from pathlib import Path
 
 from fastapi import FastAPI
 from fastapi.responses import FileResponse
-from fastapi.staticfiles import StaticFiles
 
 from api import __version__, routes_ops, routes_sessions, ws
 from api.auth import ApiKeyAuth
@@ -66,11 +65,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(routes_sessions.router)
     app.include_router(ws.router)
 
-    index = STATIC_DIR / "index.html"
-    if index.is_file():
-        @app.get("/", include_in_schema=False)
-        async def demo_page():
-            return FileResponse(index)
-
-        app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    add_demo_page_routes(app)
     return app
+
+
+def add_demo_page_routes(app: FastAPI) -> None:
+    """One GET route per file of the demo page, `/` for index.html.
+
+    Not a StaticFiles mount at `/`: a mount there matches every path, so a wrong method on an
+    API path (TRACE, PATCH /v1/sessions, ...) would reach the mount and get its 405 with a wrong
+    `Allow: GET, HEAD` instead of the router's 405 for that path."""
+    if not (STATIC_DIR / "index.html").is_file():
+        return
+    for file in sorted(p for p in STATIC_DIR.rglob("*") if p.is_file()):
+        relative = file.relative_to(STATIC_DIR).as_posix()
+        for path in (["/", "/index.html"] if relative == "index.html" else [f"/{relative}"]):
+            app.add_api_route(path, _file_endpoint(file), methods=["GET"],
+                              include_in_schema=False)
+
+
+def _file_endpoint(file: Path):
+    async def serve_file():
+        return FileResponse(file)
+    return serve_file

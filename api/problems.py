@@ -8,8 +8,10 @@ import secrets
 import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.routing import iter_route_contexts
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
+from starlette.routing import Match
 
 from service.errors import PROBLEM_CODES, ServiceError
 
@@ -28,8 +30,8 @@ def problem_body(err: ServiceError, instance: str) -> dict:
     return body
 
 
-def problem_response(err: ServiceError, instance: str) -> Response:
-    headers = {}
+def problem_response(err: ServiceError, instance: str, headers: dict | None = None) -> Response:
+    headers = dict(headers or {})
     if err.retry_after_s is not None:
         headers["Retry-After"] = str(max(1, math.ceil(err.retry_after_s)))
     if err.code == "unsupported_media_type":
@@ -43,10 +45,10 @@ def problem_response(err: ServiceError, instance: str) -> Response:
 def install_problem_handlers(app: FastAPI, on_error=None) -> None:
     """Every error leaves as problem+json; `on_error(code)` counts them (metrics)."""
 
-    def respond(err: ServiceError, request: Request) -> Response:
+    def respond(err: ServiceError, request: Request, headers: dict | None = None) -> Response:
         if on_error is not None:
             on_error(err.code)
-        return problem_response(err, request.url.path)
+        return problem_response(err, request.url.path, headers)
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
@@ -66,7 +68,10 @@ def install_problem_handlers(app: FastAPI, on_error=None) -> None:
         if code is None:
             code = "bad_request" if exc.status_code < 500 else "internal"
         detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
-        return respond(ServiceError(code, detail), request)
+        headers = None
+        if exc.status_code == 405:  # RFC 9110: a 405 names the methods the path does allow
+            headers = {"Allow": ", ".join(allowed_methods(request))}
+        return respond(ServiceError(code, detail), request, headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
@@ -76,6 +81,16 @@ def install_problem_handlers(app: FastAPI, on_error=None) -> None:
         if on_error is not None:
             on_error(err.code)
         return problem_response(err, f"{request.url.path}#incident-{incident}")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some HTTP route declares for the request's path (the router's own 405 names
+    only the first route matching the path, and FastAPI makes one route per method)."""
+    methods: set[str] = set()
+    for route in iter_route_contexts(request.app.routes):  # included routers flattened
+        if route.methods and route.matches(request.scope)[0] != Match.NONE:
+            methods |= route.methods
+    return sorted(methods)
 
 
 assert set(_STATUS_CODES.values()) <= set(PROBLEM_CODES)

@@ -61,6 +61,25 @@ def test_not_found(service_url, jpeg_frame):
     assert_problem(httpx.get(f"{service_url}/v2/whatever"), 404, "not_found")
 
 
+@pytest.mark.parametrize("method,path,allow", [
+    ("TRACE", "/v1/sessions", "POST"),
+    ("PATCH", "/v1/sessions", "POST"),
+    ("PATCH", "/v1/sessions/s_any", "DELETE, GET"),
+    ("GET", "/v1/sessions/s_any/frames", "POST"),
+    ("POST", "/v1/sessions/s_any/target", "PUT"),
+    ("PUT", "/healthz", "GET"),
+    ("DELETE", "/metrics", "GET"),
+    ("POST", "/", "GET"),
+])
+def test_method_not_allowed_names_the_allowed_methods(service_url, method, path, allow):
+    """A wrong method on a known path is 405 with every method that path does take in `Allow`
+    (not the demo page's `GET, HEAD`), and an unknown path stays 404 whatever the method."""
+    resp = httpx.request(method, service_url + path, timeout=10)
+    assert_problem(resp, 405, "method_not_allowed")
+    assert resp.headers["allow"] == allow
+    assert_problem(httpx.request(method, f"{service_url}/v2{path}", timeout=10), 404, "not_found")
+
+
 def test_stale_frame_and_frame_size_mismatch(service_url, session, jpeg_sequence):
     assert frame(service_url, session, 5, jpeg_sequence.frames[1]).status_code == 200
     body = assert_problem(frame(service_url, session, 4, jpeg_sequence.frames[2]), 409,

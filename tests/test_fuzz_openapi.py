@@ -16,8 +16,7 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
-from schemathesis.specs.openapi.checks import (content_type_conformance, positive_data_acceptance,
-                                               unsupported_method)
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from api.app import create_app
 from api.settings import Settings
@@ -25,13 +24,10 @@ from test_fuzz_jpeg import BASE
 from test_reliability_helpers import Replica, create_sid
 
 EXAMPLES_PER_OPERATION = 30
-# Known, reported gaps (docs/RELIABILITY.md), excluded so that everything else is checked:
-# - undeclared methods (TRACE, ...) fall through to the demo page's StaticFiles mount at "/",
-#   which answers 405 with `Allow: GET, HEAD`, and the problem handler drops that header;
-# - /metrics serves the Prometheus text format but is documented as application/json;
-# - "schema-valid data must be accepted" cannot hold: OpenAPI cannot say "these bytes are a
-#   JPEG", so schema-valid random bytes are rightly refused with 415/422.
-KNOWN_GAPS = [unsupported_method, content_type_conformance, positive_data_acceptance]
+# Excluded, so that everything else is checked: "schema-valid data must be accepted" cannot
+# hold: OpenAPI cannot say "these bytes are a JPEG", so schema-valid random bytes are rightly
+# refused with 415/422.
+KNOWN_GAPS = [positive_data_acceptance]
 
 
 @pytest.fixture(scope="module")
