@@ -44,7 +44,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                          auth=ApiKeyAuth(settings.api_key_list), metrics=metrics)
         app.state.ctx = ctx
         log.info("tracker service %s: store=%s pool=%d auth=%s", __version__, store.kind,
-                 settings.pool_size, ctx.auth.enabled)
+                 settings.pool_size, ctx.auth.mode)
+        if settings.redis_url and not ctx.auth.enabled:
+            # A shared Redis means several replicas, i.e. a deployment others can reach; auth off
+            # is meant only for the embedded single-machine mode.
+            log.warning("AUTHENTICATION IS OFF with a shared state store (TRACKER_REDIS_URL set, "
+                        "TRACKER_API_KEYS empty): anyone who reaches this port can create, read "
+                        "and delete every session. Set TRACKER_API_KEYS for a shared deployment.")
         try:
             yield
         finally:

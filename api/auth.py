@@ -24,6 +24,11 @@ class ApiKeyAuth:
     def enabled(self) -> bool:
         return bool(self._keys)
 
+    @property
+    def mode(self) -> str:
+        """`api_key` or `off`, as /v1/info and the startup log report it."""
+        return "api_key" if self.enabled else "off"
+
     def _matches(self, candidate: str) -> bool:
         given = candidate.encode()
         found = False

@@ -51,6 +51,7 @@ async def info(ctx: AppContext = Depends(get_ctx)):
     return JSONBody({
         "service": "astabscf-tracking", "version": __version__, "api": "v1",
         "store": ctx.store.kind, "pool_size": s.pool_size, "auth": ctx.auth.enabled,
+        "auth_mode": ctx.auth.mode,
         "limits": s.public_limits(), "ws_modes": ["realtime", "lossless"],
         "ws_ping_interval_s": s.ws_ping_interval_s,
     })

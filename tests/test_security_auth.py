@@ -105,7 +105,24 @@ def test_ops_endpoints_need_no_key(svc):
     """Probes and scrapers carry no key: liveness, readiness, metrics and limits stay open."""
     for path in ("/healthz", "/readyz", "/metrics", "/v1/info", "/openapi.json"):
         assert httpx.get(svc.url + path).status_code == 200, path
-    assert httpx.get(svc.url + "/v1/info").json()["auth"] is True
+    body = httpx.get(svc.url + "/v1/info").json()
+    assert body["auth"] is True and body["auth_mode"] == "api_key"
+    assert AUTH_OFF_WARNING not in svc.log_tail(1_000_000)
+
+
+AUTH_OFF_WARNING = "AUTHENTICATION IS OFF"
+
+
+def test_shared_store_without_keys_warns_loudly(redis_url, prefix):
+    """Auth off is meant for the embedded mode only: a Redis-backed replica without keys still
+    starts (the compose file is what refuses), but says so at startup and in /v1/info."""
+    replica = Replica({"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": prefix})
+    try:
+        body = httpx.get(replica.url + "/v1/info").json()
+        assert body["auth"] is False and body["auth_mode"] == "off"
+        assert f"WARNING api.app: {AUTH_OFF_WARNING}" in replica.log_tail(1_000_000)
+    finally:
+        replica.stop()
 
 
 def test_both_header_forms_work(svc, sid_a, jpeg_sequence):
