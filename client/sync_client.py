@@ -5,35 +5,22 @@ from typing import Any
 
 import httpx
 
-from ._common import SessionBook, auth_headers, check_response, read_created, session_form
-from .errors import SESSION_LOST_CODES, TrackerAPIError, TransportError
+from .errors import TrackerAPIError, TransportError
 from .images import ImageLike, to_jpeg
 from .models import Box, FrameResult
+from .rest import Request, RestClientBase
 
 
-class TrackerClient:
-    """REST client: `create_session`, then `track(frame)` per frame (the client numbers frames).
+class TrackerClient(RestClientBase):
+    __doc__ = RestClientBase.__doc__
+    http_client_class = httpx.Client
 
-    If the server answers 404/410 for the session (it expired, or the store lost it), `track`
-    re-creates the session from the last box on the current frame and returns that result with
-    `recreated=True`; turn this off with `auto_recreate=False`.
-    """
-
-    def __init__(self, base_url: str, api_key: str | None = None, *, timeout: float = 30.0,
-                 auto_recreate: bool = True):
-        self.base_url = base_url.rstrip("/")
-        self.api_key = api_key
-        self.auto_recreate = auto_recreate
-        self.session = SessionBook()
-        self._http = httpx.Client(base_url=self.base_url, headers=auth_headers(api_key), timeout=timeout)
-
-    # -- plumbing -------------------------------------------------------------------------
-    def _request(self, method: str, path: str, **kwargs) -> Any:
+    def _send(self, request: Request) -> Any:
         try:
-            response = self._http.request(method, path, **kwargs)
+            response = self._http.request(request.method, request.path, **request.options)
         except httpx.HTTPError as exc:
-            raise TransportError(f"{method} {path}: {exc}") from exc
-        return check_response(response)
+            raise self._transport_error(request, exc) from exc
+        return self._check(response)
 
     def close(self) -> None:
         self._http.close()
@@ -44,61 +31,44 @@ class TrackerClient:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    @property
-    def session_id(self) -> str | None:
-        return self.session.session_id
-
     # -- sessions -------------------------------------------------------------------------
     def create_session(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
         return self._create(image, box, config, recreated=False)
 
     def _create(self, image, box, config, recreated: bool) -> FrameResult:
-        files, data = session_form(image, box, config)
-        body = self._request("POST", "/v1/sessions", files=files, data=data)
-        return read_created(self.session, body, config, recreated)
+        body = self._send(self._create_request(image, box, config))
+        return self._read_created(body, config, recreated)
 
     def track(self, frame: ImageLike) -> FrameResult:
-        session_id = self.session.require_session()
+        self.session.require_session()  # before encoding: a missing session is the error to report
         jpeg = to_jpeg(frame)
-        seq = self.session.next_seq()
         try:
-            body = self._request("POST", f"/v1/sessions/{session_id}/frames", params={"seq": seq},
-                                 content=jpeg, headers={"Content-Type": "image/jpeg"})
+            body = self._send(self._frame_request(jpeg))
         except TrackerAPIError as exc:
-            if not (self.auto_recreate and exc.code in SESSION_LOST_CODES and self.session.last_box):
+            if not self._should_recreate(exc):
                 raise
-            self.session.recreations += 1
             return self._create(jpeg, self.session.last_box, self.session.config, recreated=True)
-        result = FrameResult.from_json(body)
-        self.session.remember(result)
-        return result
+        return self._read_result(body)
 
     def reinit(self, image: ImageLike, box: Box) -> FrameResult:
-        session_id = self.session.require_session()
-        files, data = session_form(image, box, None)
-        body = self._request("PUT", f"/v1/sessions/{session_id}/target",
-                             params={"seq": self.session.next_seq()}, files=files, data=data)
-        result = FrameResult.from_json(body)
-        self.session.remember(result)
-        return result
+        return self._read_result(self._send(self._reinit_request(image, box)))
 
     def info(self) -> dict[str, Any]:
         """GET /v1/sessions/{id}: config, frame size, last seq and result, counters."""
-        return self._request("GET", f"/v1/sessions/{self.session.require_session()}")
+        return self._send(self._session_request("GET"))
 
     def delete(self) -> None:
-        session_id = self.session.require_session()
-        self._request("DELETE", f"/v1/sessions/{session_id}")
-        self.session = SessionBook()
+        self._send(self._session_request("DELETE"))
+        self._forget_session()
 
     # -- service --------------------------------------------------------------------------
     def server_info(self) -> dict[str, Any]:
         """GET /v1/info: version and limits (max_image_bytes, max_pixels, …)."""
-        return self._request("GET", "/v1/info")
+        return self._send(Request("GET", "/v1/info", {}))
 
     def healthy(self) -> bool:
         try:
-            self._request("GET", "/healthz")
+            self._send(Request("GET", "/healthz", {}))
         except (TransportError, TrackerAPIError):
             return False
         return True
