@@ -1,7 +1,8 @@
 """Shared fixtures: a real Redis, real service processes on free ports, real JPEG frames.
 
 - `redis_url` / `redis_prefix`: the Redis on 127.0.0.1:6379 (TRACKER_TEST_REDIS_URL overrides);
-  every test gets its own key prefix, and its keys are deleted afterwards.
+  every test gets its own key prefix, and its keys are deleted afterwards
+  (`module_redis_prefix`: one per module, for replicas a whole module shares).
 - `service_factory`: starts `python -m api` as a real uvicorn process on a free port with the given
   TRACKER_* settings, waits for /readyz and returns its base URL; the processes stop at module end.
 - `service_url`: one such process with the embedded memory store, shared by a module.
@@ -55,17 +56,29 @@ def redis_url() -> str:
     return url
 
 
-@pytest.fixture
-def redis_prefix(redis_url):
-    """A key prefix private to this test; all its keys are removed afterwards."""
+def _private_prefix(redis_url: str, tag: str):
+    """Yield a fresh key prefix, then delete every key under it."""
     import redis
-    prefix = f"test-{secrets.token_hex(4)}"
+    prefix = f"{tag}-{secrets.token_hex(4)}"
     yield prefix
     client = redis.Redis.from_url(redis_url)
     keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
     if keys:
         client.delete(*keys)
     client.close()
+
+
+@pytest.fixture
+def redis_prefix(redis_url):
+    """A key prefix private to this test; all its keys are removed afterwards."""
+    yield from _private_prefix(redis_url, "test")
+
+
+@pytest.fixture(scope="module")
+def module_redis_prefix(redis_url, request):
+    """A key prefix shared by one module's replicas (named after the module); its keys are
+    removed when the module is done."""
+    yield from _private_prefix(redis_url, "test-" + request.module.__name__.removeprefix("test_"))
 
 
 # ---------------------------------------------------------------- service processes

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import secrets
 import threading
 
 import cv2
@@ -26,19 +25,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def shared_prefix(redis_url):
-    prefix = f"test-{secrets.token_hex(4)}"
-    yield prefix
-    client = redis.Redis.from_url(redis_url)
-    keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
-    if keys:
-        client.delete(*keys)
-    client.close()
-
-
-@pytest.fixture(scope="module")
-def replicas(service_factory, redis_url, shared_prefix):
-    env = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": shared_prefix}
+def replicas(service_factory, redis_url, module_redis_prefix):
+    env = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": module_redis_prefix}
     return service_factory(env).url, service_factory(env).url
 
 
@@ -64,15 +52,15 @@ def library_boxes(frames, box, config=None):
         [tracker.update(img).to_dict()["box"] for img in decoded[1:]]
 
 
-def test_redis_store_is_used(replicas, redis_url, shared_prefix, jpeg_sequence):
+def test_redis_store_is_used(replicas, redis_url, module_redis_prefix, jpeg_sequence):
     a, _ = replicas
     assert httpx.get(f"{a}/v1/info").json()["store"] == "redis"
     sid = create(a, jpeg_sequence.frames[0], jpeg_sequence.first_box,
                  {"preset": "baseline"})["session_id"]
     client = redis.Redis.from_url(redis_url)
-    stored = client.hmget(f"{shared_prefix}:{{{sid}}}:s", "ver", "seq")
+    stored = client.hmget(f"{module_redis_prefix}:{{{sid}}}:s", "ver", "seq")
     assert stored == [b"1", b"0"]
-    assert 0 < client.pttl(f"{shared_prefix}:{{{sid}}}:s") <= 300_000  # sliding TTL is set
+    assert 0 < client.pttl(f"{module_redis_prefix}:{{{sid}}}:s") <= 300_000  # sliding TTL is set
     client.close()
 
 

@@ -7,7 +7,6 @@ prefix private to this module. The Redis-restart test runs its own redis-server 
 """
 from __future__ import annotations
 
-import secrets
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -26,20 +25,8 @@ TTL_S = 4
 
 
 @pytest.fixture(scope="module")
-def prefix(redis_url):
-    import redis
-    p = f"test-rel-{secrets.token_hex(4)}"
-    yield p
-    client = redis.Redis.from_url(redis_url)
-    keys = list(client.scan_iter(match=f"{p}:*", count=500))
-    if keys:
-        client.delete(*keys)
-    client.close()
-
-
-@pytest.fixture(scope="module")
-def replicas(redis_url, prefix):
-    common = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": prefix,
+def replicas(redis_url, module_redis_prefix):
+    common = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": module_redis_prefix,
               "TRACKER_LEASE_MS": LEASE_MS, "TRACKER_LEASE_WAIT_MS": 300,
               "TRACKER_SESSION_TTL_S": TTL_S, "TRACKER_TOMBSTONE_GRACE_S": 600}
     with ThreadPoolExecutor(2) as ex:  # start both at once: half the wait

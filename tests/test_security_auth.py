@@ -31,20 +31,9 @@ B = {"Authorization": f"Bearer {KEY_B}"}
 
 
 @pytest.fixture(scope="module")
-def prefix(redis_url):
-    import redis
-    p = f"test-sec-{secrets.token_hex(4)}"
-    yield p
-    client = redis.Redis.from_url(redis_url)
-    keys = list(client.scan_iter(match=f"{p}:*", count=500))
-    if keys:
-        client.delete(*keys)
-    client.close()
-
-
-@pytest.fixture(scope="module")
-def svc(redis_url, prefix):
-    replica = Replica({"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": prefix,
+def svc(redis_url, module_redis_prefix):
+    replica = Replica({"TRACKER_REDIS_URL": redis_url,
+                       "TRACKER_REDIS_PREFIX": module_redis_prefix,
                        "TRACKER_API_KEYS": f"{KEY_A}, {KEY_B}"})
     yield replica
     replica.stop()
@@ -113,10 +102,10 @@ def test_ops_endpoints_need_no_key(svc):
 AUTH_OFF_WARNING = "AUTHENTICATION IS OFF"
 
 
-def test_shared_store_without_keys_warns_loudly(redis_url, prefix):
+def test_shared_store_without_keys_warns_loudly(redis_url, module_redis_prefix):
     """Auth off is meant for the embedded mode only: a Redis-backed replica without keys still
     starts (the compose file is what refuses), but says so at startup and in /v1/info."""
-    replica = Replica({"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": prefix})
+    replica = Replica({"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": module_redis_prefix})
     try:
         body = httpx.get(replica.url + "/v1/info").json()
         assert body["auth"] is False and body["auth_mode"] == "off"
@@ -152,7 +141,8 @@ def test_sessions_of_each_key_are_separate(svc, jpeg_sequence):
     assert_problem(frame(svc.url, sid_b, 2, seq.frames[2], headers=A), 403, "forbidden")
 
 
-def test_keys_are_not_stored_or_logged_in_clear(svc, sid_a, redis_url, prefix, jpeg_sequence):
+def test_keys_are_not_stored_or_logged_in_clear(svc, sid_a, redis_url, module_redis_prefix,
+                                                jpeg_sequence):
     import redis
     frame(svc.url, sid_a, 1, jpeg_sequence.frames[1], headers=A)
     with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream"),
@@ -163,7 +153,8 @@ def test_keys_are_not_stored_or_logged_in_clear(svc, sid_a, redis_url, prefix, j
         dump = b"".join(
             b"".join(f"{k}={v}".encode() for k, v in client.hgetall(key).items())
             if client.type(key) == b"hash" else (client.get(key) or b"")
-            for key in client.scan_iter(match=f"{prefix}:*") if client.type(key) != b"zset")
+            for key in client.scan_iter(match=f"{module_redis_prefix}:*")
+            if client.type(key) != b"zset")
     finally:
         client.close()
     assert dump and KEY_A.encode() not in dump and KEY_B.encode() not in dump
