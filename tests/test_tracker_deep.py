@@ -167,3 +167,13 @@ def test_service_step_reports_a_missing_model_as_invalid_config(clip, tmp_path, 
     result = step(None, jpeg.tobytes(), {"op": "init", "box": list(boxes[0]), "config": {"preset": "full-deep"}})
     error = result[1]["error"]
     assert error["code"] == "invalid_config" and "make models" in error["detail"]
+
+
+def test_full_deep_on_a_grey_clip():
+    # grey frames reach the backbone replicated to three channels; HxW frames are accepted
+    frames, boxes = _clip(n_frames=15, seed=3, grey=True)
+    tracker = _tracker(preset="full-deep")
+    tracker.init(frames[0][:, :, 0], boxes[0])
+    for frame, truth in zip(frames[1:], boxes[1:]):
+        r = tracker.update(frame)
+    assert _iou(r.box, truth) > 0.5
