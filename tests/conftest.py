@@ -151,6 +151,16 @@ def service_factory():
 
 
 @pytest.fixture(scope="module")
+def memory_replica():
+    """One `Replica` (own process group, see test_reliability_helpers) with the embedded memory
+    store, shared by a module."""
+    from test_reliability_helpers import Replica  # imported late: that module imports this one
+    replica = Replica({"TRACKER_REDIS_URL": ""})
+    yield replica
+    replica.stop()
+
+
+@pytest.fixture(scope="module")
 def service_url(service_factory) -> str:
     """A service with the embedded memory store and default limits."""
     return service_factory({"TRACKER_REDIS_URL": ""}).url

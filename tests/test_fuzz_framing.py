@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 from websockets.sync.client import connect
 
 from service.framing import MAX_HEADER_BYTES, FramingError, decode_message, encode_message
-from test_fuzz_jpeg import BASE, mutated_jpegs
-from test_reliability_helpers import Replica, create_sid, info
+from test_fuzz_jpeg import BASE, base_session, mutated_jpegs
+from test_reliability_helpers import info
 
 json_scalars = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**63 - 1),
                          st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=30))
@@ -70,16 +70,9 @@ def test_decode_accepts_or_raises_framing_error(message):
 # ---------------------------------------------------------------- a live stream
 
 @pytest.fixture(scope="module")
-def svc():
-    replica = Replica({"TRACKER_REDIS_URL": ""})
-    yield replica
-    replica.stop()
-
-
-@pytest.fixture(scope="module")
-def stream(svc):
-    sid = create_sid(svc.url, BASE, (40.0, 30.0, 40.0, 40.0))
-    with connect(f"{svc.ws_url}/v1/sessions/{sid}/stream?mode=lossless",
+def stream(memory_replica):
+    sid = base_session(memory_replica.url)
+    with connect(f"{memory_replica.ws_url}/v1/sessions/{sid}/stream?mode=lossless",
                  max_size=None) as ws:
         hello = json.loads(ws.recv(timeout=10))
         assert hello["type"] == "hello"
@@ -106,7 +99,7 @@ ws_messages = st.one_of(
 @settings(max_examples=80, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(kind_message=ws_messages)
-def test_live_stream_answers_every_message_and_survives(svc, stream, kind_message):
+def test_live_stream_answers_every_message_and_survives(memory_replica, stream, kind_message):
     kind, message = kind_message
     if kind == "text":
         try:
@@ -125,16 +118,16 @@ def test_live_stream_answers_every_message_and_survives(svc, stream, kind_messag
         assert reply["seq"] == stream["seq"], reply  # the last seq again: a stored replay
     else:
         assert reply["code"] in WS_CODES, reply
-    body = info(svc.url, stream["sid"]).json()
+    body = info(memory_replica.url, stream["sid"]).json()
     assert body["version"] == 1 + stream["results"], (body, reply)
 
 
-def test_service_fine_after_fuzzing(svc, stream):
+def test_service_fine_after_fuzzing(memory_replica, stream):
     ws = stream["ws"]
     ws.send(encode_message({"type": "frame", "seq": stream["seq"] + 1}, BASE))
     reply = json.loads(ws.recv(timeout=30))
     assert reply["type"] == "result", reply
-    m = svc.metrics()
+    m = memory_replica.metrics()
     assert m.get('tracker_errors_total{code="internal"}', 0) == 0
     assert m["tracker_ws_connections"] == 1
-    assert "Traceback" not in svc.log_tail(200_000)
+    assert "Traceback" not in memory_replica.log_tail(200_000)

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from service.errors import ServiceError
 from service.jpeg import check_jpeg
 from service.step import step
-from test_reliability_helpers import FAST_CONFIG, Replica, create_sid, frame, info
+from test_reliability_helpers import FAST_CONFIG, create_sid, frame, info
 
 CHECK_CODES = {"payload_too_large", "unsupported_media_type", "invalid_image", "image_too_large"}
 STEP_CODES = {"invalid_image", "image_too_large", "invalid_box", "frame_size_mismatch"}
@@ -39,6 +39,12 @@ def _base_jpeg() -> bytes:
 
 
 BASE = _base_jpeg()
+BASE_BOX = (40.0, 30.0, 40.0, 40.0)  # the green square drawn into BASE
+
+
+def base_session(url: str) -> str:
+    """A new session on BASE, targeting its square (the fuzz suites' live session)."""
+    return create_sid(url, BASE, BASE_BOX)
 
 
 def _sof_offset(data: bytes) -> int:
@@ -118,7 +124,7 @@ def test_worker_step_never_raises(data):
         check_jpeg(data, max_bytes=1 << 20, max_pixels=MAX_PIXELS)
     except ServiceError:
         assume(False)
-    state, out = step(None, data, {"op": "init", "box": [40.0, 30.0, 40.0, 40.0],
+    state, out = step(None, data, {"op": "init", "box": list(BASE_BOX),
                                    "config": FAST_CONFIG})
     if "error" in out:
         assert out["error"]["code"] in STEP_CODES, out
@@ -130,30 +136,23 @@ def test_worker_step_never_raises(data):
 # ---------------------------------------------------------------- over a real socket
 
 @pytest.fixture(scope="module")
-def svc():
-    replica = Replica({"TRACKER_REDIS_URL": ""})
-    yield replica
-    replica.stop()
-
-
-@pytest.fixture(scope="module")
-def live(svc):
+def live(memory_replica):
     """One session on 128x96 frames; the test keeps the expected version and seq."""
-    sid = create_sid(svc.url, BASE, (40.0, 30.0, 40.0, 40.0))
+    sid = base_session(memory_replica.url)
     return {"sid": sid, "version": 1, "seq": 0}
 
 
 @settings(max_examples=80, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=any_bytes)
-def test_live_session_mutated_jpegs(svc, live, data):
+def test_live_session_mutated_jpegs(memory_replica, live, data):
     next_seq = live["seq"] + 1
-    r = frame(svc.url, live["sid"], next_seq, data)
+    r = frame(memory_replica.url, live["sid"], next_seq, data)
     assert r.status_code < 500, r.text
     if r.status_code == 200:
         live["version"] += 1
         live["seq"] = next_seq
     else:
         assert r.json()["code"] in CHECK_CODES | STEP_CODES, r.text
-    body = info(svc.url, live["sid"]).json()
+    body = info(memory_replica.url, live["sid"]).json()
     assert (body["version"], body["last_seq"]) == (live["version"], live["seq"])

@@ -20,8 +20,8 @@ from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from api.app import create_app
 from api.settings import Settings
-from test_fuzz_jpeg import BASE
-from test_reliability_helpers import Replica, create_sid
+from test_fuzz_jpeg import base_session
+from test_reliability_helpers import Replica
 
 EXAMPLES_PER_OPERATION = 30
 # Excluded, so that everything else is checked: "schema-valid data must be accepted" cannot
@@ -41,7 +41,7 @@ def svc():
 @pytest.fixture(scope="module")
 def live(svc):
     """A real session (128x96 frames) that generated requests are aimed at half the time."""
-    return {"sid": create_sid(svc.url, BASE, (40.0, 30.0, 40.0, 40.0))}
+    return {"sid": base_session(svc.url)}
 
 
 def _snapshot(svc, sid):
@@ -76,7 +76,7 @@ def test_generated_requests(case, svc, live):
     if response.status_code >= 400:
         assert after == before, (case.method, case.path, response.status_code, before, after)
     elif aimed and case.method.upper() == "DELETE":
-        live["sid"] = create_sid(svc.url, BASE, (40.0, 30.0, 40.0, 40.0))
+        live["sid"] = base_session(svc.url)
 
 
 def test_service_healthy_after_fuzzing(svc):
