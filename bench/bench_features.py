@@ -3,7 +3,9 @@
 Prints, per feature function on real 200x200 patches cut around the ground-truth target of a
 shared sequence: the median and 90th percentile wall-clock milliseconds, the median thread-CPU
 milliseconds, and the fastest call (on a loaded shared machine the closest to the uncontended
-cost); plus one tracker frame's worth of extraction (5 scales of sample_patch + HOG + CN).
+cost); plus one tracker frame's worth of extraction (5 scales of patch + HOG + CN, windowed,
+channel-first), done as core/tracker.py does it ("per window") and with sample_patches +
+extract_hc_windowed ("batched", the same arrays).
 The "large" rows use a second sequence with a big target (default bag: a 146x132 box whose
 5x search window, ~695 pixels, reaches far past its 480x360 frames), window sized as the tracker
 sizes it (search_area_scale * sqrt(w * h)), each call on the next frame as in tracking.
@@ -90,23 +92,37 @@ def main() -> int:
     cell = args.cell
     scales = [1.01 ** k for k in (-2, -1, 0, 1, 2)]
 
-    def one_frame(arg):  # what the tracker does per frame with HOG+CN at 5 scales
-        im, c = arg
-        for s in scales:
-            side = round(240 * s)
-            extract_hc(sample_patch(im, c, (side, side), (PATCH, PATCH)), cell, ("hog", "cn"))
-
     big_images, big_centres = load_patches(args.large_sequence, args.frames)
     big = list(zip(big_images, big_centres))
     x, y, w, h = np.loadtxt(DATA_DIR / "sequences" / args.large_sequence / "groundtruth_rect.txt",
                             delimiter=",")[0]
     big_side = round(SEARCH_AREA_SCALE * float(np.sqrt(w * h)))
+    grid = PATCH // cell
+    window = np.outer(np.hanning(grid), np.hanning(grid)).astype(np.float32)
+    planes = np.empty((41, grid, grid), np.float32)
+    per_frame = np.empty((len(scales), 41, grid, grid), np.float32)
 
-    def one_frame_large(arg):
-        im, c = arg
-        for s in scales:
-            side = round(big_side * s)
-            extract_hc(sample_patch(im, c, (side, side), (PATCH, PATCH)), cell, ("hog", "cn"))
+    def windowed_by_hand(p):  # what core/tracker.py does per scale with extract_hc
+        np.multiply(extract_hc(p, cell, ("hog", "cn")).transpose(2, 0, 1), window, out=planes)
+
+    def frame_per_window(side):
+        """One tracker frame as core/tracker.py extracts it: per scale sample_patch, extract_hc,
+        then the channel-first windowing."""
+        def run(arg):
+            im, c = arg
+            for i, s in enumerate(scales):
+                patch = sample_patch(im, c, (round(side * s),) * 2, (PATCH, PATCH))
+                np.multiply(extract_hc(patch, cell, ("hog", "cn")).transpose(2, 0, 1), window, out=per_frame[i])
+        return run
+
+    def frame_batched(side):
+        """The same arrays with sample_patches and extract_hc_windowed."""
+        def run(arg):
+            im, c = arg
+            patches = sample_patches(im, c, [(round(side * s),) * 2 for s in scales], (PATCH, PATCH))
+            for i, patch in enumerate(patches):
+                extract_hc_windowed(patch, cell, ("hog", "cn"), window, per_frame[i])
+        return run
 
     def scales_large_one_call(arg):  # sample_patches: the 5 windows from one read of the frame
         im, c = arg
@@ -116,13 +132,6 @@ def main() -> int:
         im, c = arg
         for s in scales:
             sample_patch(im, c, (round(big_side * s),) * 2, (PATCH, PATCH))
-
-    grid = PATCH // cell
-    window = np.outer(np.hanning(grid), np.hanning(grid)).astype(np.float32)
-    planes = np.empty((41, grid, grid), np.float32)
-
-    def windowed_by_hand(p):  # what core/tracker.py does per scale with extract_hc
-        np.multiply(extract_hc(p, cell, ("hog", "cn")).transpose(2, 0, 1), window, out=planes)
 
     cases = [
         ("sample_patch shrink", lambda a: sample_patch(a[0], a[1], (240, 240), (PATCH, PATCH)), shrink),
@@ -136,11 +145,13 @@ def main() -> int:
         ("  + transpose * window", windowed_by_hand, colour),
         ("extract_hc_windowed hog+cn", lambda p: extract_hc_windowed(p, cell, ("hog", "cn"), window, planes), colour),
         ("is_grey_frame", is_grey_frame, images),
-        ("frame: 5 scales hog+cn", one_frame, shrink),
+        ("frame: 5 scales, per window", frame_per_window(240), shrink),
+        ("frame: 5 scales, batched", frame_batched(240), shrink),
         (f"sample_patch large {big_side}", lambda a: sample_patch(a[0], a[1], (big_side, big_side), (PATCH, PATCH)), big),
         ("5 x sample_patch large", scales_large_per_window, big),
         ("sample_patches large x5", scales_large_one_call, big),
-        ("frame large: 5 scales", one_frame_large, big),
+        ("frame large: per window", frame_per_window(big_side), big),
+        ("frame large: batched", frame_batched(big_side), big),
     ]
     fh, fw = images[0].shape[:2]
     bh, bw = big_images[0].shape[:2]
