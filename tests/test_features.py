@@ -537,8 +537,9 @@ def test_extract_hc_windowed_rejects_mismatched_arrays(rng):
     window = np.ones((10, 10), np.float32)
     good = np.empty((41, 10, 10), np.float32)
     extract_hc_windowed(patch, 4, ("hog", "cn"), window, good)
+    strided = np.empty((10, 10, 41), np.float32).transpose(2, 0, 1)
     for out, win in [(np.empty((41, 10, 9), np.float32), window), (np.empty((40, 10, 10), np.float32), window),
-                     (np.empty((41, 10, 10), np.float64), window), (np.empty((10, 10, 41), np.float32).transpose(2, 0, 1), window),
+                     (np.empty((41, 10, 10), np.float64), window), (strided, window),
                      (good, np.ones((10, 10), np.float64)), (good, np.ones((9, 10), np.float32))]:
         with pytest.raises(ValueError):
             extract_hc_windowed(patch, 4, ("hog", "cn"), win, out)

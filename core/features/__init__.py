@@ -18,8 +18,9 @@ from .patch import sample_patch, sample_patches
 
 HC_CHANNELS = {"hog": 31, "cn": 10, "gray": 1, "ic": 5}
 
-__all__ = ["HC_CHANNELS", "colornames", "extract_hc", "extract_hc_windowed", "fhog", "gray_cells", "hc_channel_count",
-           "intensity_channels", "is_grey_frame", "sample_patch", "sample_patches", "to_gray", "warmup"]
+__all__ = ["HC_CHANNELS", "colornames", "extract_hc", "extract_hc_windowed", "fhog", "gray_cells",
+           "hc_channel_count", "intensity_channels", "is_grey_frame", "sample_patch", "sample_patches",
+           "to_gray", "warmup"]
 
 
 def hc_channel_count(kinds: Iterable[str]) -> int:
