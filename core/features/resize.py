@@ -8,6 +8,11 @@ weights from the same table (`computeResizeAreaTab`), the same summation order, 
 even - so the results are identical byte for byte (tests/test_features.py checks this). The
 horizontal pass runs on the transposed image so that it, too, combines whole contiguous rows.
 Integer factors and enlarging keep OpenCV's own code paths.
+
+resize_area_windows resamples windows with replicated borders (the tracker's search windows,
+which for large targets reach far past the frame) straight from the frame: only the part of
+the frame they overlap is transposed, once for all the windows, and rows or columns past the
+edge are read as repeated indices, so no bordered copy of the window is ever built.
 """
 from __future__ import annotations
 
