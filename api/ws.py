@@ -96,6 +96,11 @@ def _json(msg: dict) -> str:
     return orjson.dumps(msg).decode()
 
 
+def error_message(code: str, detail: str, seq: int | None = None) -> dict:
+    """The `{"type": "error"}` message of docs/api.md (`seq`: the frame it is about, if any)."""
+    return {"type": "error", "code": code, "detail": detail, "seq": seq}
+
+
 class StreamConnection:
     def __init__(self, ctx: AppContext, ws: WebSocket, sid: str, mode: str, owner: str | None):
         self.ctx, self.ws, self.sid, self.mode, self.owner = ctx, ws, sid, mode, owner
@@ -151,28 +156,27 @@ class StreamConnection:
                     msg = None
                 if isinstance(msg, dict) and msg.get("type") == "close":
                     return "close"
-                await self.emit({"type": "error", "code": "bad_request", "seq": None,
-                                 "detail": "text messages: only {\"type\": \"close\"}; frames are "
-                                           "binary [u32 len][JSON header][JPEG]"})
+                await self.emit(error_message(
+                    "bad_request", "text messages: only {\"type\": \"close\"}; frames are "
+                                   "binary [u32 len][JSON header][JPEG]"))
 
     async def _parse_binary(self, data: bytes) -> FrameItem | None:
         received = time.perf_counter()
         try:
             header, jpeg = decode_message(data)
         except FramingError as exc:
-            await self.emit({"type": "error", "code": "bad_request", "detail": str(exc),
-                             "seq": None})
+            await self.emit(error_message("bad_request", str(exc)))
             return None
         kind, seq = header.get("type"), header.get("seq")
         valid_seq = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= MAX_SEQ
         echo = seq if valid_seq else None  # never echo arbitrary client JSON back
         if kind not in ("frame", "reinit"):
-            await self.emit({"type": "error", "code": "bad_request", "seq": echo,
-                             "detail": f"header type must be frame or reinit, got {kind!r:.80}"})
+            await self.emit(error_message(
+                "bad_request", f"header type must be frame or reinit, got {kind!r:.80}", echo))
             return None
         if not valid_seq:
-            await self.emit({"type": "error", "code": "bad_request", "seq": None,
-                             "detail": "header needs an integer seq in [0, 2**53 - 1]"})
+            await self.emit(error_message("bad_request",
+                                          "header needs an integer seq in [0, 2**53 - 1]"))
             return None
         return FrameItem(kind, seq, jpeg, header.get("box"), received)
 
@@ -200,16 +204,14 @@ class StreamConnection:
                 self.dropped_pending += dropped
                 m.errors.labels(err.code).inc()
                 if err.code in FATAL_CLOSE_CODES:
-                    await self.emit({"type": "error", "code": err.code, "detail": err.detail,
-                                     "seq": item.seq})
+                    await self.emit(error_message(err.code, err.detail, item.seq))
                     return FATAL_CLOSE_CODES[err.code], err.code
                 if not lossless and err.code in ("overloaded", "session_busy"):
                     self.dropped_pending += 1
                     m.frames_dropped.labels(err.code).inc()
                     self.emit_if_room({"type": "dropped", "seq": item.seq, "reason": err.code})
                     continue
-                await self.emit({"type": "error", "code": err.code, "detail": err.detail,
-                                 "seq": item.seq})
+                await self.emit(error_message(err.code, err.detail, item.seq))
                 continue
             if not replayed:
                 m.observe_result(result, "ws")
@@ -348,8 +350,7 @@ async def _authenticate_by_message(ws: WebSocket, ctx: AppContext) -> tuple[bool
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
         with contextlib.suppress(Exception):
-            await ws.send_text(_json({"type": "error", "code": err.code, "detail": err.detail,
-                                      "seq": None}))
+            await ws.send_text(_json(error_message(err.code, err.detail)))
         await safe_close(ws, CLOSE_POLICY, err.code)
         return False, None
 
@@ -402,23 +403,32 @@ async def _serve(ctx: AppContext, conn: StreamConnection) -> None:
         ctx.metrics.ws_connections.set(len(ctx.streams))
 
 
-@router.websocket("/v1/sessions/{session_id}/stream")
-async def session_stream(ws: WebSocket, session_id: str):
+async def _open(ws: WebSocket) -> tuple[AppContext, str | None, str] | None:
+    """Authenticate, accept and read `mode` for either stream endpoint: (ctx, owner, mode), or
+    None when the connection was refused or closed (bad mode: error message, then 1008)."""
     ctx = _ctx(ws)
     ok, owner = await _authenticate(ws, ctx)
     if not ok:
-        return
+        return None
     await _accept(ws)
     mode = _mode(ws)
     if mode is None:
-        await ws.send_text(_json({"type": "error", "code": "bad_request", "seq": None,
-                                  "detail": "mode must be realtime or lossless"}))
-        return await safe_close(ws, CLOSE_POLICY, "bad mode")
+        await ws.send_text(_json(error_message("bad_request", "mode must be realtime or lossless")))
+        await safe_close(ws, CLOSE_POLICY, "bad mode")
+        return None
+    return ctx, owner, mode
+
+
+@router.websocket("/v1/sessions/{session_id}/stream")
+async def session_stream(ws: WebSocket, session_id: str):
+    opened = await _open(ws)
+    if opened is None:
+        return
+    ctx, owner, mode = opened
     try:
         rec = await ctx.manager.record(session_id, owner=owner)
     except ServiceError as err:
-        await ws.send_text(_json({"type": "error", "code": err.code, "detail": err.detail,
-                                  "seq": None}))
+        await ws.send_text(_json(error_message(err.code, err.detail)))
         return await safe_close(ws, FATAL_CLOSE_CODES.get(err.code, CLOSE_TRY_AGAIN), err.code)
     conn = StreamConnection(ctx, ws, session_id, mode, owner)
     await conn.emit(_hello(ctx, session_id, mode, rec.seq, rec.meta["frame_size"]))
@@ -428,14 +438,10 @@ async def session_stream(ws: WebSocket, session_id: str):
 @router.websocket("/v1/stream")
 async def inband_stream(ws: WebSocket):
     """The first client message must be a binary `init` (header + JPEG); it creates the session."""
-    ctx = _ctx(ws)
-    ok, owner = await _authenticate(ws, ctx)
-    if not ok:
+    opened = await _open(ws)
+    if opened is None:
         return
-    await _accept(ws)
-    mode = _mode(ws)
-    if mode is None:
-        return await safe_close(ws, CLOSE_POLICY, "bad mode")
+    ctx, owner, mode = opened
     try:
         message = await asyncio.wait_for(ws.receive(), ctx.settings.ws_init_timeout_s)
     except asyncio.TimeoutError:
@@ -458,8 +464,7 @@ async def inband_stream(ws: WebSocket):
                                                owner=owner)
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
-        await ws.send_text(_json({"type": "error", "code": err.code, "detail": err.detail,
-                                  "seq": 0}))
+        await ws.send_text(_json(error_message(err.code, err.detail, 0)))
         retry_later = err.status in (429, 503)
         return await safe_close(ws, CLOSE_TRY_AGAIN if retry_later else CLOSE_POLICY, err.code)
     ctx.metrics.sessions_created.inc()

@@ -143,6 +143,20 @@ async def test_inband_init_errors_close_the_stream(service_url, jpeg_frame):
         assert closed.value.rcvd.code == 1008
 
 
+@pytest.mark.parametrize("path", ["/v1/stream", "/v1/sessions/{sid}/stream"])
+async def test_unknown_mode_is_an_error_then_1008(service_url, jpeg_sequence, path):
+    sid = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box,
+                 {"preset": "baseline"})
+    url = ws_url(service_url, path.format(sid=sid) + "?mode=fastest")
+    async with connect(url, compression=None) as ws:
+        err = await recv_json(ws)
+        assert (err["type"], err["code"], err["seq"]) == ("error", "bad_request", None)
+        assert "realtime or lossless" in err["detail"]
+        with pytest.raises(ConnectionClosed) as closed:
+            await asyncio.wait_for(ws.recv(), 10)
+        assert closed.value.rcvd.code == 1008
+
+
 async def test_bad_frames_are_errors_and_the_stream_goes_on(service_url, jpeg_sequence):
     seq = jpeg_sequence
     sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
