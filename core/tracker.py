@@ -42,9 +42,9 @@ from core.errors import (
     NotInitializedError,
     StateFormatError,
 )
-from core.features import extract_hc, hc_channel_count
+from core.features import extract_hc_windowed, hc_channel_count
 from core.features.color import is_grey_frame
-from core.features.patch import sample_patch
+from core.features.patch import sample_patches
 from core.filters.attention import ChannelAttention
 from core.filters.deep_block import DeepBlock
 from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, irfft2, rfft2, train_filter
@@ -284,11 +284,11 @@ class Tracker:
         out_hw = (s["window_px"], s["window_px"])
         center = (s["pos_y"], s["pos_x"])
         windowed = np.empty((len(scales), self.K, self.grid.M, self.grid.N), dtype=np.float32)
-        for i, scale in enumerate(scales):
-            side = int(round(s["window_px"] * scale))
-            patch = sample_patch(image, center, (side, side), out_hw)
-            cells = extract_hc(patch, s["cell"], self.kinds)  # (M, N, K)
-            np.multiply(cells.transpose(2, 0, 1), self.window, out=windowed[i])  # channel-first, one pass
+        sides = [int(round(s["window_px"] * scale)) for scale in scales]
+        # one shared read of the frame region for all scales; features land channel-first, windowed
+        patches = sample_patches(image, center, [(side, side) for side in sides], out_hw)
+        for i, patch in enumerate(patches):
+            extract_hc_windowed(patch, s["cell"], self.kinds, self.window, windowed[i])
         return rfft2(windowed)  # (S, K, M, N//2+1)
 
     def _deep_features(self, image: np.ndarray, first: bool = False) -> np.ndarray:
