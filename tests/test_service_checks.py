@@ -115,3 +115,16 @@ def test_problem_codes_cover_the_contract():
     assert {c: PROBLEM_CODES[c][0] for c in documented} == documented
     with pytest.raises(ValueError):
         ServiceError("no_such_code")
+
+
+def test_documented_settings_are_the_real_ones():
+    """The settings table of docs/api.md names exactly the service's settings (the test-only
+    fault injection TRACKER_STEP_DELAY_MS aside), so neither can drift from the other."""
+    import re
+    from pathlib import Path
+
+    from api.settings import Settings
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "api.md").read_text()
+    table = doc[doc.index("### Settings (environment"):]
+    documented = {name.lower() for name in re.findall(r"`TRACKER_([A-Z0-9_]+)`", table)}
+    assert documented == set(Settings.model_fields) - {"step_delay_ms"}
