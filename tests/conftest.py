@@ -90,39 +90,50 @@ def free_port() -> int:
 
 
 class ServiceProcess:
-    """`python -m api` in a child process, with TRACKER_* settings from `env`."""
+    """`python -m api` in a child process on a free port, with TRACKER_* settings from `env`;
+    waits until `ready_path` answers 200 (and stops the process if it never does)."""
+
+    log_prefix = "service-"
+    own_process_group = False  # Replica: API process and workers in one group, killed at once
 
     def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0,
                  ready_path: str = "/readyz"):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.log = tempfile.NamedTemporaryFile(prefix="service-", suffix=".log", delete=False)
+        self.ws_url = f"ws://127.0.0.1:{self.port}"
+        self.log = tempfile.NamedTemporaryFile(prefix=self.log_prefix, suffix=".log", delete=False)
         full_env = {**os.environ, "OMP_NUM_THREADS": "1", "TRACKER_POOL_SIZE": "1",
                     **{k: str(v) for k, v in env.items()}}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "api", "--host", "127.0.0.1", "--port", str(self.port)],
-            cwd=REPO, env=full_env, stdout=self.log, stderr=subprocess.STDOUT)
-        self._wait_ready(ready_timeout_s, ready_path)
+            cwd=REPO, env=full_env, stdout=self.log, stderr=subprocess.STDOUT,
+            start_new_session=self.own_process_group)
+        try:
+            self.wait_ready(ready_timeout_s, ready_path)
+        except RuntimeError:
+            self.stop()
+            raise
 
-    def _wait_ready(self, timeout_s: float, path: str) -> None:
+    def wait_ready(self, timeout_s: float = 30.0, path: str = "/readyz") -> None:
         import httpx
+        name = type(self).__name__
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"service exited with {self.proc.returncode}:\n{self.log_tail()}")
+                raise RuntimeError(f"{name} exited with {self.proc.returncode}:\n"
+                                   f"{self.log_tail()}")
             try:
                 if httpx.get(self.url + path, timeout=1).status_code == 200:
                     return
             except httpx.HTTPError:
                 pass
             time.sleep(0.2)
-        self.stop()
-        raise RuntimeError(f"service not ready after {timeout_s} s:\n{self.log_tail()}")
+        raise RuntimeError(f"{name} not ready after {timeout_s} s:\n{self.log_tail()}")
 
     def log_tail(self, n: int = 4000) -> str:
         return Path(self.log.name).read_text(errors="replace")[-n:]
 
-    def stop(self) -> None:
+    def _terminate(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -130,6 +141,9 @@ class ServiceProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+
+    def stop(self) -> None:
+        self._terminate()
         self.log.close()
         Path(self.log.name).unlink(missing_ok=True)
 

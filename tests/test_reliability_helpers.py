@@ -15,52 +15,23 @@ import shutil
 import signal
 import struct
 import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from conftest import REPO, free_port
+from conftest import ServiceProcess, free_port
 
 # The speed of the tracker is not under test here; the cheapest preset keeps the suite short.
 FAST_CONFIG = {"preset": "baseline"}
 
 
-class Replica:
-    """One service replica (uvicorn + its worker pool) on a free port."""
+class Replica(ServiceProcess):
+    """One service replica (uvicorn + its worker pool) on a free port, in its own process group."""
 
-    def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0):
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.ws_url = f"ws://127.0.0.1:{self.port}"
-        self.log = tempfile.NamedTemporaryFile(prefix="replica-", suffix=".log", delete=False)
-        full_env = {**os.environ, "OMP_NUM_THREADS": "1", "TRACKER_POOL_SIZE": "1",
-                    **{k: str(v) for k, v in env.items()}}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "api", "--host", "127.0.0.1", "--port", str(self.port)],
-            cwd=REPO, env=full_env, stdout=self.log, stderr=subprocess.STDOUT,
-            start_new_session=True)  # own process group: kill9() reaches the workers too
-        self.wait_ready(ready_timeout_s)
-
-    def wait_ready(self, timeout_s: float = 30.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"replica exited with {self.proc.returncode}:\n"
-                                   f"{self.log_tail()}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"replica not ready after {timeout_s} s:\n{self.log_tail()}")
-
-    def log_tail(self, n: int = 4000) -> str:
-        return Path(self.log.name).read_text(errors="replace")[-n:]
+    log_prefix = "replica-"
+    own_process_group = True  # kill9() reaches the workers too
 
     # ------------------------------------------------------------ processes
 
@@ -93,7 +64,7 @@ class Replica:
             pass
         self.proc.wait(timeout=10)
 
-    def stop(self) -> None:
+    def _terminate(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -106,8 +77,6 @@ class Replica:
             pass
         if self.proc.poll() is None:
             self.proc.wait(timeout=10)
-        self.log.close()
-        Path(self.log.name).unlink(missing_ok=True)
 
     # ------------------------------------------------------------ observation
 
