@@ -3,6 +3,7 @@ lease, compare-and-set commit, sliding TTL, tombstones and the session cap."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 
 import pytest
 
@@ -161,12 +162,22 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
         await b.close()
 
 
-async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
-    """Committed, refused and deleted writes leave no orphan state blobs behind."""
+@contextlib.asynccontextmanager
+async def _store_and_raw_client(redis_url, prefix):
+    """A RedisStore under `prefix` and a plain client on the same Redis, to look behind it."""
     import redis.asyncio as aioredis
-    store = RedisStore(redis_url, prefix=redis_prefix)
+    store = RedisStore(redis_url, prefix=prefix)
     raw = aioredis.Redis.from_url(redis_url)
     try:
+        yield store, raw
+    finally:
+        await raw.aclose()
+        await store.close()
+
+
+async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
+    """Committed, refused and deleted writes leave no orphan state blobs behind."""
+    async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
         await _create(store)
         for i in range(1, 4):
             token = await store.acquire("s1", 2000)
@@ -179,26 +190,17 @@ async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
         assert await raw.pttl(blobs[0]) > 0
         await store.delete("s1")
         assert [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")] == []
-    finally:
-        await raw.aclose()
-        await store.close()
 
 
 async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url, redis_prefix):
     """After a Redis restart the script cache is empty; commits must still go through."""
-    import redis.asyncio as aioredis
-    store = RedisStore(redis_url, prefix=redis_prefix)
-    raw = aioredis.Redis.from_url(redis_url)
-    try:
+    async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
         await raw.script_flush()
         await _create(store)
         await raw.script_flush()
         token = await store.acquire("s1", 2000)
         assert await store.commit("s1", token=token, ver=1, seq=1, state=b"s", last={},
                                   ttl_ms=TTL_MS) == 2
-    finally:
-        await raw.aclose()
-        await store.close()
 
 
 async def test_acquire_read_takes_lease_and_record_together(store):
