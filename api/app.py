@@ -76,7 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def add_demo_page_routes(app: FastAPI) -> None:
-    """One GET route per file of the demo page, `/` for index.html.
+    """One GET (and HEAD, as StaticFiles had) route per file of the demo page, `/` for index.html.
 
     Not a StaticFiles mount at `/`: a mount there matches every path, so a wrong method on an
     API path (TRACE, PATCH /v1/sessions, ...) would reach the mount and get its 405 with a wrong
@@ -86,7 +86,7 @@ def add_demo_page_routes(app: FastAPI) -> None:
     for file in sorted(p for p in STATIC_DIR.rglob("*") if p.is_file()):
         relative = file.relative_to(STATIC_DIR).as_posix()
         for path in (["/", "/index.html"] if relative == "index.html" else [f"/{relative}"]):
-            app.add_api_route(path, _file_endpoint(file), methods=["GET"],
+            app.add_api_route(path, _file_endpoint(file), methods=["GET", "HEAD"],
                               include_in_schema=False)
 
 

@@ -69,7 +69,7 @@ def test_not_found(service_url, jpeg_frame):
     ("POST", "/v1/sessions/s_any/target", "PUT"),
     ("PUT", "/healthz", "GET"),
     ("DELETE", "/metrics", "GET"),
-    ("POST", "/", "GET"),
+    ("POST", "/", "GET, HEAD"),
 ])
 def test_method_not_allowed_names_the_allowed_methods(service_url, method, path, allow):
     """A wrong method on a known path is 405 with every method that path does take in `Allow`
@@ -78,6 +78,13 @@ def test_method_not_allowed_names_the_allowed_methods(service_url, method, path,
     assert_problem(resp, 405, "method_not_allowed")
     assert resp.headers["allow"] == allow
     assert_problem(httpx.request(method, f"{service_url}/v2{path}", timeout=10), 404, "not_found")
+
+
+def test_demo_page_files_answer_get_and_head(service_url):
+    for path in ("/", "/index.html", "/demo.js", "/demo.css"):
+        got, head = httpx.get(service_url + path), httpx.head(service_url + path)
+        assert got.status_code == head.status_code == 200, path
+        assert head.headers["content-length"] == str(len(got.content)) and not head.content
 
 
 def test_stale_frame_and_frame_size_mismatch(service_url, session, jpeg_sequence):
