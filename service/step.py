@@ -166,3 +166,14 @@ def warm_worker(max_pixels: int) -> None:
     tracker = Tracker()
     tracker.init(frame, (60.0, 40.0, 24.0, 30.0))
     tracker.update(frame)
+    # The most accurate preset's backbone is opened once here too (one onnxruntime session per
+    # process), so the first full-deep session does not pay for it. Without built models the
+    # deep presets answer 422 invalid_config naming `make models`; the worker still starts.
+    from core import TrackerConfig
+    from core.errors import TrackerError
+    try:
+        deep = Tracker(TrackerConfig(preset="full-deep"))
+        deep.init(frame, (60.0, 40.0, 24.0, 30.0))
+        deep.update(frame)
+    except TrackerError:
+        pass
