@@ -40,8 +40,8 @@ nginx:
 test: install models redis browser nginx
 	$(BIN)/python -m pytest
 
-eval: install
-	$(BIN)/python -m core.eval --sequences ../shared/data/sequences --preset baseline --preset sr --preset bs --preset full \
+eval: install models
+	$(BIN)/python -m core.eval --sequences ../shared/data/sequences --preset baseline --preset deep --preset sr --preset bs --preset full --preset full-deep \
 		--peer cv-CSRT --peer cv-KCF --out results/eval
 
 clean:
