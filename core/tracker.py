@@ -45,13 +45,11 @@ from core.errors import (
 from core.features import extract_hc_windowed, hc_channel_count
 from core.features.color import is_grey_frame
 from core.features.patch import sample_patches
-from core.filters.attention import ChannelAttention
+from core.filters.astabscf import train_block
+from core.filters.bacf import AdmmSchedule, Grid, crop_forward, irfft2, rfft2, train_filter
 from core.filters.deep_block import DeepBlock
-from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, irfft2, rfft2, train_filter
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
-from core.filters.solver import energy
-from core.filters.spatial_weight import reference_bowl, update_weight
 
 PSR_EXCLUDE = 5  # sidelobe excludes +-5 cells around the peak (an 11 x 11 window)
 STATES = ("initialized", "reinitialized", "tracking", "uncertain", "lost")
@@ -411,66 +409,16 @@ class Tracker:
             eta = np.float32(cfg.learning_rate)
             model = ((1 - eta) * self._a["model"] + eta * sample).astype(np.complex64)
         self._a["model"] = model
-        # frames since (re)init, counting this one (1 = the init frame)
-        frame_no = s["age"] + 1
-        iterations = cfg.admm_iterations_early if frame_no <= cfg.early_frames else cfg.admm_iterations
-        schedule = AdmmSchedule(iterations, cfg.mu_init, cfg.mu_beta, cfg.mu_max)
-        plain = AdmmSchedule(cfg.admm_iterations, cfg.mu_init, cfg.mu_beta, cfg.mu_max)
-        lam = np.float32(cfg.admm_lambda)
-        sxx = energy(model)
-
-        if not (cfg.adaptive_weight or cfg.background_suppression or cfg.attention):
-            g, h = train_filter(model, self.label, grid, plain, lam, sxx=sxx)
-            self._store_detector(g, h)
-            if cfg.scale_filter:
-                self._a["g_scale"] = g
-            return
-
-        label, label_weight = self.label, 1.0
-        g_mask = h_mask = None
-        if cfg.background_suppression:
-            mask = self._mask(image)
-            x_mask = crop_forward(crop_inverse(model, grid) * mask, grid)
-            g_mask, h_mask = train_filter(x_mask, self.label, grid, plain, lam)
-            coupled = np.einsum("kmn,kmn->mn", g_mask, x_mask.conj())  # conj(s_hat) = x_m^H g_m
-            label = ((self.label + np.float32(cfg.gamma) * coupled) / np.float32(1 + cfg.gamma)).astype(np.complex64)
-            label_weight = 1.0 / (1.0 + cfg.gamma)
-
-        def h_run(ridge):
-            attention = None
-            if cfg.attention:
-                attention = ChannelAttention(
-                    model, label, grid, sxx, cfg.lambda_j, label_weight, cfg.attention_rate, cfg.eta_j,
-                    None if first else self._a["h_prev"], cfg.attention_every_iter,
-                )
-            return train_filter(model, label, grid, schedule, ridge, label_weight, attention, sxx)
-
-        if cfg.adaptive_weight:
-            if first:
-                self._a["w_ref"] = reference_bowl(grid, self.target_cells)
-            if cfg.weight_alternations == 2:
-                # ASRCF schedule (§3.6): h with w = w_init, then w, then h again
-                w = np.full((grid.crop_h, grid.crop_w), cfg.w_init, dtype=np.float32)
-                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-                w = update_weight(h, self._a["w_ref"], grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
-                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-            else:
-                # one alternation per frame: h with last frame's w (the bowl at frame 1), then w
-                w = self._a["w_ref"]
-                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-                w = update_weight(h, w, grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
-            self._a["w_ref"] = w
-        else:
-            g, h = h_run(lam)
-        if cfg.attention:
-            self._a["h_prev"] = h
-        if g_mask is not None:
-            kappa = np.float32(cfg.kappa)
-            g = (g + kappa * g_mask).astype(np.complex64)
-            h = (h + kappa * h_mask).astype(np.float32)
+        mask = self._mask(image) if cfg.background_suppression else None
+        g, h = train_block(model, self.label, grid, cfg, self._a, "", first=first,
+                           frame_no=s["age"] + 1, mask=mask, target_cells=self.target_cells,
+                           attention_rate=cfg.attention_rate)
         self._store_detector(g, h)
         if cfg.scale_filter:
-            self._a["g_scale"], _ = train_filter(model, self.label, grid, plain, lam, sxx=sxx)
+            if cfg.adaptive_weight or cfg.background_suppression or cfg.attention:
+                plain = AdmmSchedule(cfg.admm_iterations, cfg.mu_init, cfg.mu_beta, cfg.mu_max)
+                g, _ = train_filter(model, self.label, grid, plain, np.float32(cfg.admm_lambda))
+            self._a["g_scale"] = g  # plain BACF on the same features picks the scale
 
     def _store_detector(self, g: np.ndarray, h: np.ndarray) -> None:
         if self.config.detect_with == "g":

@@ -22,10 +22,8 @@ import math
 import numpy as np
 
 from core.features.patch import sample_patch
-from core.filters.attention import ChannelAttention
-from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, rfft2, train_filter
-from core.filters.solver import energy
-from core.filters.spatial_weight import reference_bowl, update_weight
+from core.filters.astabscf import train_block
+from core.filters.bacf import Grid, crop_forward, rfft2
 
 PREFIX = "deep_"
 
@@ -153,58 +151,9 @@ class DeepBlock:
             eta = np.float32(cfg.deep_learning_rate)
             model = ((1 - eta) * arrays[PREFIX + "model"] + eta * sample).astype(np.complex64)
         arrays[PREFIX + "model"] = model
-        iterations = cfg.admm_iterations_early if frame_no <= cfg.early_frames else cfg.admm_iterations
-        schedule = AdmmSchedule(iterations, cfg.mu_init, cfg.mu_beta, cfg.mu_max)
-        plain = AdmmSchedule(cfg.admm_iterations, cfg.mu_init, cfg.mu_beta, cfg.mu_max)
-        lam = np.float32(cfg.admm_lambda)
-        sxx = energy(model)
-
-        if not (cfg.adaptive_weight or cfg.background_suppression or cfg.attention):
-            g, h = train_filter(model, self.label, grid, plain, lam, sxx=sxx)
-            self._store(arrays, g, h)
-            return
-
-        label, label_weight = self.label, 1.0
-        g_mask = h_mask = None
-        if cfg.background_suppression and mask is not None:
-            x_mask = crop_forward(crop_inverse(model, grid) * mask, grid)
-            g_mask, h_mask = train_filter(x_mask, self.label, grid, plain, lam)
-            coupled = np.einsum("kmn,kmn->mn", g_mask, x_mask.conj())
-            label = ((self.label + np.float32(cfg.gamma) * coupled) / np.float32(1 + cfg.gamma)).astype(np.complex64)
-            label_weight = 1.0 / (1.0 + cfg.gamma)
-
-        def h_run(ridge):
-            attention = None
-            if cfg.attention:
-                attention = ChannelAttention(
-                    model, label, grid, sxx, cfg.lambda_j, label_weight, cfg.deep_attention_rate, cfg.eta_j,
-                    None if first else arrays[PREFIX + "h_prev"], cfg.attention_every_iter,
-                )
-            return train_filter(model, label, grid, schedule, ridge, label_weight, attention, sxx)
-
-        if cfg.adaptive_weight:
-            if first:
-                arrays[PREFIX + "w_ref"] = reference_bowl(grid, self.target_cells)
-            if cfg.weight_alternations == 2:
-                # ASRCF schedule (§3.6): h with w = w_init, then w, then h again
-                w = np.full((grid.crop_h, grid.crop_w), cfg.w_init, dtype=np.float32)
-                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-                w = update_weight(h, arrays[PREFIX + "w_ref"], grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
-                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-            else:
-                # one alternation per frame: h with last frame's w (the bowl at frame 1), then w
-                w = arrays[PREFIX + "w_ref"]
-                g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-                w = update_weight(h, w, grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
-            arrays[PREFIX + "w_ref"] = w
-        else:
-            g, h = h_run(lam)
-        if cfg.attention:
-            arrays[PREFIX + "h_prev"] = h
-        if g_mask is not None:
-            kappa = np.float32(cfg.kappa)
-            g = (g + kappa * g_mask).astype(np.complex64)
-            h = (h + kappa * h_mask).astype(np.float32)
+        g, h = train_block(model, self.label, grid, cfg, arrays, PREFIX, first=first, frame_no=frame_no,
+                           mask=mask, target_cells=self.target_cells,
+                           attention_rate=cfg.deep_attention_rate)
         self._store(arrays, g, h)
 
     def _store(self, arrays: dict, g: np.ndarray, h: np.ndarray) -> None:
