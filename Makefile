@@ -9,7 +9,7 @@ MODELS := models
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: install models run test redis browser nginx bench eval clean
+.PHONY: install models run test lint redis browser nginx bench eval clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,7 +37,13 @@ browser:
 nginx:
 	bash scripts/ensure-nginx.sh
 
-test: install models redis browser nginx
+# Checked style: ruff (lint and format) on the whole tree, mypy on core/, service/ and api/.
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+
+test: install models redis browser nginx lint
 	$(BIN)/python -m pytest
 
 eval: install models

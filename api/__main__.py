@@ -1,4 +1,5 @@
 """`python -m api --host H --port P`: one uvicorn worker (scale with replicas, not workers)."""
+
 from __future__ import annotations
 
 import argparse
@@ -16,11 +17,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     settings = Settings()
     uvicorn.run(
-        create_app(settings), host=args.host, port=args.port, workers=1,
+        create_app(settings),
+        host=args.host,
+        port=args.port,
+        workers=1,
         log_level=args.log_level,
         ws_max_size=settings.ws_max_message_bytes,
         ws_per_message_deflate=False,  # JPEG is already compressed; deflate only burns CPU

@@ -1,4 +1,5 @@
 """The FastAPI app factory: routes, WebSocket, problem+json errors, lifespan of store and pool."""
+
 from __future__ import annotations
 
 import asyncio
@@ -30,27 +31,50 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         import core  # noqa: F401 - import the tracker once now, not inside the first request
-        store = open_store(settings.redis_url, prefix=settings.redis_prefix,
-                           socket_timeout_s=settings.redis_timeout_s,
-                           tombstone_grace_ms=int(settings.tombstone_grace_s * 1000)) \
-            if settings.redis_url else open_store("")
-        pool = WorkerPool(settings.pool_size, max_inflight=settings.effective_max_inflight,
-                          max_pixels=settings.max_pixels,
-                          max_tasks_per_child=settings.max_tasks_per_child or None,
-                          step_timeout_s=settings.step_timeout_s)
+
+        store = (
+            open_store(
+                settings.redis_url,
+                prefix=settings.redis_prefix,
+                socket_timeout_s=settings.redis_timeout_s,
+                tombstone_grace_ms=int(settings.tombstone_grace_s * 1000),
+            )
+            if settings.redis_url
+            else open_store("")
+        )
+        pool = WorkerPool(
+            settings.pool_size,
+            max_inflight=settings.effective_max_inflight,
+            max_pixels=settings.max_pixels,
+            max_tasks_per_child=settings.max_tasks_per_child or None,
+            step_timeout_s=settings.step_timeout_s,
+        )
         await pool.start()
         manager = SessionManager(store, pool, settings.session_limits())
-        ctx = AppContext(settings=settings, store=store, pool=pool, manager=manager,
-                         auth=ApiKeyAuth(settings.api_key_list), metrics=metrics)
+        ctx = AppContext(
+            settings=settings,
+            store=store,
+            pool=pool,
+            manager=manager,
+            auth=ApiKeyAuth(settings.api_key_list),
+            metrics=metrics,
+        )
         app.state.ctx = ctx
-        log.info("tracker service %s: store=%s pool=%d auth=%s", __version__, store.kind,
-                 settings.pool_size, ctx.auth.mode)
+        log.info(
+            "tracker service %s: store=%s pool=%d auth=%s",
+            __version__,
+            store.kind,
+            settings.pool_size,
+            ctx.auth.mode,
+        )
         if settings.redis_url and not ctx.auth.enabled:
             # A shared Redis means several replicas, i.e. a deployment others can reach; auth off
             # is meant only for the embedded single-machine mode.
-            log.warning("AUTHENTICATION IS OFF with a shared state store (TRACKER_REDIS_URL set, "
-                        "TRACKER_API_KEYS empty): anyone who reaches this port can create, read "
-                        "and delete every session. Set TRACKER_API_KEYS for a shared deployment.")
+            log.warning(
+                "AUTHENTICATION IS OFF with a shared state store (TRACKER_REDIS_URL set, "
+                "TRACKER_API_KEYS empty): anyone who reaches this port can create, read "
+                "and delete every session. Set TRACKER_API_KEYS for a shared deployment."
+            )
         try:
             yield
         finally:
@@ -62,9 +86,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await store.close()
 
     app = FastAPI(
-        title="ASTABSCF tracking service", version=__version__, lifespan=lifespan,
+        title="ASTABSCF tracking service",
+        version=__version__,
+        lifespan=lifespan,
         description="Single-object tracking sessions over REST and WebSocket. Wire contract: "
-                    "docs/api.md. Errors are application/problem+json with a stable `code`.")
+        "docs/api.md. Errors are application/problem+json with a stable `code`.",
+    )
     install_problem_handlers(app, on_error=lambda code: metrics.errors.labels(code).inc())
     app.add_middleware(ws.KeepServerSend)  # lets a stalled WebSocket client be disconnected
     app.include_router(routes_ops.router)
@@ -85,12 +112,12 @@ def add_demo_page_routes(app: FastAPI) -> None:
         return
     for file in sorted(p for p in STATIC_DIR.rglob("*") if p.is_file()):
         relative = file.relative_to(STATIC_DIR).as_posix()
-        for path in (["/", "/index.html"] if relative == "index.html" else [f"/{relative}"]):
-            app.add_api_route(path, _file_endpoint(file), methods=["GET", "HEAD"],
-                              include_in_schema=False)
+        for path in ["/", "/index.html"] if relative == "index.html" else [f"/{relative}"]:
+            app.add_api_route(path, _file_endpoint(file), methods=["GET", "HEAD"], include_in_schema=False)
 
 
 def _file_endpoint(file: Path):
     async def serve_file():
         return FileResponse(file)
+
     return serve_file

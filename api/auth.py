@@ -5,6 +5,7 @@ single-machine mode. A key may arrive as `Authorization: Bearer <key>`, `X-API-K
 browsers that cannot set WebSocket headers, the subprotocol `bearer.<key>` (next to `tracker.v1`).
 Comparison is constant-time over every configured key.
 """
+
 from __future__ import annotations
 
 import hmac
@@ -49,10 +50,9 @@ class ApiKeyAuth:
         else:
             for proto in subprotocols or []:
                 if proto.startswith(BEARER_SUBPROTOCOL_PREFIX):
-                    candidate = proto[len(BEARER_SUBPROTOCOL_PREFIX):]
+                    candidate = proto[len(BEARER_SUBPROTOCOL_PREFIX) :]
         if candidate is None:
-            raise ServiceError("unauthenticated",
-                               "send an API key: Authorization: Bearer <key> or X-API-Key")
+            raise ServiceError("unauthenticated", "send an API key: Authorization: Bearer <key> or X-API-Key")
         if not self._matches(candidate):
             raise ServiceError("unauthenticated", "unknown API key")
         return owner_fingerprint(candidate)

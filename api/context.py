@@ -1,4 +1,5 @@
 """What every route needs, built once per app: settings, store, pool, manager, auth, metrics."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

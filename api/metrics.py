@@ -1,4 +1,5 @@
 """Prometheus metrics: one registry per app, no session-id labels (bounded cardinality)."""
+
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -10,30 +11,39 @@ class ServiceMetrics:
     def __init__(self):
         self.registry = CollectorRegistry()
         r = self.registry
-        self.frames_received = Counter("tracker_frames_received_total",
-                                       "Frames received", ["transport"], registry=r)
-        self.frames_processed = Counter("tracker_frames_processed_total",
-                                        "Frames tracked and committed", ["transport"], registry=r)
-        self.frames_dropped = Counter("tracker_frames_dropped_total",
-                                      "Frames dropped before tracking", ["reason"], registry=r)
-        self.errors = Counter("tracker_errors_total", "Errors by problem code", ["code"],
-                              registry=r)
-        self.stage_ms = Histogram("tracker_stage_latency_ms", "Per-frame latency by stage (ms)",
-                                  ["stage"], buckets=_MS_BUCKETS, registry=r)
-        self.state_bytes = Histogram("tracker_state_bytes", "Tracker state blob size",
-                                     buckets=(1e4, 3e4, 1e5, 3e5, 1e6, 2e6, 5e6, 1e7),
-                                     registry=r)
-        self.sessions_created = Counter("tracker_sessions_created_total", "Sessions created",
-                                        registry=r)
-        self.ws_connections = Gauge("tracker_ws_connections", "Open WebSocket streams",
-                                    registry=r)
+        self.frames_received = Counter(
+            "tracker_frames_received_total", "Frames received", ["transport"], registry=r
+        )
+        self.frames_processed = Counter(
+            "tracker_frames_processed_total", "Frames tracked and committed", ["transport"], registry=r
+        )
+        self.frames_dropped = Counter(
+            "tracker_frames_dropped_total", "Frames dropped before tracking", ["reason"], registry=r
+        )
+        self.errors = Counter("tracker_errors_total", "Errors by problem code", ["code"], registry=r)
+        self.stage_ms = Histogram(
+            "tracker_stage_latency_ms",
+            "Per-frame latency by stage (ms)",
+            ["stage"],
+            buckets=_MS_BUCKETS,
+            registry=r,
+        )
+        self.state_bytes = Histogram(
+            "tracker_state_bytes",
+            "Tracker state blob size",
+            buckets=(1e4, 3e4, 1e5, 3e5, 1e6, 2e6, 5e6, 1e7),
+            registry=r,
+        )
+        self.sessions_created = Counter("tracker_sessions_created_total", "Sessions created", registry=r)
+        self.ws_connections = Gauge("tracker_ws_connections", "Open WebSocket streams", registry=r)
         self.inflight = Gauge("tracker_pool_inflight", "Frames in the worker pool", registry=r)
         self.pool_size = Gauge("tracker_pool_size", "Worker processes", registry=r)
-        self.pool_restarts = Gauge("tracker_pool_restarts", "Worker processes replaced",
-                                   registry=r)
-        self.pool_affinity_hits = Gauge("tracker_pool_affinity_hits",
-                                        "Frames sent to the worker that already held their "
-                                        "session's tracker (no state blob transfer)", registry=r)
+        self.pool_restarts = Gauge("tracker_pool_restarts", "Worker processes replaced", registry=r)
+        self.pool_affinity_hits = Gauge(
+            "tracker_pool_affinity_hits",
+            "Frames sent to the worker that already held their session's tracker (no state blob transfer)",
+            registry=r,
+        )
 
     def observe_result(self, result: dict, transport: str, state_bytes: int | None = None):
         self.frames_processed.labels(transport).inc()

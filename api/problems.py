@@ -1,4 +1,5 @@
 """RFC 9457 problem+json responses with a stable `code`, and the handlers that produce them."""
+
 from __future__ import annotations
 
 import logging
@@ -18,14 +19,27 @@ from service.errors import PROBLEM_CODES, ServiceError
 log = logging.getLogger(__name__)
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
-_STATUS_CODES = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large",
-                 415: "unsupported_media_type", 400: "bad_request", 401: "unauthenticated",
-                 403: "forbidden", 503: "overloaded"}
+_STATUS_CODES = {
+    404: "not_found",
+    405: "method_not_allowed",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    400: "bad_request",
+    401: "unauthenticated",
+    403: "forbidden",
+    503: "overloaded",
+}
 
 
 def problem_body(err: ServiceError, instance: str) -> dict:
-    body = {"type": f"urn:astabscf:problem:{err.code}", "title": err.title, "status": err.status,
-            "detail": err.detail, "instance": instance, "code": err.code}
+    body = {
+        "type": f"urn:astabscf:problem:{err.code}",
+        "title": err.title,
+        "status": err.status,
+        "detail": err.detail,
+        "instance": instance,
+        "code": err.code,
+    }
     body.update({k: v for k, v in err.extra.items() if v is not None})
     return body
 
@@ -38,8 +52,12 @@ def problem_response(err: ServiceError, instance: str, headers: dict | None = No
         headers["Accept"] = "image/jpeg"
     if err.code == "unauthenticated":
         headers["WWW-Authenticate"] = 'Bearer realm="tracker"'
-    return Response(orjson.dumps(problem_body(err, instance)), status_code=err.status,
-                    media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+    return Response(
+        orjson.dumps(problem_body(err, instance)),
+        status_code=err.status,
+        media_type=PROBLEM_MEDIA_TYPE,
+        headers=headers,
+    )
 
 
 def install_problem_handlers(app: FastAPI, on_error=None) -> None:

@@ -1,4 +1,5 @@
 """Fast JSON responses (orjson) and the OpenAPI shapes of the result documents."""
+
 from __future__ import annotations
 
 import orjson
@@ -27,6 +28,7 @@ class SizeModel(BaseModel):
 
 class ResultModel(BaseModel):
     """One tracked frame (REST body; WebSocket `{"type": "result", ...}`)."""
+
     session_id: str
     seq: int
     box: BoxModel
@@ -65,5 +67,4 @@ class ProblemModel(BaseModel):
 
 
 def problem_responses(*statuses: int) -> dict:
-    return {s: {"model": ProblemModel, "content": {"application/problem+json": {}}}
-            for s in statuses}
+    return {s: {"model": ProblemModel, "content": {"application/problem+json": {}}} for s in statuses}

@@ -1,4 +1,5 @@
 """Operations: /healthz (liveness), /readyz (store, pool, not draining), /metrics, /v1/info."""
+
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends
@@ -14,6 +15,7 @@ router = APIRouter(tags=["operations"])
 class PrometheusText(Response):
     """The Prometheus text exposition format; as the response class it also puts this media
     type (not application/json) into the OpenAPI document."""
+
     media_type = "text/plain; version=0.0.4"
     charset = "utf-8"
 
@@ -25,16 +27,16 @@ async def healthz():
 
 @router.get("/readyz", summary="Readiness: state store answers, worker pool alive, not draining")
 async def readyz(ctx: AppContext = Depends(get_ctx)):
-    checks = {"store": await ctx.store.ping(), "pool": ctx.pool.alive,
-              "accepting": not ctx.draining}
+    checks = {"store": await ctx.store.ping(), "pool": ctx.pool.alive, "accepting": not ctx.draining}
     ready = all(checks.values())
-    return JSONBody({"status": "ready" if ready else "not_ready", "checks": checks},
-                    status_code=200 if ready else 503,
-                    headers=None if ready else {"Retry-After": "1"})
+    return JSONBody(
+        {"status": "ready" if ready else "not_ready", "checks": checks},
+        status_code=200 if ready else 503,
+        headers=None if ready else {"Retry-After": "1"},
+    )
 
 
-@router.get("/metrics", summary="Prometheus metrics (text exposition format)",
-            response_class=PrometheusText)
+@router.get("/metrics", summary="Prometheus metrics (text exposition format)", response_class=PrometheusText)
 async def metrics(ctx: AppContext = Depends(get_ctx)):
     m = ctx.metrics
     m.inflight.set(ctx.pool.inflight)
@@ -48,10 +50,17 @@ async def metrics(ctx: AppContext = Depends(get_ctx)):
 @router.get("/v1/info", summary="Version, store kind, limits")
 async def info(ctx: AppContext = Depends(get_ctx)):
     s = ctx.settings
-    return JSONBody({
-        "service": "astabscf-tracking", "version": __version__, "api": "v1",
-        "store": ctx.store.kind, "pool_size": s.pool_size, "auth": ctx.auth.enabled,
-        "auth_mode": ctx.auth.mode,
-        "limits": s.public_limits(), "ws_modes": ["realtime", "lossless"],
-        "ws_ping_interval_s": s.ws_ping_interval_s,
-    })
+    return JSONBody(
+        {
+            "service": "astabscf-tracking",
+            "version": __version__,
+            "api": "v1",
+            "store": ctx.store.kind,
+            "pool_size": s.pool_size,
+            "auth": ctx.auth.enabled,
+            "auth_mode": ctx.auth.mode,
+            "limits": s.public_limits(),
+            "ws_modes": ["realtime", "lossless"],
+            "ws_ping_interval_s": s.ws_ping_interval_s,
+        }
+    )

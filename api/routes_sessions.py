@@ -1,4 +1,5 @@
 """REST: /v1/sessions create / info / delete, frames, frames:batch, target re-init."""
+
 from __future__ import annotations
 
 import json
@@ -10,7 +11,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
 from api.context import AppContext, caller, get_ctx
-from api.responses import (BatchModel, CreatedModel, JSONBody, ResultModel, problem_responses)
+from api.responses import BatchModel, CreatedModel, JSONBody, ResultModel, problem_responses
 from service.errors import ServiceError
 from service.sessions import MAX_SEQ, iso_ms
 
@@ -18,22 +19,63 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
 MULTIPART_OVERHEAD = 64 * 1024  # boundaries, box and config fields next to the image
 
-_MULTIPART_DOC = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-    "type": "object", "required": ["image", "box"],
-    "properties": {"image": {"type": "string", "format": "binary",
-                             "description": "JPEG file"},
-                   "box": {"type": "string", "example": "10,20,40,60",
-                           "description": "x,y,w,h in pixels, 0-based, top-left origin"},
-                   "config": {"type": "string", "example": '{"preset": "full"}',
-                              "description": "JSON object of TrackerConfig fields"}}}}}}}
-_JPEG_DOC = {"requestBody": {"required": True, "content": {"image/jpeg": {"schema": {
-    "type": "string", "format": "binary"}}}}}
-_BATCH_DOC = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-    "type": "object", "required": ["image"],
-    "properties": {"image": {"type": "array", "items": {"type": "string", "format": "binary"},
-                             "description": "ordered JPEG parts"},
-                   "seq": {"type": "array", "items": {"type": "integer"},
-                           "description": "one seq per image, in order (or use ?start_seq=)"}}}}}}}
+_MULTIPART_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image", "box"],
+                    "properties": {
+                        "image": {"type": "string", "format": "binary", "description": "JPEG file"},
+                        "box": {
+                            "type": "string",
+                            "example": "10,20,40,60",
+                            "description": "x,y,w,h in pixels, 0-based, top-left origin",
+                        },
+                        "config": {
+                            "type": "string",
+                            "example": '{"preset": "full"}',
+                            "description": "JSON object of TrackerConfig fields",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+_JPEG_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {"image/jpeg": {"schema": {"type": "string", "format": "binary"}}},
+    }
+}
+_BATCH_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image"],
+                    "properties": {
+                        "image": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "ordered JPEG parts",
+                        },
+                        "seq": {
+                            "type": "array",
+                            "items": {"type": "integer"},
+                            "description": "one seq per image, in order (or use ?start_seq=)",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
 
 _COMMON = (400, 401, 403, 404, 409, 410, 413, 415, 422, 503)
 
@@ -53,8 +95,9 @@ async def read_jpeg_body(request: Request, cap: int) -> bytes:
     """Raw image/jpeg body, refused at the Content-Length or while streaming past `cap`."""
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type != "image/jpeg":
-        raise ServiceError("unsupported_media_type",
-                           f"frames are raw image/jpeg bodies, got {content_type or 'none'!r}")
+        raise ServiceError(
+            "unsupported_media_type", f"frames are raw image/jpeg bodies, got {content_type or 'none'!r}"
+        )
     _check_content_length(request, cap)
     chunks, size = [], 0
     async for chunk in request.stream():
@@ -68,12 +111,10 @@ async def read_jpeg_body(request: Request, cap: int) -> bytes:
 async def read_form(request: Request, cap: int, *, max_files: int, max_part: int):
     content_type = request.headers.get("content-type", "").lower()
     if not content_type.startswith("multipart/form-data"):
-        raise ServiceError("unsupported_media_type",
-                           "send multipart/form-data with an `image` JPEG part")
+        raise ServiceError("unsupported_media_type", "send multipart/form-data with an `image` JPEG part")
     _check_content_length(request, cap)
     try:
-        return await request.form(max_files=max_files, max_fields=max_files + 8,
-                                  max_part_size=max_part)
+        return await request.form(max_files=max_files, max_fields=max_files + 8, max_part_size=max_part)
     except StarletteHTTPException as exc:
         if "maximum size" in str(exc.detail).lower():
             raise ServiceError("payload_too_large", str(exc.detail)) from None
@@ -90,7 +131,7 @@ async def _image_part(form, name: str = "image") -> bytes:
 def _box_field(form) -> str:
     box = form.get("box")
     if not isinstance(box, str):
-        raise ServiceError("bad_request", "multipart field `box` (\"x,y,w,h\") is missing")
+        raise ServiceError("bad_request", 'multipart field `box` ("x,y,w,h") is missing')
     return box
 
 
@@ -114,11 +155,17 @@ def _observe(ctx: AppContext, result: dict, replayed: bool, transport="rest") ->
         ctx.metrics.observe_result(result, transport)
 
 
-@router.post("", status_code=201, response_model=CreatedModel, openapi_extra=_MULTIPART_DOC,
-             responses=problem_responses(400, 401, 413, 415, 422, 429, 503),
-             summary="Create a session from a first frame and a box")
-async def create_session(request: Request, ctx: AppContext = Depends(get_ctx),
-                         owner: str | None = Depends(caller)):
+@router.post(
+    "",
+    status_code=201,
+    response_model=CreatedModel,
+    openapi_extra=_MULTIPART_DOC,
+    responses=problem_responses(400, 401, 413, 415, 422, 429, 503),
+    summary="Create a session from a first frame and a box",
+)
+async def create_session(
+    request: Request, ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)
+):
     t_start = time.perf_counter()
     cap = ctx.settings.max_image_bytes
     form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
@@ -129,23 +176,36 @@ async def create_session(request: Request, ctx: AppContext = Depends(get_ctx),
     ctx.metrics.sessions_created.inc()
     _observe(ctx, result, False)
     sid = rec.session_id
-    body = {"session_id": sid, "result": result, "expires_at": iso_ms(rec.expires_at_ms),
-            "stream_url": f"/v1/sessions/{sid}/stream"}
+    body = {
+        "session_id": sid,
+        "result": result,
+        "expires_at": iso_ms(rec.expires_at_ms),
+        "stream_url": f"/v1/sessions/{sid}/stream",
+    }
     result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
     return JSONBody(body, status_code=201, headers={"Location": f"/v1/sessions/{sid}"})
 
 
-@router.get("/{session_id}", summary="Session info: config, frame size, last seq and result",
-            responses=problem_responses(401, 403, 404, 410, 503))
-async def get_session(session_id: str, ctx: AppContext = Depends(get_ctx),
-                      owner: str | None = Depends(caller)):
+@router.get(
+    "/{session_id}",
+    summary="Session info: config, frame size, last seq and result",
+    responses=problem_responses(401, 403, 404, 410, 503),
+)
+async def get_session(
+    session_id: str, ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)
+):
     return JSONBody(await ctx.manager.info(session_id, owner=owner))
 
 
-@router.delete("/{session_id}", status_code=204, summary="Delete a session (later calls: 410)",
-               responses=problem_responses(401, 403, 404, 410, 503))
-async def delete_session(session_id: str, ctx: AppContext = Depends(get_ctx),
-                         owner: str | None = Depends(caller)):
+@router.delete(
+    "/{session_id}",
+    status_code=204,
+    summary="Delete a session (later calls: 410)",
+    responses=problem_responses(401, 403, 404, 410, 503),
+)
+async def delete_session(
+    session_id: str, ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)
+):
     await ctx.manager.delete(session_id, owner=owner)
     stream = ctx.streams.get(session_id)
     if stream is not None:
@@ -153,25 +213,42 @@ async def delete_session(session_id: str, ctx: AppContext = Depends(get_ctx),
     return Response(status_code=204)
 
 
-@router.post("/{session_id}/frames", response_model=ResultModel, openapi_extra=_JPEG_DOC,
-             responses=problem_responses(*_COMMON), summary="Track one frame (raw image/jpeg)")
-async def push_frame(session_id: str, request: Request, seq: int = Query(..., ge=0, le=MAX_SEQ),
-                     ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)):
+@router.post(
+    "/{session_id}/frames",
+    response_model=ResultModel,
+    openapi_extra=_JPEG_DOC,
+    responses=problem_responses(*_COMMON),
+    summary="Track one frame (raw image/jpeg)",
+)
+async def push_frame(
+    session_id: str,
+    request: Request,
+    seq: int = Query(..., ge=0, le=MAX_SEQ),
+    ctx: AppContext = Depends(get_ctx),
+    owner: str | None = Depends(caller),
+):
     jpeg = await read_jpeg_body(request, ctx.settings.max_image_bytes)
     t_start = time.perf_counter()
     ctx.metrics.frames_received.labels("rest").inc()
-    result, replayed = await ctx.manager.push_frame(session_id, seq, jpeg, owner=owner,
-                                                    t_start=t_start)
+    result, replayed = await ctx.manager.push_frame(session_id, seq, jpeg, owner=owner, t_start=t_start)
     _observe(ctx, result, replayed)
     return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
 
 
-@router.post("/{session_id}/frames:batch", response_model=BatchModel, openapi_extra=_BATCH_DOC,
-             responses=problem_responses(*_COMMON),
-             summary="Track ordered frames of one session in one call")
-async def push_batch(session_id: str, request: Request,
-                     start_seq: int | None = Query(None, ge=0, le=MAX_SEQ),
-                     ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)):
+@router.post(
+    "/{session_id}/frames:batch",
+    response_model=BatchModel,
+    openapi_extra=_BATCH_DOC,
+    responses=problem_responses(*_COMMON),
+    summary="Track ordered frames of one session in one call",
+)
+async def push_batch(
+    session_id: str,
+    request: Request,
+    start_seq: int | None = Query(None, ge=0, le=MAX_SEQ),
+    ctx: AppContext = Depends(get_ctx),
+    owner: str | None = Depends(caller),
+):
     s = ctx.settings
     cap = s.max_batch_frames * (s.max_image_bytes + 1024)
     form = await read_form(request, cap, max_files=s.max_batch_frames, max_part=s.max_image_bytes)
@@ -190,17 +267,20 @@ async def push_batch(session_id: str, request: Request,
         seqs = list(range(start_seq, start_seq + len(images)))
     else:
         raise ServiceError("bad_request", "give one `seq` field per image or ?start_seq=N")
-    results, error = [], None
+    results: list[dict] = []
+    error = None
     for seq, part in zip(seqs, images):
         jpeg = await part.read()
         ctx.metrics.frames_received.labels("rest").inc()
         try:
-            result, replayed = await ctx.manager.push_frame(session_id, seq, jpeg, owner=owner,
-                                                            wait_for_pool=True)
+            result, replayed = await ctx.manager.push_frame(
+                session_id, seq, jpeg, owner=owner, wait_for_pool=True
+            )
         except ServiceError as err:
             if not results:
                 raise  # nothing applied: the plain problem response
             from api.problems import problem_body
+
             ctx.metrics.errors.labels(err.code).inc()
             error = {**problem_body(err, request.url.path), "seq": seq}
             break
@@ -209,18 +289,26 @@ async def push_batch(session_id: str, request: Request,
     return JSONBody({"results": results, "error": error})
 
 
-@router.put("/{session_id}/target", response_model=ResultModel, openapi_extra=_MULTIPART_DOC,
-            responses=problem_responses(*_COMMON),
-            summary="Re-initialise the target (new box, optionally a new resolution)")
-async def put_target(session_id: str, request: Request, seq: int = Query(..., ge=0, le=MAX_SEQ),
-                     ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)):
+@router.put(
+    "/{session_id}/target",
+    response_model=ResultModel,
+    openapi_extra=_MULTIPART_DOC,
+    responses=problem_responses(*_COMMON),
+    summary="Re-initialise the target (new box, optionally a new resolution)",
+)
+async def put_target(
+    session_id: str,
+    request: Request,
+    seq: int = Query(..., ge=0, le=MAX_SEQ),
+    ctx: AppContext = Depends(get_ctx),
+    owner: str | None = Depends(caller),
+):
     cap = ctx.settings.max_image_bytes
     form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
     jpeg = await _image_part(form)
     box = _box_field(form)
     t_start = time.perf_counter()
     ctx.metrics.frames_received.labels("rest").inc()
-    result, replayed = await ctx.manager.reinit(session_id, seq, jpeg, box, owner=owner,
-                                                t_start=t_start)
+    result, replayed = await ctx.manager.reinit(session_id, seq, jpeg, box, owner=owner, t_start=t_start)
     _observe(ctx, result, replayed)
     return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)

@@ -1,4 +1,5 @@
 """Service settings from the environment (prefix TRACKER_), e.g. TRACKER_REDIS_URL."""
+
 from __future__ import annotations
 
 from pydantic import Field
@@ -56,15 +57,21 @@ class Settings(BaseSettings):
 
     def session_limits(self) -> SessionLimits:
         return SessionLimits(
-            max_sessions=self.max_sessions, session_ttl_s=self.session_ttl_s,
-            max_image_bytes=self.max_image_bytes, max_pixels=self.max_pixels,
-            lease_ms=self.lease_ms, lease_wait_ms=self.lease_wait_ms,
-            step_delay_ms=self.step_delay_ms)
+            max_sessions=self.max_sessions,
+            session_ttl_s=self.session_ttl_s,
+            max_image_bytes=self.max_image_bytes,
+            max_pixels=self.max_pixels,
+            lease_ms=self.lease_ms,
+            lease_wait_ms=self.lease_wait_ms,
+            step_delay_ms=self.step_delay_ms,
+        )
 
     def public_limits(self) -> dict:
         return {
-            "max_image_bytes": self.max_image_bytes, "max_pixels": self.max_pixels,
+            "max_image_bytes": self.max_image_bytes,
+            "max_pixels": self.max_pixels,
             "ws_max_message_bytes": self.ws_max_message_bytes,
-            "max_batch_frames": self.max_batch_frames, "max_sessions": self.max_sessions,
+            "max_batch_frames": self.max_batch_frames,
+            "max_sessions": self.max_sessions,
             "session_ttl_s": self.session_ttl_s,
         }

@@ -11,6 +11,7 @@ Per connection three tasks, joined by small bounded buffers (SERVICE.md §2.4):
 - The sender gives up on a client that does not read for `ws_send_timeout_s`: close 1008.
 - One live connection per session: a new one closes the old one with 4409.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -18,6 +19,7 @@ import contextlib
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import orjson
 from fastapi import APIRouter, WebSocket
@@ -37,17 +39,21 @@ CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_POLICY, CLOSE_SERVER_ERROR = 1000, 1001, 1
 CLOSE_TRY_AGAIN, CLOSE_NOT_FOUND, CLOSE_SUPERSEDED, CLOSE_EXPIRED = 1013, 4404, 4409, 4410
 
 # Problems that end the stream, with their close code; every other problem is per frame.
-FATAL_CLOSE_CODES = {"session_not_found": CLOSE_NOT_FOUND, "session_expired": CLOSE_EXPIRED,
-                     "forbidden": CLOSE_POLICY, "unauthenticated": CLOSE_POLICY}
+FATAL_CLOSE_CODES = {
+    "session_not_found": CLOSE_NOT_FOUND,
+    "session_expired": CLOSE_EXPIRED,
+    "forbidden": CLOSE_POLICY,
+    "unauthenticated": CLOSE_POLICY,
+}
 
 
 @dataclass
 class FrameItem:
-    kind: str              # "frame" | "reinit"
+    kind: str  # "frame" | "reinit"
     seq: int
     jpeg: bytes
     box: list | None
-    received: float       # perf_counter() when the message arrived
+    received: float  # perf_counter() when the message arrived
 
 
 class RealtimeInbox:
@@ -147,8 +153,7 @@ class StreamConnection:
                 if replaced is not None:
                     self.dropped_pending += 1
                     m.frames_dropped.labels("superseded").inc()
-                    self.emit_if_room({"type": "dropped", "seq": replaced.seq,
-                                       "reason": "superseded"})
+                    self.emit_if_room({"type": "dropped", "seq": replaced.seq, "reason": "superseded"})
             elif message.get("text") is not None:
                 try:
                     msg = orjson.loads(message["text"])
@@ -156,9 +161,13 @@ class StreamConnection:
                     msg = None
                 if isinstance(msg, dict) and msg.get("type") == "close":
                     return "close"
-                await self.emit(error_message(
-                    "bad_request", "text messages: only {\"type\": \"close\"}; frames are "
-                                   "binary [u32 len][JSON header][JPEG]"))
+                await self.emit(
+                    error_message(
+                        "bad_request",
+                        'text messages: only {"type": "close"}; frames are '
+                        "binary [u32 len][JSON header][JPEG]",
+                    )
+                )
 
     async def _parse_binary(self, data: bytes) -> FrameItem | None:
         received = time.perf_counter()
@@ -171,12 +180,12 @@ class StreamConnection:
         valid_seq = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= MAX_SEQ
         echo = seq if valid_seq else None  # never echo arbitrary client JSON back
         if kind not in ("frame", "reinit"):
-            await self.emit(error_message(
-                "bad_request", f"header type must be frame or reinit, got {kind!r:.80}", echo))
+            await self.emit(
+                error_message("bad_request", f"header type must be frame or reinit, got {kind!r:.80}", echo)
+            )
             return None
-        if not valid_seq:
-            await self.emit(error_message("bad_request",
-                                          "header needs an integer seq in [0, 2**53 - 1]"))
+        if not isinstance(seq, int) or not valid_seq:
+            await self.emit(error_message("bad_request", "header needs an integer seq in [0, 2**53 - 1]"))
             return None
         return FrameItem(kind, seq, jpeg, header.get("box"), received)
 
@@ -193,12 +202,24 @@ class StreamConnection:
             try:
                 if item.kind == "frame":
                     result, replayed = await manager.push_frame(
-                        self.sid, item.seq, item.jpeg, owner=self.owner, wait_for_pool=lossless,
-                        dropped=dropped, t_start=item.received)
+                        self.sid,
+                        item.seq,
+                        item.jpeg,
+                        owner=self.owner,
+                        wait_for_pool=lossless,
+                        dropped=dropped,
+                        t_start=item.received,
+                    )
                 else:
                     result, replayed = await manager.reinit(
-                        self.sid, item.seq, item.jpeg, item.box, owner=self.owner,
-                        wait_for_pool=lossless, t_start=item.received)
+                        self.sid,
+                        item.seq,
+                        item.jpeg,
+                        item.box,
+                        owner=self.owner,
+                        wait_for_pool=lossless,
+                        t_start=item.received,
+                    )
                     self.dropped_pending += dropped
             except ServiceError as err:
                 self.dropped_pending += dropped
@@ -229,7 +250,7 @@ class StreamConnection:
             await asyncio.wait_for(self.outbox.join(), timeout_s)
 
     async def run(self) -> None:
-        tasks = {
+        tasks: dict[str, asyncio.Task[Any]] = {
             "receiver": asyncio.create_task(self.receiver()),
             "processor": asyncio.create_task(self.processor()),
             "sender": asyncio.create_task(self.sender()),
@@ -274,7 +295,7 @@ class StreamConnection:
     async def _wait_processor(task) -> tuple[int, str] | None:
         try:
             return await task
-        except Exception:  # noqa: BLE001 - reported as a server error close
+        except Exception:
             log.exception("stream processor failed")
             return CLOSE_SERVER_ERROR, "internal error"
 
@@ -282,9 +303,9 @@ class StreamConnection:
 async def safe_close(ws: WebSocket, code: int, reason: str = "") -> None:
     try:
         await asyncio.wait_for(ws.close(code=code, reason=reason[:120]), 2.0)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         _abort_transport(ws)  # not even the close frame goes out: the client stopped reading
-    except Exception:  # noqa: BLE001 - the connection is already gone
+    except Exception:
         pass
 
 
@@ -326,9 +347,13 @@ def _wants_auth_message(ws: WebSocket, ctx: AppContext) -> bool:
     """A browser that speaks tracker.v1 but sent no key (no header, no bearer.<key>
     subprotocol) authenticates with its first message instead (SERVICE.md §2.4)."""
     offered = ws.scope.get("subprotocols", [])
-    return (ctx.auth.enabled and TRACKER_SUBPROTOCOL in offered
-            and not any(p.startswith(BEARER_SUBPROTOCOL_PREFIX) for p in offered)
-            and not ws.headers.get("authorization") and not ws.headers.get("x-api-key"))
+    return (
+        ctx.auth.enabled
+        and TRACKER_SUBPROTOCOL in offered
+        and not any(p.startswith(BEARER_SUBPROTOCOL_PREFIX) for p in offered)
+        and not ws.headers.get("authorization")
+        and not ws.headers.get("x-api-key")
+    )
 
 
 async def _authenticate_by_message(ws: WebSocket, ctx: AppContext) -> tuple[bool, str | None]:
@@ -340,12 +365,13 @@ async def _authenticate_by_message(ws: WebSocket, ctx: AppContext) -> tuple[bool
         msg = orjson.loads(message["text"]) if message.get("text") is not None else None
         if isinstance(msg, dict) and msg.get("type") == "auth" and isinstance(msg.get("token"), str):
             token = msg["token"]
-    except (asyncio.TimeoutError, orjson.JSONDecodeError, WebSocketDisconnect):
+    except (TimeoutError, orjson.JSONDecodeError, WebSocketDisconnect):
         pass
     try:
         if token is None:
-            raise ServiceError("unauthenticated", "first message must be "
-                               '{"type": "auth", "token": "<key>"} within 2 s')
+            raise ServiceError(
+                "unauthenticated", 'first message must be {"type": "auth", "token": "<key>"} within 2 s'
+            )
         return True, ctx.auth.authenticate({"authorization": f"Bearer {token}"})
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
@@ -378,9 +404,15 @@ async def _accept(ws: WebSocket) -> None:
 
 
 def _hello(ctx: AppContext, sid: str, mode: str, last_seq: int, frame_size: dict) -> dict:
-    return {"type": "hello", "session_id": sid, "mode": mode, "last_seq": last_seq,
-            "frame_size": frame_size, "max_message_bytes": ctx.settings.ws_max_message_bytes,
-            "ping_interval_s": ctx.settings.ws_ping_interval_s}
+    return {
+        "type": "hello",
+        "session_id": sid,
+        "mode": mode,
+        "last_seq": last_seq,
+        "frame_size": frame_size,
+        "max_message_bytes": ctx.settings.ws_max_message_bytes,
+        "ping_interval_s": ctx.settings.ws_ping_interval_s,
+    }
 
 
 def _mode(ws: WebSocket) -> str | None:
@@ -444,7 +476,7 @@ async def inband_stream(ws: WebSocket):
     ctx, owner, mode = opened
     try:
         message = await asyncio.wait_for(ws.receive(), ctx.settings.ws_init_timeout_s)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         return await safe_close(ws, CLOSE_POLICY, "no init message")
     except WebSocketDisconnect:
         return
@@ -460,8 +492,7 @@ async def inband_stream(ws: WebSocket):
         if header.get("type") != "init":
             raise ServiceError("bad_request", "first message must have header type init")
         ctx.metrics.frames_received.labels("ws").inc()
-        rec, result = await ctx.manager.create(jpeg, header.get("box"), header.get("config"),
-                                               owner=owner)
+        rec, result = await ctx.manager.create(jpeg, header.get("box"), header.get("config"), owner=owner)
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
         await ws.send_text(_json(error_message(err.code, err.detail, 0)))

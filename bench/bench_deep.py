@@ -61,12 +61,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", type=Path, default=None, help="models directory (default: models/)")
     args = parser.parse_args(argv)
 
-    print(f"# bench_deep: onnxruntime {ort.__version__}, {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} cpus, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}, "
-          f"models {models_dir(args.models)}, {args.repeats} runs after {args.warmup} warm-up")
-    header = "| backbone | outputs (cells) | input px | " + " | ".join(
-        f"{t} thread{'s' if t > 1 else ''} median (min) ms" for t in args.threads
-    ) + " |"
+    print(
+        f"# bench_deep: onnxruntime {ort.__version__}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cpus, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}, "
+        f"models {models_dir(args.models)}, {args.repeats} runs after {args.warmup} warm-up"
+    )
+    header = (
+        "| backbone | outputs (cells) | input px | "
+        + " | ".join(f"{t} thread{'s' if t > 1 else ''} median (min) ms" for t in args.threads)
+        + " |"
+    )
     print(header)
     print("|" + "---|" * (3 + len(args.threads)))
     for name in args.backbones:
@@ -78,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
                 extractor = FeatureExtractor(name, threads=threads, models_dir=args.models)
                 if cells is None:
                     cells = ", ".join(
-                        f"{o.name} {o.channels}ch {o.cells(size)}x{o.cells(size)}" for o in extractor.spec.outputs
+                        f"{o.name} {o.channels}ch {o.cells(size)}x{o.cells(size)}"
+                        for o in extractor.spec.outputs
                     )
                 times = time_extract(extractor, patch, args.warmup, args.repeats)
                 cols.append(f"{statistics.median(times):.1f} ({min(times):.1f})")

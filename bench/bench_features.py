@@ -15,6 +15,7 @@ sizes it (search_area_scale * sqrt(w * h)), each call on the next frame as in tr
 
 Targets (issue 2): fhog <= 0.5 ms, colornames <= 0.3 ms, sample_patch <= 0.2 ms.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,21 +35,30 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from core.features import (colornames, extract_hc, extract_hc_windowed, fhog, gray_cells, intensity_channels,  # noqa: E402
-                           is_grey_frame, sample_patch, sample_patches, warmup)
+from core.features import (  # noqa: E402
+    colornames,
+    extract_hc,
+    extract_hc_windowed,
+    fhog,
+    gray_cells,
+    intensity_channels,
+    is_grey_frame,
+    sample_patch,
+    sample_patches,
+    warmup,
+)
 
 DATA_DIR = REPO.parent / "shared" / "data"
 PATCH = 200
 SEARCH_AREA_SCALE = 5.0  # TrackerConfig's default: the window is 5x the target's side
-TARGETS_MS = {"fhog colour": 0.5, "colornames": 0.3, "sample_patch shrink": 0.2,
-              "sample_patch enlarge": 0.2}
+TARGETS_MS = {"fhog colour": 0.5, "colornames": 0.3, "sample_patch shrink": 0.2, "sample_patch enlarge": 0.2}
 
 
 def load_patches(sequence: str, n_frames: int):
     """Frames of `sequence` and 0-based target centres from its ground truth."""
     seq_dir = DATA_DIR / "sequences" / sequence
     frames = sorted((seq_dir / "img").glob("*.jpg"))[:n_frames]
-    boxes = np.loadtxt(seq_dir / "groundtruth_rect.txt", delimiter=",")[:len(frames)]
+    boxes = np.loadtxt(seq_dir / "groundtruth_rect.txt", delimiter=",")[: len(frames)]
     images = [cv2.imread(str(f), cv2.IMREAD_COLOR) for f in frames]
     centres = [(y - 1 + h // 2, x - 1 + w // 2) for x, y, w, h in boxes]  # §1.2, 0-based
     return images, centres
@@ -90,12 +100,13 @@ def main() -> int:
     colour = [sample_patch(im, c, (240, 240), (PATCH, PATCH)) for im, c in shrink]
     grey = [cv2.cvtColor(p, cv2.COLOR_BGR2GRAY) for p in colour]
     cell = args.cell
-    scales = [1.01 ** k for k in (-2, -1, 0, 1, 2)]
+    scales = [1.01**k for k in (-2, -1, 0, 1, 2)]
 
     big_images, big_centres = load_patches(args.large_sequence, args.frames)
     big = list(zip(big_images, big_centres))
-    x, y, w, h = np.loadtxt(DATA_DIR / "sequences" / args.large_sequence / "groundtruth_rect.txt",
-                            delimiter=",")[0]
+    _x, _y, w, h = np.loadtxt(
+        DATA_DIR / "sequences" / args.large_sequence / "groundtruth_rect.txt", delimiter=","
+    )[0]
     big_side = round(SEARCH_AREA_SCALE * float(np.sqrt(w * h)))
     grid = PATCH // cell
     window = np.outer(np.hanning(grid), np.hanning(grid)).astype(np.float32)
@@ -108,20 +119,26 @@ def main() -> int:
     def frame_per_window(side):
         """One tracker frame as core/tracker.py extracts it: per scale sample_patch, extract_hc,
         then the channel-first windowing."""
+
         def run(arg):
             im, c = arg
             for i, s in enumerate(scales):
                 patch = sample_patch(im, c, (round(side * s),) * 2, (PATCH, PATCH))
-                np.multiply(extract_hc(patch, cell, ("hog", "cn")).transpose(2, 0, 1), window, out=per_frame[i])
+                np.multiply(
+                    extract_hc(patch, cell, ("hog", "cn")).transpose(2, 0, 1), window, out=per_frame[i]
+                )
+
         return run
 
     def frame_batched(side):
         """The same arrays with sample_patches and extract_hc_windowed."""
+
         def run(arg):
             im, c = arg
             patches = sample_patches(im, c, [(round(side * s),) * 2 for s in scales], (PATCH, PATCH))
             for i, patch in enumerate(patches):
                 extract_hc_windowed(patch, cell, ("hog", "cn"), window, per_frame[i])
+
         return run
 
     def scales_large_one_call(arg):  # sample_patches: the 5 windows from one read of the frame
@@ -143,11 +160,19 @@ def main() -> int:
         ("gray_cells", lambda p: gray_cells(p, cell), grey),
         ("extract_hc hog+cn", lambda p: extract_hc(p, cell, ("hog", "cn")), colour),
         ("  + transpose * window", windowed_by_hand, colour),
-        ("extract_hc_windowed hog+cn", lambda p: extract_hc_windowed(p, cell, ("hog", "cn"), window, planes), colour),
+        (
+            "extract_hc_windowed hog+cn",
+            lambda p: extract_hc_windowed(p, cell, ("hog", "cn"), window, planes),
+            colour,
+        ),
         ("is_grey_frame", is_grey_frame, images),
         ("frame: 5 scales, per window", frame_per_window(240), shrink),
         ("frame: 5 scales, batched", frame_batched(240), shrink),
-        (f"sample_patch large {big_side}", lambda a: sample_patch(a[0], a[1], (big_side, big_side), (PATCH, PATCH)), big),
+        (
+            f"sample_patch large {big_side}",
+            lambda a: sample_patch(a[0], a[1], (big_side, big_side), (PATCH, PATCH)),
+            big,
+        ),
         ("5 x sample_patch large", scales_large_per_window, big),
         ("sample_patches large x5", scales_large_one_call, big),
         ("frame large: per window", frame_per_window(big_side), big),
@@ -155,17 +180,20 @@ def main() -> int:
     ]
     fh, fw = images[0].shape[:2]
     bh, bw = big_images[0].shape[:2]
-    print(f"core.features on {args.sequence} ({fw}x{fh} frames, {len(images)} of them), "
-          f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each; "
-          f"large: {args.large_sequence} ({bw}x{bh} frames, window {big_side})")
-    print(f"python {platform.python_version()}, {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"core.features on {args.sequence} ({fw}x{fh} frames, {len(images)} of them), "
+        f"{PATCH}x{PATCH} patches, cell {cell}, single thread, {args.repeats} calls each; "
+        f"large: {args.large_sequence} ({bw}x{bh} frames, window {big_side})"
+    )
+    print(
+        f"python {platform.python_version()}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
+    )
     print(f"{'function':28s} {'median ms':>10s} {'p90 ms':>8s} {'cpu median':>11s} {'min ms':>7s}  target")
     results = {}
     for name, fn, inputs in cases:
         wall, cpu = time_calls(fn, inputs, args.repeats)
-        med, p90, cpu_med = (float(np.median(wall)), float(np.percentile(wall, 90)),
-                             float(np.median(cpu)))
+        med, p90, cpu_med = (float(np.median(wall)), float(np.percentile(wall, 90)), float(np.median(cpu)))
         best = float(wall.min())
         results[name] = {"median_ms": med, "p90_ms": p90, "cpu_median_ms": cpu_med, "min_ms": best}
         target = TARGETS_MS.get(name)

@@ -11,6 +11,7 @@ sessions (WebSocket, lossless, one frame in flight per session).
 
 It starts its own `python -m api` processes on free ports and stops them afterwards.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,16 +42,21 @@ WARMUP_FRAMES = 5  # first frames of a session are excluded from latency statist
 def load_frames(name: str, n: int, size=(640, 480), quality=90):
     seq_dir = DATA / name
     paths = sorted((seq_dir / "img").glob("*.jpg"))[:n]
-    x, y, w, h = (float(v) for v in (seq_dir / "groundtruth_rect.txt").read_text()
-                  .splitlines()[0].replace("\t", ",").split(",")[:4])
+    x, y, w, h = (
+        float(v)
+        for v in (seq_dir / "groundtruth_rect.txt")
+        .read_text()
+        .splitlines()[0]
+        .replace("\t", ",")
+        .split(",")[:4]
+    )
     first = cv2.imread(str(paths[0]))
     sx, sy = size[0] / first.shape[1], size[1] / first.shape[0]
     box = ((x - 1) * sx, (y - 1) * sy, w * sx, h * sy)
     frames = []
     for p in paths:
         img = cv2.resize(cv2.imread(str(p)), size, interpolation=cv2.INTER_AREA)
-        frames.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])[1]
-                      .tobytes())
+        frames.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes())
     return frames, box
 
 
@@ -67,7 +73,11 @@ class Service:
         full = {**os.environ, "OMP_NUM_THREADS": "1", **env}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "api", "--port", str(self.port), "--log-level", "warning"],
-            cwd=REPO, env=full, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            cwd=REPO,
+            env=full,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             try:
@@ -88,9 +98,12 @@ class Service:
 
 
 def create(url, jpeg, box, config):
-    r = httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
-                   data={"box": ",".join(f"{v:.3f}" for v in box),
-                         "config": json.dumps(config)}, timeout=120)
+    r = httpx.post(
+        f"{url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        data={"box": ",".join(f"{v:.3f}" for v in box), "config": json.dumps(config)},
+        timeout=120,
+    )
     r.raise_for_status()
     return r.json()["session_id"]
 
@@ -101,8 +114,12 @@ async def stream_rest(url, frames, box, config) -> list[dict]:
     async with httpx.AsyncClient(timeout=120) as client:
         for i in range(1, len(frames)):
             t0 = time.perf_counter()
-            r = await client.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": i},
-                                  content=frames[i], headers={"content-type": "image/jpeg"})
+            r = await client.post(
+                f"{url}/v1/sessions/{sid}/frames",
+                params={"seq": i},
+                content=frames[i],
+                headers={"content-type": "image/jpeg"},
+            )
             rtt = (time.perf_counter() - t0) * 1000
             r.raise_for_status()
             rows.append({**r.json()["latency_ms"], "rtt": rtt})
@@ -111,6 +128,7 @@ async def stream_rest(url, frames, box, config) -> list[dict]:
 
 async def stream_ws(url, frames, box, config) -> list[dict]:
     from websockets.asyncio.client import connect
+
     sid = create(url, frames[0], box, config)
     ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream?mode=lossless"
     rows = []
@@ -182,10 +200,22 @@ def summarise(rows):
     col = lambda k: [r[k] for r in rows]  # noqa: E731
     stats = {}
     for r in rows:  # time in the service that no stage accounts for (event loop, scheduling)
-        r["other"] = r["total"] - sum(r.get(k, 0.0) for k in (
-            "queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io"))
-    for key in ("queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io",
-                "other", "total", "rtt"):
+        r["other"] = r["total"] - sum(
+            r.get(k, 0.0)
+            for k in ("queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io")
+        )
+    for key in (
+        "queue",
+        "decode",
+        "track",
+        "state_codec",
+        "return",
+        "lease_wait",
+        "state_io",
+        "other",
+        "total",
+        "rtt",
+    ):
         stats[key] = (pct(col(key), 50), pct(col(key), 95))
     over = [r["total"] - r["track"] for r in rows]
     over_rtt = [r["rtt"] - r["track"] for r in rows]
@@ -208,6 +238,7 @@ async def throughput(url, frames, box, config, sessions: int) -> float:
                 await ws.send(encode_message({"type": "frame", "seq": i}, frames[i]))
                 msg = json.loads(await ws.recv())
                 assert msg["type"] == "result", msg
+
     t0 = time.perf_counter()
     await asyncio.gather(*(one(s) for s in sids))
     elapsed = time.perf_counter() - t0
@@ -222,19 +253,27 @@ def main(argv=None):
     ap.add_argument("--preset", default="full")
     ap.add_argument("--pool-size", type=int, default=2)
     ap.add_argument("--redis-url", default="redis://127.0.0.1:6379/0")
-    ap.add_argument("--repeat", type=int, default=3,
-                    help="rounds: latency rows are pooled over rounds, throughput is the median")
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="rounds: latency rows are pooled over rounds, throughput is the median",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     config = {"preset": args.preset}
     frames, box = load_frames(args.sequence, args.frames)
     print(f"# load average at start: {os.getloadavg()[0]:.1f}")
-    print(f"# {args.sequence}: {len(frames)} frames at 640x480, "
-          f"{np.mean([len(f) for f in frames]) / 1024:.0f} KiB JPEG avg, preset {args.preset}, "
-          f"pool {args.pool_size}, cpus {os.cpu_count()}")
+    print(
+        f"# {args.sequence}: {len(frames)} frames at 640x480, "
+        f"{np.mean([len(f) for f in frames]) / 1024:.0f} KiB JPEG avg, preset {args.preset}, "
+        f"pool {args.pool_size}, cpus {os.cpu_count()}"
+    )
     prefix = f"bench-{secrets.token_hex(3)}"
-    stores = {"memory": {"TRACKER_REDIS_URL": ""},
-              "redis": {"TRACKER_REDIS_URL": args.redis_url, "TRACKER_REDIS_PREFIX": prefix}}
+    stores = {
+        "memory": {"TRACKER_REDIS_URL": ""},
+        "redis": {"TRACKER_REDIS_URL": args.redis_url, "TRACKER_REDIS_PREFIX": prefix},
+    }
     base_env = {"TRACKER_POOL_SIZE": str(args.pool_size), "TRACKER_MAX_SESSIONS": "64"}
     report = {"latency": {}, "throughput": {}, "args": vars(args) | {"json": str(args.json)}}
     # Both services run side by side (an idle one costs no CPU), so the rounds below can
@@ -256,12 +295,14 @@ def main(argv=None):
             for store, service in services.items():
                 for n in (1, 2, 4):
                     with CpuMeter(service.proc.pid) as meter:
-                        fps = asyncio.run(throughput(
-                            service.url, frames[: args.throughput_frames], box, config, n))
+                        fps = asyncio.run(
+                            throughput(service.url, frames[: args.throughput_frames], box, config, n)
+                        )
                     rounds[store][n].append(fps)
                     others[store][n].append(meter.others)
-        report["throughput"] = {store: {n: statistics.median(v) for n, v in r.items()}
-                                for store, r in rounds.items()}
+        report["throughput"] = {
+            store: {n: statistics.median(v) for n, v in r.items()} for store, r in rounds.items()
+        }
         report["throughput_rounds"] = rounds
         report["other_jobs_cores"] = others
     finally:
@@ -269,31 +310,48 @@ def main(argv=None):
             service.stop()
     if args.redis_url:
         import redis
+
         client = redis.Redis.from_url(args.redis_url)
         keys = list(client.scan_iter(match=f"{prefix}:*"))
         if keys:
             client.delete(*keys)
 
-    cols = ("queue", "decode", "track", "state_codec", "return", "lease_wait", "state_io", "other",
-            "total", "rtt", "overhead", "overhead_rtt")
-    print(f"\nper-frame latency, ms, p50 / p95 over {args.repeat} rounds (server-reported stages;"
-          " rtt = client round trip;"
-          " overhead = total - track; overhead_rtt = rtt - track)")
+    cols = (
+        "queue",
+        "decode",
+        "track",
+        "state_codec",
+        "return",
+        "lease_wait",
+        "state_io",
+        "other",
+        "total",
+        "rtt",
+        "overhead",
+        "overhead_rtt",
+    )
+    print(
+        f"\nper-frame latency, ms, p50 / p95 over {args.repeat} rounds (server-reported stages;"
+        " rtt = client round trip;"
+        " overhead = total - track; overhead_rtt = rtt - track)"
+    )
     print("| path | " + " | ".join(cols) + " |")
     print("|---|" + "---|" * len(cols))
     for path, st in report["latency"].items():
         cells = [f"{st[c][0]:.1f} / {st[c][1]:.1f}" for c in cols]
         print(f"| {path} | " + " | ".join(cells) + " |")
-    print("\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each;"
-          f" median of {args.repeat} interleaved rounds)")
-    print("| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 | cores taken by other jobs "
-          "(median, per session count) |")
+    print(
+        "\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each;"
+        f" median of {args.repeat} interleaved rounds)"
+    )
+    print(
+        "| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 | cores taken by other jobs "
+        "(median, per session count) |"
+    )
     print("|---|---|---|---|---|---|")
     for store, tp in report["throughput"].items():
-        busy = " / ".join(f"{statistics.median(v):.2f}"
-                          for v in report["other_jobs_cores"][store].values())
-        print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x "
-              f"| {busy} |")
+        busy = " / ".join(f"{statistics.median(v):.2f}" for v in report["other_jobs_cores"][store].values())
+        print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x | {busy} |")
     print(f"\n# load average at end: {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))

@@ -19,12 +19,12 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from core import Tracker, TrackerConfig  # noqa: E402
-from core.features import warmup  # noqa: E402
+from core import Tracker, TrackerConfig
+from core.features import warmup
 
 DEFAULT_SEQUENCES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sequences"
 DEFAULT_NAMES = "Couple,Dog1,Jogging-1,bag,Surfing06"
@@ -98,7 +98,9 @@ def run(make, sequences):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--sequences", type=Path, default=DEFAULT_SEQUENCES)
     parser.add_argument("--names", default=DEFAULT_NAMES)
     parser.add_argument("--preset", action="append")
@@ -112,7 +114,9 @@ def main() -> None:
     names = args.names.split(",")
     sequences = [load(args.sequences / name, args.max_frames) for name in names]
     frames = sum(len(f) - 1 for f, _ in sequences)
-    print(f"{len(names)} sequences ({','.join(names)}), {frames} updates, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
+    print(
+        f"{len(names)} sequences ({','.join(names)}), {frames} updates, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}"
+    )
     rows = []
     if not args.no_csrt:
         rows.append(("cv-CSRT", *run(Csrt, sequences)))

@@ -7,6 +7,7 @@ sequences (the measurement behind docs/BENCHMARKS.md "Deep features"; the harnes
 
 FPS = all frames (init included) / process CPU time of init + update, frames decoded beforehand.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,10 +21,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import numpy as np  # noqa: E402
-from bench_tracker import DEFAULT_SEQUENCES, load, score  # noqa: E402
+import numpy as np
+from bench_tracker import DEFAULT_SEQUENCES, load, score
 
-from core import Tracker, TrackerConfig  # noqa: E402
+from core import Tracker, TrackerConfig
 
 
 def parse_value(text: str):
@@ -58,8 +59,10 @@ def main():
         size = max(size, len(tracker.state_bytes()))
         dp, auc = score(np.array(boxes, dtype=float), truth)
         dps.append(dp), aucs.append(auc), per.append(f"{100 * auc:.0f}")
-    print(f"{args.preset} {overrides} DP {100 * np.mean(dps):.1f} AUC {100 * np.mean(aucs):.1f} "
-          f"cpuFPS {frames / cpu:.1f} max_state {size / 1e6:.2f} MB per {' '.join(per)}")
+    print(
+        f"{args.preset} {overrides} DP {100 * np.mean(dps):.1f} AUC {100 * np.mean(aucs):.1f} "
+        f"cpuFPS {frames / cpu:.1f} max_state {size / 1e6:.2f} MB per {' '.join(per)}"
+    )
 
 
 if __name__ == "__main__":

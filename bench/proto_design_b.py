@@ -5,6 +5,7 @@ one mask, one learning rate). Prototype only (the PCA basis is not in the state)
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/proto_design_b.py --preset full --channels 16
 """
+
 from __future__ import annotations
 
 import argparse
@@ -17,15 +18,15 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-from bench_tracker import DEFAULT_SEQUENCES, load, score  # noqa: E402
+import cv2
+import numpy as np
+from bench_tracker import DEFAULT_SEQUENCES, load, score
 
-from core import Tracker, TrackerConfig  # noqa: E402
-from core.deep import get_extractor  # noqa: E402
-from core.features.patch import sample_patch  # noqa: E402
-from core.filters.bacf import rfft2  # noqa: E402
-from core.filters.deep_block import pca_basis  # noqa: E402
+from core import Tracker, TrackerConfig
+from core.deep import get_extractor
+from core.features.patch import sample_patch
+from core.filters.bacf import rfft2
+from core.filters.deep_block import pca_basis
 
 
 class DesignB(Tracker):
@@ -50,7 +51,9 @@ class DesignB(Tracker):
             self.basis = pca_basis(cells, self.channels)
         cells = cells @ self.basis
         M, N = self.grid.M, self.grid.N
-        resized = cv2.resize(cells, (N, M), interpolation=cv2.INTER_LINEAR).reshape(M, N, -1).transpose(2, 0, 1)
+        resized = (
+            cv2.resize(cells, (N, M), interpolation=cv2.INTER_LINEAR).reshape(M, N, -1).transpose(2, 0, 1)
+        )
         deep = rfft2(resized * self.window).astype(np.complex64)
         # ECO-style per-block normalisation with the HC block as the unit: the deep channels get
         # the HC block's mean energy per channel (Parseval: spectral energy = spatial energy * T)
@@ -81,8 +84,10 @@ def main():
         frames += len(images)
         dp, auc = score(np.array(boxes, dtype=float), truth)
         dps.append(dp), aucs.append(auc), per.append(f"{100 * auc:.0f}")
-    print(f"design B {args.preset} +{args.channels} PCA ch of efficientnet_lite0_s8/block4 @200px: DP {100 * np.mean(dps):.1f} "
-          f"AUC {100 * np.mean(aucs):.1f} cpuFPS {frames / cpu:.1f} per {' '.join(per)}")
+    print(
+        f"design B {args.preset} +{args.channels} PCA ch of efficientnet_lite0_s8/block4 @200px: DP {100 * np.mean(dps):.1f} "
+        f"AUC {100 * np.mean(aucs):.1f} cpuFPS {frames / cpu:.1f} per {' '.join(per)}"
+    )
 
 
 if __name__ == "__main__":

@@ -1,24 +1,51 @@
 """Python client for the ASTABSCF tracking service (REST and WebSocket, sync and async).
 
-    from client import TrackerClient
-    with TrackerClient("http://127.0.0.1:8000") as c:
-        first = c.create_session(frame0, (x, y, w, h))
-        for frame in frames:
-            print(c.track(frame).box)
+from client import TrackerClient
+with TrackerClient("http://127.0.0.1:8000") as c:
+    first = c.create_session(frame0, (x, y, w, h))
+    for frame in frames:
+        print(c.track(frame).box)
 """
+
 from .async_client import AsyncTrackerClient
-from .errors import (AuthError, BadRequestError, ConflictError, PayloadTooLargeError, ProtocolError,
-                     RateLimitedError, SessionGoneError, SessionNotFoundError, TrackerAPIError,
-                     TrackerClientError, TransportError, UnavailableError,
-                     UnsupportedMediaTypeError)
+from .errors import (
+    AuthError,
+    BadRequestError,
+    ConflictError,
+    PayloadTooLargeError,
+    ProtocolError,
+    RateLimitedError,
+    SessionGoneError,
+    SessionNotFoundError,
+    TrackerAPIError,
+    TrackerClientError,
+    TransportError,
+    UnavailableError,
+    UnsupportedMediaTypeError,
+)
 from .models import FrameResult
 from .stream import AsyncTrackerStream, DroppedFrame, FrameError, TrackerStream
 from .sync_client import TrackerClient
 
 __all__ = [
-    "TrackerClient", "AsyncTrackerClient", "TrackerStream", "AsyncTrackerStream",
-    "FrameResult", "DroppedFrame", "FrameError",
-    "TrackerClientError", "TrackerAPIError", "TransportError", "ProtocolError", "AuthError",
-    "BadRequestError", "ConflictError", "PayloadTooLargeError", "RateLimitedError",
-    "SessionGoneError", "SessionNotFoundError", "UnavailableError", "UnsupportedMediaTypeError",
+    "AsyncTrackerClient",
+    "AsyncTrackerStream",
+    "AuthError",
+    "BadRequestError",
+    "ConflictError",
+    "DroppedFrame",
+    "FrameError",
+    "FrameResult",
+    "PayloadTooLargeError",
+    "ProtocolError",
+    "RateLimitedError",
+    "SessionGoneError",
+    "SessionNotFoundError",
+    "TrackerAPIError",
+    "TrackerClient",
+    "TrackerClientError",
+    "TrackerStream",
+    "TransportError",
+    "UnavailableError",
+    "UnsupportedMediaTypeError",
 ]

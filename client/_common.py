@@ -3,6 +3,7 @@
 Only the I/O differs between the two clients; everything that decides *what* to send and how to
 read the answer lives here so that both behave the same.
 """
+
 from __future__ import annotations
 
 import json
@@ -76,7 +77,9 @@ def check_response(response: httpx.Response) -> Any:
     try:
         return response.json()
     except ValueError as exc:
-        raise ProtocolError(f"expected JSON from {response.request.url}, got {response.text[:200]!r}") from exc
+        raise ProtocolError(
+            f"expected JSON from {response.request.url}, got {response.text[:200]!r}"
+        ) from exc
 
 
 def read_created(book: SessionBook, body: dict[str, Any], config, recreated: bool) -> FrameResult:

@@ -1,4 +1,5 @@
 """Asyncio REST client (httpx.AsyncClient) for one tracking session at a time."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -25,14 +26,16 @@ class AsyncTrackerClient(RestClientBase):
     async def close(self) -> None:
         await self._http.aclose()
 
-    async def __aenter__(self) -> "AsyncTrackerClient":
+    async def __aenter__(self) -> AsyncTrackerClient:
         return self
 
     async def __aexit__(self, *exc_info) -> None:
         await self.close()
 
     # -- sessions -------------------------------------------------------------------------
-    async def create_session(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
+    async def create_session(
+        self, image: ImageLike, box: Box, config: dict[str, Any] | None = None
+    ) -> FrameResult:
         return await self._create(image, box, config, recreated=False)
 
     async def _create(self, image, box, config, recreated: bool) -> FrameResult:

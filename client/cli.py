@@ -6,6 +6,7 @@
 By default the frames go to a running service (REST, or `--ws` for one lossless WebSocket
 stream); `--local` runs the tracker in this process instead, without any server.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,7 @@ class Backend(Protocol):
 
 def _row(index: int, box, confidence: float, state: str) -> dict[str, Any]:
     x, y, w, h = (float(v) for v in box)
-    return {"frame": index, "x": x, "y": y, "w": w, "h": h,
-            "confidence": float(confidence), "state": state}
+    return {"frame": index, "x": x, "y": y, "w": w, "h": h, "confidence": float(confidence), "state": state}
 
 
 class LocalBackend:
@@ -129,21 +129,33 @@ def parse_box(text: str) -> tuple[float, float, float, float]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="astabscf-track",
-        description="Track one object through a video or an image folder, starting from a box.")
+        description="Track one object through a video or an image folder, starting from a box.",
+    )
     parser.add_argument("source", help="video file, or a folder of images (name order; OTB SEQ/img works)")
-    parser.add_argument("--box", required=True, type=parse_box,
-                        help="first-frame box x,y,w,h in 0-based pixels")
+    parser.add_argument(
+        "--box", required=True, type=parse_box, help="first-frame box x,y,w,h in 0-based pixels"
+    )
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--server", default=None,
-                       help=f"service base URL (default $ASTABSCF_SERVER or {DEFAULT_SERVER})")
+    where.add_argument(
+        "--server", default=None, help=f"service base URL (default $ASTABSCF_SERVER or {DEFAULT_SERVER})"
+    )
     where.add_argument("--local", action="store_true", help="run the tracker in-process, no server")
-    parser.add_argument("--ws", action="store_true",
-                        help="with a server: stream over one lossless WebSocket instead of REST")
-    parser.add_argument("--api-key", default=os.environ.get("ASTABSCF_API_KEY"),
-                        help="API key for the service (default $ASTABSCF_API_KEY)")
-    parser.add_argument("--preset", default=None, help="tracker preset (baseline, sr, bs, full, deep, full-deep)")
-    parser.add_argument("--config", default=None,
-                        help='more tracker settings as a JSON object, e.g. \'{"learning_rate": 0.02}\'')
+    parser.add_argument(
+        "--ws", action="store_true", help="with a server: stream over one lossless WebSocket instead of REST"
+    )
+    parser.add_argument(
+        "--api-key",
+        default=os.environ.get("ASTABSCF_API_KEY"),
+        help="API key for the service (default $ASTABSCF_API_KEY)",
+    )
+    parser.add_argument(
+        "--preset", default=None, help="tracker preset (baseline, sr, bs, full, deep, full-deep)"
+    )
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="more tracker settings as a JSON object, e.g. '{\"learning_rate\": 0.02}'",
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the boxes to this .csv or .json file")
     parser.add_argument("--video-out", type=Path, default=None, help="write a video with the boxes drawn")
     parser.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
@@ -176,16 +188,28 @@ def make_backend(args: argparse.Namespace) -> Backend:
 def write_boxes(path: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".json":
-        frames = [{"frame": r["frame"], "box": {k: r[k] for k in ("x", "y", "w", "h")},
-                   "confidence": r["confidence"], "state": r["state"]} for r in rows]
+        frames = [
+            {
+                "frame": r["frame"],
+                "box": {k: r[k] for k in ("x", "y", "w", "h")},
+                "confidence": r["confidence"],
+                "state": r["state"],
+            }
+            for r in rows
+        ]
         path.write_text(json.dumps({**meta, "frames": frames}, indent=1))
         return
     with path.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=["frame", "x", "y", "w", "h", "confidence", "state"])
         writer.writeheader()
         for r in rows:
-            writer.writerow({**r, **{k: f"{r[k]:.2f}" for k in ("x", "y", "w", "h")},
-                             "confidence": f"{r['confidence']:.4f}"})
+            writer.writerow(
+                {
+                    **r,
+                    **{k: f"{r[k]:.2f}" for k in ("x", "y", "w", "h")},
+                    "confidence": f"{r['confidence']:.4f}",
+                }
+            )
 
 
 class AnnotatedVideo:
@@ -206,7 +230,13 @@ class AnnotatedVideo:
             self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
             if not self.writer.isOpened():
                 raise RuntimeError(f"OpenCV cannot write the video {self.path}")
-        colour = (0, 0, 255) if row["state"] == "lost" else (0, 200, 255) if row["state"] == "uncertain" else (0, 220, 0)
+        colour = (
+            (0, 0, 255)
+            if row["state"] == "lost"
+            else (0, 200, 255)
+            if row["state"] == "uncertain"
+            else (0, 220, 0)
+        )
         x, y, w, h = (int(round(row[k])) for k in ("x", "y", "w", "h"))
         cv2.rectangle(image, (x, y), (x + w, y + h), colour, 2)
         label = f"#{frame.index} {row['state']} {row['confidence']:.2f}"
@@ -227,8 +257,13 @@ def run(args: argparse.Namespace) -> int:
     rows: list[dict[str, Any]] = []
     started = time.perf_counter()
     try:
-        with tqdm(total=source.count, unit="frame", disable=args.no_progress, file=sys.stderr,
-                  desc=f"tracking ({backend.name})") as bar:
+        with tqdm(
+            total=source.count,
+            unit="frame",
+            disable=args.no_progress,
+            file=sys.stderr,
+            desc=f"tracking ({backend.name})",
+        ) as bar:
             for frame in source:
                 row = backend.init(frame, args.box) if frame.index == 0 else backend.update(frame)
                 rows.append(row)
@@ -245,20 +280,33 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.source}: no frames", file=sys.stderr)
         return 1
     fps = len(rows) / elapsed if elapsed > 0 else 0.0
-    meta = {"source": str(args.source), "backend": backend.name, "first_box": list(args.box),
-            "frames_tracked": len(rows), "fps": round(fps, 2)}
+    meta = {
+        "source": str(args.source),
+        "backend": backend.name,
+        "first_box": list(args.box),
+        "frames_tracked": len(rows),
+        "fps": round(fps, 2),
+    }
     if args.out:
         write_boxes(args.out, rows, meta)
     last = rows[-1]
-    print(f"{len(rows)} frames in {elapsed:.1f} s ({fps:.1f} fps) via {backend.name}; last box "
-          f"{last['x']:.1f},{last['y']:.1f},{last['w']:.1f},{last['h']:.1f} ({last['state']})",
-          file=sys.stderr)
+    print(
+        f"{len(rows)} frames in {elapsed:.1f} s ({fps:.1f} fps) via {backend.name}; last box "
+        f"{last['x']:.1f},{last['y']:.1f},{last['w']:.1f},{last['h']:.1f} ({last['state']})",
+        file=sys.stderr,
+    )
     if not args.out:
         writer = csv.writer(sys.stdout)
         writer.writerow(["frame", "x", "y", "w", "h", "confidence", "state"])
         for r in rows:
-            writer.writerow([r["frame"], *(f"{r[k]:.2f}" for k in ("x", "y", "w", "h")),
-                             f"{r['confidence']:.4f}", r["state"]])
+            writer.writerow(
+                [
+                    r["frame"],
+                    *(f"{r[k]:.2f}" for k in ("x", "y", "w", "h")),
+                    f"{r['confidence']:.4f}",
+                    r["state"],
+                ]
+            )
     return 0
 
 

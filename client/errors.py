@@ -3,6 +3,7 @@
 Every REST error of the service is RFC 9457 problem+json with a stable `code`; callers branch on
 the exception class (or on `.code`), never on message text.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -103,11 +104,25 @@ def error_from_ws_message(message: dict[str, Any]) -> TrackerAPIError:
 
 
 _STATUS_BY_CODE = {
-    "bad_request": 400, "unauthenticated": 401, "forbidden": 403, "session_not_found": 404,
-    "stale_frame": 409, "session_busy": 409, "frame_size_mismatch": 409, "session_expired": 410,
-    "session_deleted": 410, "payload_too_large": 413, "unsupported_media_type": 415,
-    "invalid_image": 422, "image_too_large": 422, "invalid_box": 422, "invalid_config": 422,
-    "too_many_sessions": 429, "rate_limited": 429, "overloaded": 503, "state_store_unavailable": 503,
+    "bad_request": 400,
+    "unauthenticated": 401,
+    "forbidden": 403,
+    "session_not_found": 404,
+    "stale_frame": 409,
+    "session_busy": 409,
+    "frame_size_mismatch": 409,
+    "session_expired": 410,
+    "session_deleted": 410,
+    "payload_too_large": 413,
+    "unsupported_media_type": 415,
+    "invalid_image": 422,
+    "image_too_large": 422,
+    "invalid_box": 422,
+    "invalid_config": 422,
+    "too_many_sessions": 429,
+    "rate_limited": 429,
+    "overloaded": 503,
+    "state_store_unavailable": 503,
 }
 
 KNOWN_CODES = frozenset(_STATUS_BY_CODE)

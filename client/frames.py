@@ -1,9 +1,10 @@
 """Frame sources for the command line: a video file, or a folder of images in name order."""
+
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -13,7 +14,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 @dataclass
 class Frame:
     index: int
-    image: np.ndarray          # HxWx3 BGR, as cv2 decodes it
+    image: np.ndarray  # HxWx3 BGR, as cv2 decodes it
     jpeg: bytes | None = None  # the original bytes when the source already is a JPEG file
 
 

@@ -3,6 +3,7 @@
 The service has its own reader of this format (service/framing.py); the client keeps this small
 writer so that it installs and runs without the server packages.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,7 +27,7 @@ def decode_frame_message(message: bytes) -> tuple[dict[str, Any], bytes]:
     end = _LENGTH.size + header_length
     if end > len(message):
         raise ValueError("header length runs past the end of the message")
-    header = json.loads(message[_LENGTH.size:end].decode("utf-8"))
+    header = json.loads(message[_LENGTH.size : end].decode("utf-8"))
     if not isinstance(header, dict):
         raise ValueError("header is not a JSON object")
     return header, message[end:]

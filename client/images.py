@@ -1,12 +1,12 @@
 """Turn what callers hold (JPEG bytes, a file path, a decoded frame) into JPEG bytes to send."""
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Union
 
 import numpy as np
 
-ImageLike = Union[bytes, bytearray, memoryview, str, Path, np.ndarray]
+ImageLike = bytes | bytearray | memoryview | str | Path | np.ndarray
 
 JPEG_SOI = b"\xff\xd8"
 DEFAULT_JPEG_QUALITY = 90

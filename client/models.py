@@ -1,4 +1,5 @@
 """The result of one tracked frame, as the client hands it to callers."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ class FrameResult:
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @classmethod
-    def from_json(cls, body: dict[str, Any], recreated: bool = False) -> "FrameResult":
+    def from_json(cls, body: dict[str, Any], recreated: bool = False) -> FrameResult:
         try:
             b = body["box"]
             box = (float(b["x"]), float(b["y"]), float(b["w"]), float(b["h"]))

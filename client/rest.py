@@ -4,6 +4,7 @@ Each operation is split in two: *what to send* (a `Request`: method, path, httpx
 arguments) and *how to read the answer* (into the session book). Both live here; the two
 clients only differ in how they send a `Request` (blocking or awaited).
 """
+
 from __future__ import annotations
 
 from typing import Any, NamedTuple
@@ -32,14 +33,16 @@ class RestClientBase:
 
     http_client_class: type[httpx.Client] | type[httpx.AsyncClient]
 
-    def __init__(self, base_url: str, api_key: str | None = None, *, timeout: float = 30.0,
-                 auto_recreate: bool = True):
+    def __init__(
+        self, base_url: str, api_key: str | None = None, *, timeout: float = 30.0, auto_recreate: bool = True
+    ):
         self.base_url = base_url.rstrip("/")
         self.api_key = api_key
         self.auto_recreate = auto_recreate
         self.session = SessionBook()
-        self._http = self.http_client_class(base_url=self.base_url,
-                                            headers=auth_headers(api_key), timeout=timeout)
+        self._http = self.http_client_class(
+            base_url=self.base_url, headers=auth_headers(api_key), timeout=timeout
+        )
 
     @property
     def session_id(self) -> str | None:
@@ -53,15 +56,24 @@ class RestClientBase:
 
     def _frame_request(self, jpeg: bytes) -> Request:
         session_id = self.session.require_session()
-        return Request("POST", f"/v1/sessions/{session_id}/frames",
-                       {"params": {"seq": self.session.next_seq()}, "content": jpeg,
-                        "headers": {"Content-Type": "image/jpeg"}})
+        return Request(
+            "POST",
+            f"/v1/sessions/{session_id}/frames",
+            {
+                "params": {"seq": self.session.next_seq()},
+                "content": jpeg,
+                "headers": {"Content-Type": "image/jpeg"},
+            },
+        )
 
     def _reinit_request(self, image: ImageLike, box: Box) -> Request:
         session_id = self.session.require_session()
         files, data = session_form(image, box, None)
-        return Request("PUT", f"/v1/sessions/{session_id}/target",
-                       {"params": {"seq": self.session.next_seq()}, "files": files, "data": data})
+        return Request(
+            "PUT",
+            f"/v1/sessions/{session_id}/target",
+            {"params": {"seq": self.session.next_seq()}, "files": files, "data": data},
+        )
 
     def _session_request(self, method: str) -> Request:
         return Request(method, f"/v1/sessions/{self.session.require_session()}", {})

@@ -9,20 +9,30 @@ If the server closes the stream because the session is gone (4404 / 4410, or an 
 with `session_not_found` / `session_expired`), `track` opens a new stream with an `init` from the
 current frame and the last box, and marks that result `recreated=True`.
 """
+
 from __future__ import annotations
 
 import asyncio
 import json
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any
 
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
 
 from ._common import SessionBook, auth_headers, websocket_url
-from .errors import (KNOWN_CODES, SESSION_LOST_CODES, ProtocolError, SessionGoneError, SessionNotFoundError,
-                     TrackerAPIError, TrackerClientError, TransportError, error_from_problem,
-                     error_from_ws_message)
+from .errors import (
+    KNOWN_CODES,
+    SESSION_LOST_CODES,
+    ProtocolError,
+    SessionGoneError,
+    SessionNotFoundError,
+    TrackerAPIError,
+    TrackerClientError,
+    TransportError,
+    error_from_problem,
+    error_from_ws_message,
+)
 from .framing import encode_frame_message
 from .images import ImageLike, to_jpeg
 from .models import Box, FrameResult
@@ -35,6 +45,7 @@ CLOSE_SESSION_EXPIRED = 4410
 @dataclass(frozen=True)
 class DroppedFrame:
     """Realtime mode: this frame was superseded by a newer one before it was tracked."""
+
     seq: int
     reason: str = "superseded"
 
@@ -42,11 +53,12 @@ class DroppedFrame:
 @dataclass(frozen=True)
 class FrameError:
     """A non-fatal error for one frame; the stream goes on."""
+
     seq: int | None
     error: TrackerAPIError
 
 
-StreamEvent = Union[FrameResult, DroppedFrame, FrameError]
+StreamEvent = FrameResult | DroppedFrame | FrameError
 
 
 @dataclass
@@ -59,9 +71,16 @@ class StreamStats:
 
 
 class AsyncTrackerStream:
-    def __init__(self, base_url: str, api_key: str | None = None, *, mode: str = "realtime",
-                 open_timeout: float = 10.0, receive_timeout: float = 60.0,
-                 auto_recreate: bool = True):
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        *,
+        mode: str = "realtime",
+        open_timeout: float = 10.0,
+        receive_timeout: float = 60.0,
+        auto_recreate: bool = True,
+    ):
         if mode not in ("realtime", "lossless"):
             raise ValueError("mode must be 'realtime' or 'lossless'")
         self.base_url = base_url.rstrip("/")
@@ -86,8 +105,13 @@ class AsyncTrackerStream:
         headers = auth_headers(self.api_key)
         headers.pop("User-Agent")
         try:
-            self._ws = await connect(url, additional_headers=headers, open_timeout=self.open_timeout,
-                                     compression=None, max_size=2**22)
+            self._ws = await connect(
+                url,
+                additional_headers=headers,
+                open_timeout=self.open_timeout,
+                compression=None,
+                max_size=2**22,
+            )
         except InvalidStatus as exc:
             response = exc.response
             try:
@@ -95,7 +119,7 @@ class AsyncTrackerStream:
             except ValueError:
                 body = {}
             raise error_from_problem(response.status_code, body) from exc
-        except (OSError, asyncio.TimeoutError, WebSocketException) as exc:
+        except (TimeoutError, OSError, WebSocketException) as exc:
             raise TransportError(f"cannot open {url}: {exc}") from exc
 
     async def start(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
@@ -112,7 +136,9 @@ class AsyncTrackerStream:
         result = await self._wait_for_result(seq=None)
         return FrameResult.from_json(result.raw, recreated=recreated)
 
-    async def attach(self, session_id: str, last_seq: int = -1, last_box: Box | None = None) -> dict[str, Any]:
+    async def attach(
+        self, session_id: str, last_seq: int = -1, last_box: Box | None = None
+    ) -> dict[str, Any]:
         """Stream into an existing session; returns the server's hello."""
         await self._connect(f"/v1/sessions/{session_id}/stream")
         self.session = SessionBook(session_id=session_id, last_seq=last_seq, last_box=last_box)
@@ -187,7 +213,7 @@ class AsyncTrackerStream:
             raw = await asyncio.wait_for(self._ws.recv(), timeout or self.receive_timeout)
         except ConnectionClosed as exc:
             raise _closed_error(exc) from exc
-        except asyncio.TimeoutError as exc:
+        except TimeoutError as exc:
             raise TransportError("no message from the server in time") from exc
         if isinstance(raw, bytes):
             raise ProtocolError("the server sent a binary message; only text JSON is expected")
@@ -237,7 +263,7 @@ class AsyncTrackerStream:
                 pass
             await ws.close()
 
-    async def __aenter__(self) -> "AsyncTrackerStream":
+    async def __aenter__(self) -> AsyncTrackerStream:
         return self
 
     async def __aexit__(self, *exc_info) -> None:
@@ -309,7 +335,7 @@ class TrackerStream:
             self._run(self._inner.close())
             self._loop.close()
 
-    def __enter__(self) -> "TrackerStream":
+    def __enter__(self) -> TrackerStream:
         return self
 
     def __exit__(self, *exc_info) -> None:

@@ -1,4 +1,5 @@
 """Blocking REST client for one tracking session at a time."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -25,7 +26,7 @@ class TrackerClient(RestClientBase):
     def close(self) -> None:
         self._http.close()
 
-    def __enter__(self) -> "TrackerClient":
+    def __enter__(self) -> TrackerClient:
         return self
 
     def __exit__(self, *exc_info) -> None:

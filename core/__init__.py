@@ -12,13 +12,13 @@ from core.errors import (
 from core.tracker import Tracker, TrackResult
 
 __all__ = [
+    "FrameSizeMismatchError",
+    "InvalidBoxError",
+    "InvalidFrameError",
+    "NotInitializedError",
+    "StateFormatError",
+    "TrackResult",
     "Tracker",
     "TrackerConfig",
-    "TrackResult",
     "TrackerError",
-    "InvalidFrameError",
-    "InvalidBoxError",
-    "FrameSizeMismatchError",
-    "StateFormatError",
-    "NotInitializedError",
 ]

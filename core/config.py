@@ -10,7 +10,7 @@ field, so ``TrackerConfig(**cfg.model_dump()) == cfg``.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -79,6 +79,11 @@ class TrackerConfig(BaseModel):
     """Every knob of the tracker. Unknown keys are an error."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    def __init__(self, **data: Any) -> None:
+        # Fields not given come from the preset (``_fill_from_preset``), so none is required at
+        # the call site even where the class declares no default.
+        super().__init__(**data)
 
     preset: PresetName = "full"
 
@@ -195,6 +200,8 @@ class TrackerConfig(BaseModel):
         if name in SHIPPED:
             layers = SHIPPED[name][0]
             if self.deep_layer is not None and self.deep_layer not in layers:
-                raise ValueError(f"deep_layer {self.deep_layer!r} is not an output of {name} (outputs: {', '.join(layers)})")
+                raise ValueError(
+                    f"deep_layer {self.deep_layer!r} is not an output of {name} (outputs: {', '.join(layers)})"
+                )
         elif name not in available():  # a user's own spec in the models directory, by name only
             raise ValueError(f"unknown deep_backbone {name!r}; shipped: {', '.join(sorted(SHIPPED))}")

@@ -88,7 +88,10 @@ def _read_array(name: str, entry, payload: memoryview) -> np.ndarray:
     dtype_str, shape, offset, nbytes = entry
     if dtype_str not in ALLOWED_DTYPES:
         raise StateFormatError(f"array {name!r}: dtype {dtype_str!r} not allowed")
-    if not (isinstance(shape, list) and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+    if not (
+        isinstance(shape, list)
+        and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+    ):
         raise StateFormatError(f"array {name!r}: bad shape {shape!r}")
     for value in (offset, nbytes):
         if not isinstance(value, int) or isinstance(value, bool) or value < 0:

@@ -75,6 +75,7 @@ class TrackResult:
 
 # ----------------------------------------------------------------------------- input checks
 
+
 def _check_frame(frame) -> np.ndarray:
     if not isinstance(frame, np.ndarray):
         raise InvalidFrameError(f"frame must be a numpy array, got {type(frame).__name__}")
@@ -112,9 +113,27 @@ def _check_box(box, frame_hw) -> tuple[float, float, float, float]:
 # ----------------------------------------------------------------------------- the tracker
 
 _SCALARS = (
-    "frame_h", "frame_w", "grey", "cell", "window_px", "M", "N", "crop_h", "crop_w",
-    "base_h", "base_w", "scale_min", "scale_max", "pos_y", "pos_x", "scale", "init_scale", "age",
-    "frames_since_confident", "non_tracking_run", "state",
+    "frame_h",
+    "frame_w",
+    "grey",
+    "cell",
+    "window_px",
+    "M",
+    "N",
+    "crop_h",
+    "crop_w",
+    "base_h",
+    "base_w",
+    "scale_min",
+    "scale_max",
+    "pos_y",
+    "pos_x",
+    "scale",
+    "init_scale",
+    "age",
+    "frames_since_confident",
+    "non_tracking_run",
+    "state",
 )
 
 
@@ -154,7 +173,7 @@ class Tracker:
         return state_codec.encode(header, self._a)
 
     @classmethod
-    def from_state(cls, blob: bytes) -> "Tracker":
+    def from_state(cls, blob: bytes) -> Tracker:
         header, arrays = state_codec.decode(blob)
         try:
             config = TrackerConfig(**header["config"])
@@ -171,7 +190,9 @@ class Tracker:
         for name, (dtype, shape) in expected.items():
             arr = arrays[name]
             if arr.dtype != dtype or arr.shape != shape:
-                raise StateFormatError(f"state array {name!r} is {arr.dtype}{arr.shape}, expected {dtype}{shape}")
+                raise StateFormatError(
+                    f"state array {name!r} is {arr.dtype}{arr.shape}, expected {dtype}{shape}"
+                )
         tracker._a = {name: arr.copy() for name, arr in arrays.items()}
         tracker._initialized = True
         return tracker
@@ -188,7 +209,13 @@ class Tracker:
         sa = cfg.search_area_scale
         area_cells = (h / cell * sa) * (w / cell * sa)
         if area_cells < cfg.cell_selection_thresh * cfg.filter_max_area:
-            cell = min(cfg.cell_size, max(1, math.ceil(math.sqrt(h * w * sa * sa / (cfg.cell_selection_thresh * cfg.filter_max_area)))))
+            cell = min(
+                cfg.cell_size,
+                max(
+                    1,
+                    math.ceil(math.sqrt(h * w * sa * sa / (cfg.cell_selection_thresh * cfg.filter_max_area))),
+                ),
+            )
             area_cells = (h / cell * sa) * (w / cell * sa)
         s0 = math.sqrt(area_cells / cfg.filter_max_area) if area_cells > cfg.filter_max_area else 1.0
         base_h, base_w = h / s0, w / s0
@@ -202,16 +229,33 @@ class Tracker:
         step = cfg.scale_step
         if step > 1.0:
             scale_min = step ** math.ceil(math.log(5.0 / window_px) / math.log(step))
-            scale_max = step ** math.floor(math.log(min(frame.shape[0] / base_h, frame.shape[1] / base_w)) / math.log(step))
+            scale_max = step ** math.floor(
+                math.log(min(frame.shape[0] / base_h, frame.shape[1] / base_w)) / math.log(step)
+            )
         else:
             scale_min = scale_max = 1.0
         self._s = {
-            "frame_h": int(frame.shape[0]), "frame_w": int(frame.shape[1]), "grey": grey,
-            "cell": int(cell), "window_px": int(window_px), "M": int(M), "N": int(N),
-            "crop_h": crop_h, "crop_w": crop_w, "base_h": float(base_h), "base_w": float(base_w),
-            "scale_min": float(scale_min), "scale_max": float(max(scale_max, scale_min)),
-            "pos_y": float(y + h / 2), "pos_x": float(x + w / 2), "scale": float(s0), "init_scale": float(s0),
-            "age": 0, "frames_since_confident": 0, "non_tracking_run": 0, "state": state,
+            "frame_h": int(frame.shape[0]),
+            "frame_w": int(frame.shape[1]),
+            "grey": grey,
+            "cell": int(cell),
+            "window_px": int(window_px),
+            "M": int(M),
+            "N": int(N),
+            "crop_h": crop_h,
+            "crop_w": crop_w,
+            "base_h": float(base_h),
+            "base_w": float(base_w),
+            "scale_min": float(scale_min),
+            "scale_max": float(max(scale_max, scale_min)),
+            "pos_y": float(y + h / 2),
+            "pos_x": float(x + w / 2),
+            "scale": float(s0),
+            "init_scale": float(s0),
+            "age": 0,
+            "frames_since_confident": 0,
+            "non_tracking_run": 0,
+            "state": state,
         }
         self._a = {}
         self._derive()
@@ -220,8 +264,16 @@ class Tracker:
         deep_sample = self._deep_features(image, first=True) if self.deep is not None else None
         self._learn(image, sample, first=True, deep_sample=deep_sample)
         self._initialized = True
-        return TrackResult(box=(x, y, w, h), confidence=1.0, psr=0.0, state=state, scale=1.0,
-                           model_updated=True, age=0, frames_since_confident=0)
+        return TrackResult(
+            box=(x, y, w, h),
+            confidence=1.0,
+            psr=0.0,
+            state=state,
+            scale=1.0,
+            model_updated=True,
+            age=0,
+            frames_since_confident=0,
+        )
 
     def _derive(self) -> None:
         """Everything computable from the scalars and the config (never serialised)."""
@@ -252,7 +304,7 @@ class Tracker:
         cfg, g = self.config, self.grid
         spectrum = (self.K, g.M, g.N // 2 + 1)
         crop = (self.K, g.crop_h, g.crop_w)
-        shapes = {"model": (np.dtype(np.complex64), spectrum)}
+        shapes: dict[str, tuple[np.dtype, tuple[int, ...]]] = {"model": (np.dtype(np.complex64), spectrum)}
         if cfg.detect_with == "g":
             shapes["g_det"] = (np.dtype(np.complex64), spectrum)
         else:
@@ -293,6 +345,7 @@ class Tracker:
         """The deep block's spectrum at the current position and scale (one CNN forward)."""
         s = self._s
         side = int(round(s["window_px"] * s["scale"]))
+        assert self.deep is not None
         return self.deep.features(image, (s["pos_y"], s["pos_x"]), side, self._a, first)
 
     # ------------------------------------------------------------------ detection
@@ -328,8 +381,8 @@ class Tracker:
             best = int(np.argmax(values))
             centre = len(scales) // 2
             r_hat, r = self._respond(detector, x[centre : centre + 1], deep_r_hat)
-            dy, dx, _ = refine_peaks(r_hat, r, cfg.newton_iterations)
-            dy, dx, response = float(dy[0]), float(dx[0]), r[0]
+            dys, dxs, _ = refine_peaks(r_hat, r, cfg.newton_iterations)
+            dy, dx, response = float(dys[0]), float(dxs[0]), r[0]
             translation_scale, measured = scales[centre], centre
         else:
             r_hat, r = self._respond(detector, x, deep_r_hat)
@@ -361,14 +414,23 @@ class Tracker:
             deep_sample = None
             if self.deep is not None:
                 if cfg.fourier_shift_training:
+                    assert deep_x is not None
                     deep_sample = self.deep.training_sample(
-                        deep_x, s["pos_y"] - detect_pos[0], s["pos_x"] - detect_pos[1], detect_scale)
+                        deep_x, s["pos_y"] - detect_pos[0], s["pos_x"] - detect_pos[1], detect_scale
+                    )
                 else:
                     deep_sample = self._deep_features(image)
             self._learn(image, sample, first=False, deep_sample=deep_sample)
-        return TrackResult(box=self._box(), confidence=confidence, psr=float(psr), state=state,
-                           scale=float(s["scale"] / s["init_scale"]),
-                           model_updated=updated, age=s["age"], frames_since_confident=s["frames_since_confident"])
+        return TrackResult(
+            box=self._box(),
+            confidence=confidence,
+            psr=float(psr),
+            state=state,
+            scale=float(s["scale"] / s["init_scale"]),
+            model_updated=updated,
+            age=s["age"],
+            frames_since_confident=s["frames_since_confident"],
+        )
 
     def _box(self) -> tuple[float, float, float, float]:
         s = self._s
@@ -393,9 +455,12 @@ class Tracker:
 
     # ------------------------------------------------------------------ learning
 
-    def _learn(self, image: np.ndarray, sample: np.ndarray, first: bool, deep_sample: np.ndarray | None = None) -> None:
+    def _learn(
+        self, image: np.ndarray, sample: np.ndarray, first: bool, deep_sample: np.ndarray | None = None
+    ) -> None:
         self._learn_hc(image, sample, first)
         if self.deep is not None:
+            assert deep_sample is not None
             deep_mask = None
             if self.config.background_suppression:
                 deep_mask = self._mask(image, self.deep.grid, self.deep.target_cells)
@@ -410,9 +475,19 @@ class Tracker:
             model = ((1 - eta) * self._a["model"] + eta * sample).astype(np.complex64)
         self._a["model"] = model
         mask = self._mask(image) if cfg.background_suppression else None
-        g, h = train_block(model, self.label, grid, cfg, self._a, "", first=first,
-                           frame_no=s["age"] + 1, mask=mask, target_cells=self.target_cells,
-                           attention_rate=cfg.attention_rate)
+        g, h = train_block(
+            model,
+            self.label,
+            grid,
+            cfg,
+            self._a,
+            "",
+            first=first,
+            frame_no=s["age"] + 1,
+            mask=mask,
+            target_cells=self.target_cells,
+            attention_rate=cfg.attention_rate,
+        )
         self._store_detector(g, h)
         if cfg.scale_filter:
             if cfg.adaptive_weight or cfg.background_suppression or cfg.attention:
@@ -434,11 +509,24 @@ class Tracker:
         if grid is None:
             grid = self.grid
             cells = (target_px[0] / (s["scale"] * s["cell"]), target_px[1] / (s["scale"] * s["cell"]))
-        return saliency_mask(gray, (s["pos_y"], s["pos_x"]), target_px, cells, grid, self.config.saliency_threshold)
+        return saliency_mask(
+            gray, (s["pos_y"], s["pos_x"]), target_px, cells, grid, self.config.saliency_threshold
+        )
 
 
-_INT_SCALARS = ("frame_h", "frame_w", "cell", "window_px", "M", "N", "crop_h", "crop_w", "age",
-                "frames_since_confident", "non_tracking_run")
+_INT_SCALARS = (
+    "frame_h",
+    "frame_w",
+    "cell",
+    "window_px",
+    "M",
+    "N",
+    "crop_h",
+    "crop_w",
+    "age",
+    "frames_since_confident",
+    "non_tracking_run",
+)
 _FLOAT_SCALARS = ("base_h", "base_w", "scale_min", "scale_max", "pos_y", "pos_x", "scale", "init_scale")
 
 
@@ -453,8 +541,15 @@ def _check_scalars(s: dict) -> None:
             raise StateFormatError(f"state scalar {name!r} must be a finite number")
     if not isinstance(s["grey"], bool) or s["state"] not in STATES:
         raise StateFormatError("state scalars 'grey'/'state' are invalid")
-    if not (2 <= s["M"] <= 512 and 2 <= s["N"] <= 512 and 1 <= s["crop_h"] <= s["M"] and 1 <= s["crop_w"] <= s["N"]
-            and s["cell"] >= 1 and s["window_px"] == s["M"] * s["cell"] and min(s["frame_h"], s["frame_w"]) >= 1):
+    if not (
+        2 <= s["M"] <= 512
+        and 2 <= s["N"] <= 512
+        and 1 <= s["crop_h"] <= s["M"]
+        and 1 <= s["crop_w"] <= s["N"]
+        and s["cell"] >= 1
+        and s["window_px"] == s["M"] * s["cell"]
+        and min(s["frame_h"], s["frame_w"]) >= 1
+    ):
         raise StateFormatError("state geometry is inconsistent")
     if min(s["base_h"], s["base_w"], s["scale"], s["init_scale"], s["scale_min"], s["scale_max"]) <= 0:
         raise StateFormatError("state sizes and scales must be positive")
@@ -472,7 +567,9 @@ def _open_backbone(config: TrackerConfig):
     extractor = get_extractor(config.deep_backbone, threads=config.deep_threads)
     layers = [o.name for o in extractor.spec.outputs]
     if config.deep_layer is not None and config.deep_layer not in layers:  # a user's own spec
-        raise DeepConfigError(f"backbone {config.deep_backbone} has no output {config.deep_layer!r} (outputs: {layers})")
+        raise DeepConfigError(
+            f"backbone {config.deep_backbone} has no output {config.deep_layer!r} (outputs: {layers})"
+        )
     return extractor
 
 
@@ -482,6 +579,7 @@ def _nearest_fast_size(n: int) -> int:
     pocketfft is several times slower on sizes with large prime factors (47x47: 2.4 ms for 42
     channels against 0.36 ms at 48x48), so the grid moves by at most a cell or two.
     """
+
     def smooth(m: int) -> bool:
         for p in (2, 3, 5, 7):
             while m % p == 0:
@@ -502,7 +600,10 @@ def _psr(response: np.ndarray) -> float:
     py, px = divmod(peak_index, N)
     centred = np.roll(response, (M // 2 - py, N // 2 - px), axis=(0, 1))
     keep = np.ones((M, N), dtype=bool)
-    keep[max(M // 2 - PSR_EXCLUDE, 0) : M // 2 + PSR_EXCLUDE + 1, max(N // 2 - PSR_EXCLUDE, 0) : N // 2 + PSR_EXCLUDE + 1] = False
+    keep[
+        max(M // 2 - PSR_EXCLUDE, 0) : M // 2 + PSR_EXCLUDE + 1,
+        max(N // 2 - PSR_EXCLUDE, 0) : N // 2 + PSR_EXCLUDE + 1,
+    ] = False
     sidelobe = centred[keep]
     if sidelobe.size < 2:
         return 0.0

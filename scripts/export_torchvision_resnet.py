@@ -76,7 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     export_kwargs = dict(
         input_names=["input"],
         output_names=["layer2", "layer3"],
-        dynamic_axes={"input": {0: "N", 2: "H", 3: "W"}, "layer2": {0: "N", 2: "h8", 3: "w8"}, "layer3": {0: "N", 2: "h16", 3: "w16"}},
+        dynamic_axes={
+            "input": {0: "N", 2: "H", 3: "W"},
+            "layer2": {0: "N", 2: "h8", 3: "w8"},
+            "layer3": {0: "N", 2: "h16", 3: "w16"},
+        },
         opset_version=args.opset,
     )
     if "dynamo" in inspect.signature(torch.onnx.export).parameters:
@@ -95,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         mean=(0.485, 0.456, 0.406),
         std=(0.229, 0.224, 0.225),
         outputs=tuple(
-            OutputSpec(name=l, tensor=l, stride=STRIDES[l], channels=CHANNELS[l]) for l in ("layer2", "layer3")
+            OutputSpec(name=layer, tensor=layer, stride=STRIDES[layer], channels=CHANNELS[layer])
+            for layer in ("layer2", "layer3")
         ),
         description=f"torchvision ResNet-50 to layer3[:{args.layer3_blocks}] "
         + ("(random init)" if args.random_init else f"({args.weights.name})"),
@@ -112,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     got = session.run(["layer2", "layer3"], {"input": x.numpy()})
     worst = max(float(np.abs(a - b).max() / (np.abs(a).max() + 1e-12)) for a, b in zip(expected, got))
-    print(f"wrote {onnx_path} and {args.name}.json; shapes {[g.shape for g in got]}, max relative diff vs torch {worst:.2e}")
+    print(
+        f"wrote {onnx_path} and {args.name}.json; shapes {[g.shape for g in got]}, max relative diff vs torch {worst:.2e}"
+    )
     return 0 if worst < 1e-3 else 1
 
 

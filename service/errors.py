@@ -4,6 +4,7 @@ The service layer raises these; the API layer turns them into problem+json (REST
 `{"type": "error"}` messages / close codes (WebSocket). One table keeps code -> HTTP status in one
 place so both transports agree.
 """
+
 from __future__ import annotations
 
 # code -> (HTTP status, title)
@@ -34,8 +35,7 @@ PROBLEM_CODES: dict[str, tuple[int, str]] = {
 class ServiceError(Exception):
     """An error a client can act on; `code` is stable, `detail` is for humans."""
 
-    def __init__(self, code: str, detail: str = "", *, retry_after_s: float | None = None,
-                 **extra):
+    def __init__(self, code: str, detail: str = "", *, retry_after_s: float | None = None, **extra):
         if code not in PROBLEM_CODES:
             raise ValueError(f"unknown problem code {code!r}")
         super().__init__(f"{code}: {detail}")

@@ -2,6 +2,7 @@
 
 Header and JPEG travel in one message, so nothing pairs or interleaves text and binary frames.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,7 +32,7 @@ def decode_message(message: bytes) -> tuple[dict, bytes]:
     if end > len(message):
         raise FramingError(f"header length {head_len} runs past the message end")
     try:
-        header = json.loads(message[_LEN.size:end].decode("utf-8"))
+        header = json.loads(message[_LEN.size : end].decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # bad UTF-8/JSON, 4300+ digit ints, deep nesting
         raise FramingError(f"header is not UTF-8 JSON: {str(exc)[:200]}") from None
     if not isinstance(header, dict):

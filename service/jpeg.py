@@ -3,6 +3,7 @@
 A JPEG header says how large the decoded image will be; reading it takes microseconds, so a
 decompression bomb (a small file that decodes to gigabytes) is refused before it is decoded.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -33,8 +34,7 @@ def check_jpeg(data: bytes, *, max_bytes: int, max_pixels: int) -> JpegInfo:
     if len(data) > max_bytes:
         raise ServiceError("payload_too_large", f"image is {len(data)} bytes, limit {max_bytes}")
     if not data.startswith(SOI):
-        raise ServiceError("unsupported_media_type",
-                           "body is not a JPEG (no SOI marker); send image/jpeg")
+        raise ServiceError("unsupported_media_type", "body is not a JPEG (no SOI marker); send image/jpeg")
     try:
         height, width, _colorspace, _subsampling = simplejpeg.decode_jpeg_header(data)
     except ValueError as exc:
@@ -43,8 +43,7 @@ def check_jpeg(data: bytes, *, max_bytes: int, max_pixels: int) -> JpegInfo:
         raise ServiceError("invalid_image", f"JPEG header gives {width}x{height}")
     info = JpegInfo(int(width), int(height))
     if info.pixels > max_pixels:
-        raise ServiceError("image_too_large",
-                           f"{width}x{height} = {info.pixels} pixels, limit {max_pixels}")
+        raise ServiceError("image_too_large", f"{width}x{height} = {info.pixels} pixels, limit {max_pixels}")
     return info
 
 
@@ -56,4 +55,5 @@ def check_frame_size(info: JpegInfo, expected: dict | None) -> None:
         raise ServiceError(
             "frame_size_mismatch",
             f"frame is {info.width}x{info.height}, session frames are "
-            f"{expected['w']}x{expected['h']}; re-init the target to change resolution")
+            f"{expected['w']}x{expected['h']}; re-init the target to change resolution",
+        )

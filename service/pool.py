@@ -11,6 +11,7 @@ a lossless stream waits for a slot (it has stopped reading its socket meanwhile,
 bounded by the number of connections, not by frames). A worker that dies or runs past
 `step_timeout_s` is killed and replaced; the frame it had answers 503 and nothing is committed.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -30,8 +31,12 @@ from service.worker import pack, worker_main
 log = logging.getLogger(__name__)
 
 # Inherited by spawned workers: one thread per numeric library, so processes x threads <= cores.
-_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-               "NUMBA_NUM_THREADS": "1"}
+_WORKER_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
 _LEN = struct.Struct(">I")
 READY_TIMEOUT_S = 180.0
 HOLDERS_MAX = 4096  # sessions whose worker affinity is remembered  # a cold worker imports the tracker and compiles its numba paths
@@ -87,8 +92,15 @@ class _Worker:
 
 
 class WorkerPool:
-    def __init__(self, size: int, *, max_inflight: int | None = None, max_pixels: int,
-                 max_tasks_per_child: int | None = None, step_timeout_s: float = 30.0):
+    def __init__(
+        self,
+        size: int,
+        *,
+        max_inflight: int | None = None,
+        max_pixels: int,
+        max_tasks_per_child: int | None = None,
+        step_timeout_s: float = 30.0,
+    ):
         self.size = size
         self.max_inflight = max_inflight or 2 * size
         self.max_pixels = max_pixels
@@ -121,15 +133,15 @@ class WorkerPool:
         os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(self.max_pixels)
         ours, theirs = socket.socketpair()
         process = multiprocessing.get_context("spawn").Process(
-            target=worker_main, args=(theirs, self.max_pixels), daemon=True,
-            name="tracker-worker")
+            target=worker_main, args=(theirs, self.max_pixels), daemon=True, name="tracker-worker"
+        )
         process.start()
         theirs.close()
         reader, writer = await asyncio.open_unix_connection(sock=ours, limit=2**20)
         worker = _Worker(process, reader, writer)
         try:
             header, _ = await asyncio.wait_for(worker.receive(), READY_TIMEOUT_S)
-        except (WorkerDied, asyncio.TimeoutError):
+        except (TimeoutError, WorkerDied):
             worker.kill()
             raise
         if header.get("op") != "ready":
@@ -174,7 +186,7 @@ class WorkerPool:
         while not self._closed:
             try:
                 worker = await self._spawn()
-            except (WorkerDied, asyncio.TimeoutError, OSError) as exc:
+            except (TimeoutError, WorkerDied, OSError) as exc:
                 log.error("worker failed to start (%s); retrying", exc)
                 await asyncio.sleep(1.0)
                 continue
@@ -204,8 +216,15 @@ class WorkerPool:
                 return worker
             self._replace(worker, "found dead while idle")
 
-    async def call(self, header: dict, payload: bytes = b"", *, wait: bool = False,
-                   prefer: _Worker | None = None, fallback=None):
+    async def call(
+        self,
+        header: dict,
+        payload: bytes = b"",
+        *,
+        wait: bool = False,
+        prefer: _Worker | None = None,
+        fallback=None,
+    ):
         """One request to one worker; returns (reply header, payload, worker).
         wait=False: 503 overloaded when every slot is taken. `prefer`: the worker to use if idle;
         `fallback() -> (header, payload)`: the self-contained request (state blob included) to
@@ -214,8 +233,9 @@ class WorkerPool:
         if self._closed:
             raise ServiceError("overloaded", "the worker pool is shut down", retry_after_s=1)
         if not wait and self._slots.locked():
-            raise ServiceError("overloaded", f"all {self.max_inflight} worker slots are busy",
-                               retry_after_s=1)
+            raise ServiceError(
+                "overloaded", f"all {self.max_inflight} worker slots are busy", retry_after_s=1
+            )
         async with self._slots:
             self.inflight += 1
             try:
@@ -225,19 +245,21 @@ class WorkerPool:
                 # The exchange runs in its own task: a caller that goes away (a WebSocket
                 # closed mid-frame) must not leave a reply unread on the worker's socket.
                 exchange = asyncio.get_running_loop().create_task(
-                    self._exchange(worker, header, payload, fallback))
+                    self._exchange(worker, header, payload, fallback)
+                )
                 exchange.add_done_callback(_retrieve)
                 try:
-                    reply = await asyncio.wait_for(asyncio.shield(exchange),
-                                                   self.step_timeout_s)
+                    reply = await asyncio.wait_for(asyncio.shield(exchange), self.step_timeout_s)
                 except WorkerDied:
                     self._replace(worker, "died during a frame")
-                    raise ServiceError("overloaded", "a worker process died; it is being "
-                                       "replaced", retry_after_s=1) from None
-                except asyncio.TimeoutError:
+                    raise ServiceError(
+                        "overloaded", "a worker process died; it is being replaced", retry_after_s=1
+                    ) from None
+                except TimeoutError:
                     self._replace(worker, "step timeout")
-                    raise ServiceError("overloaded", f"frame took longer than "
-                                       f"{self.step_timeout_s} s", retry_after_s=1) from None
+                    raise ServiceError(
+                        "overloaded", f"frame took longer than {self.step_timeout_s} s", retry_after_s=1
+                    ) from None
                 except asyncio.CancelledError:
                     exchange.add_done_callback(lambda task: self._finished(worker, task))
                     raise
@@ -264,8 +286,15 @@ class WorkerPool:
         elif worker in self._workers:
             self._release(worker)
 
-    async def step(self, state: bytes | None, jpeg: bytes, params: dict, *, wait: bool = False,
-                   session: tuple[str, int] | None = None):
+    async def step(
+        self,
+        state: bytes | None,
+        jpeg: bytes,
+        params: dict,
+        *,
+        wait: bool = False,
+        session: tuple[str, int] | None = None,
+    ):
         """step(state, jpeg, params) in a worker -> (new state, result dict).
 
         `session=(sid, ver)` names the session and the version `state` belongs to: a worker that
@@ -276,18 +305,15 @@ class WorkerPool:
         sid, ver = session if session is not None else (None, None)
 
         def full_request():
-            return {"op": "step", "params": params, "state_len": len(state), "sid": sid}, \
-                state + jpeg
+            return {"op": "step", "params": params, "state_len": len(state), "sid": sid}, state + jpeg
 
         held = self._holders.get(sid) if sid is not None else None
         if held is not None and held[2] == ver and state:
-            request = ({"op": "step", "params": params, "state_len": 0, "sid": sid,
-                        "cached": held[1]}, jpeg)
+            request = ({"op": "step", "params": params, "state_len": 0, "sid": sid, "cached": held[1]}, jpeg)
             prefer = held[0]
         else:
             request, prefer = full_request(), None
-        header, new_state, worker = await self.call(*request, wait=wait, prefer=prefer,
-                                                    fallback=full_request)
+        header, new_state, worker = await self.call(*request, wait=wait, prefer=prefer, fallback=full_request)
         if not header.get("ok"):
             raise ServiceError("internal", f"worker refused the request: {header.get('error')}")
         if header.get("cached_hit"):

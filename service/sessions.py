@@ -5,6 +5,7 @@ Per frame (SERVICE.md §3.3): cheap checks (JPEG header, pixel cap) -> lease -> 
 compute in the worker pool -> compare-and-set commit (ver + 1) -> reply. The lease is released on
 every failure path; the commit's version check makes correctness independent of lease timing.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -13,7 +14,7 @@ import math
 import secrets
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from service.errors import ServiceError
 from service.jpeg import JpegInfo, check_frame_size, check_jpeg
@@ -49,8 +50,7 @@ def owner_fingerprint(api_key: str | None) -> str | None:
 
 
 def iso_ms(ms: int) -> str:
-    return datetime.fromtimestamp(ms / 1000, tz=timezone.utc).isoformat(timespec="milliseconds") \
-        .replace("+00:00", "Z")
+    return datetime.fromtimestamp(ms / 1000, tz=UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def parse_box(box) -> tuple[float, float, float, float]:
@@ -77,8 +77,7 @@ def parse_box(box) -> tuple[float, float, float, float]:
 def check_box_in_frame(box, info: JpegInfo) -> None:
     x, y, w, h = box
     if x >= info.width or y >= info.height or x + w <= 0 or y + h <= 0:
-        raise ServiceError("invalid_box",
-                           f"box {box} lies outside the {info.width}x{info.height} frame")
+        raise ServiceError("invalid_box", f"box {box} lies outside the {info.width}x{info.height} frame")
 
 
 class SessionManager:
@@ -90,15 +89,15 @@ class SessionManager:
     # ------------------------------------------------------------------ helpers
 
     def _check_jpeg(self, jpeg: bytes) -> JpegInfo:
-        return check_jpeg(jpeg, max_bytes=self.limits.max_image_bytes,
-                          max_pixels=self.limits.max_pixels)
+        return check_jpeg(jpeg, max_bytes=self.limits.max_image_bytes, max_pixels=self.limits.max_pixels)
 
     @staticmethod
     def _check_owner(rec: SessionRecord, owner: str | None) -> None:
         expected = rec.meta.get("owner")
         if expected is not None and not secrets.compare_digest(expected, owner or ""):
-            raise ServiceError("forbidden", "this session belongs to another API key",
-                               session_id=rec.session_id)
+            raise ServiceError(
+                "forbidden", "this session belongs to another API key", session_id=rec.session_id
+            )
 
     async def _acquire_read(self, sid: str) -> tuple[str, SessionRecord, float, float]:
         """Lease + record, waiting up to lease_wait_ms for the lease (409 session_busy after).
@@ -113,13 +112,15 @@ class SessionManager:
             if got is not None:
                 return got[0], got[1], (t_call - t0) * 1000.0, (now - t_call) * 1000.0
             if now >= deadline:
-                raise ServiceError("session_busy", "another request holds this session",
-                                   session_id=sid, retry_after_s=1)
+                raise ServiceError(
+                    "session_busy", "another request holds this session", session_id=sid, retry_after_s=1
+                )
             await asyncio.sleep(pause)
             pause = min(pause * 2, 0.05)
 
-    async def _compute(self, state, jpeg, params, *, wait: bool,
-                       session: tuple[str, int]) -> tuple[bytes, dict]:
+    async def _compute(
+        self, state, jpeg, params, *, wait: bool, session: tuple[str, int]
+    ) -> tuple[bytes, dict]:
         if self.limits.step_delay_ms:
             params = {**params, "delay_ms": self.limits.step_delay_ms}
         t0 = time.perf_counter()
@@ -133,8 +134,9 @@ class SessionManager:
         return new_state, out
 
     @staticmethod
-    def _result(sid: str, seq: int, out: dict, *, previous: dict | None, dropped: int,
-                lease_ms: float, t_start: float) -> dict:
+    def _result(
+        sid: str, seq: int, out: dict, *, previous: dict | None, dropped: int, lease_ms: float, t_start: float
+    ) -> dict:
         """The result document; the caller fills in `state_io` once the store has answered."""
         state = out["state"]
         if "frames_since_confident" in out:  # the tracker counts it itself
@@ -145,17 +147,21 @@ class SessionManager:
             since_confident = int((previous or {}).get("frames_since_confident", 0)) + 1
         worker = out["latency_ms"]
         result = {
-            "session_id": sid, "seq": seq,
+            "session_id": sid,
+            "seq": seq,
             **{k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes")},
             "lost": state == "lost",
             "frames_since_confident": since_confident,
             "dropped_since_last": dropped,
         }
         result["latency_ms"] = {
-            "queue": round(worker["queue"], 3), "decode": round(worker["decode"], 3),
-            "track": round(worker["track"], 3), "state_codec": round(worker["state_codec"], 3),
+            "queue": round(worker["queue"], 3),
+            "decode": round(worker["decode"], 3),
+            "track": round(worker["track"], 3),
+            "state_codec": round(worker["state_codec"], 3),
             "return": round(worker["return"], 3),
-            "lease_wait": round(lease_ms, 3), "state_io": 0.0,
+            "lease_wait": round(lease_ms, 3),
+            "state_io": 0.0,
             "total": round((time.perf_counter() - t_start) * 1000.0, 3),
         }
         return result
@@ -163,64 +169,99 @@ class SessionManager:
     def session_view(self, rec: SessionRecord) -> dict:
         meta = rec.meta
         return {
-            "session_id": rec.session_id, "config": meta["config"],
-            "frame_size": meta["frame_size"], "init_box": meta.get("init_box"),
-            "last_seq": rec.seq, "version": rec.ver, "last_result": rec.last,
+            "session_id": rec.session_id,
+            "config": meta["config"],
+            "frame_size": meta["frame_size"],
+            "init_box": meta.get("init_box"),
+            "last_seq": rec.seq,
+            "version": rec.ver,
+            "last_result": rec.last,
             "counters": {"processed": rec.processed, "dropped": rec.dropped},
-            "created_at": iso_ms(meta["created_at_ms"]), "expires_at": iso_ms(rec.expires_at_ms),
+            "created_at": iso_ms(meta["created_at_ms"]),
+            "expires_at": iso_ms(rec.expires_at_ms),
             "stream_url": f"/v1/sessions/{rec.session_id}/stream",
         }
 
     # ------------------------------------------------------------------ operations
 
-    async def create(self, jpeg: bytes, box, config: dict | None, *, owner: str | None,
-                     seq: int = 0) -> tuple[SessionRecord, dict]:
+    async def create(
+        self, jpeg: bytes, box, config: dict | None, *, owner: str | None, seq: int = 0
+    ) -> tuple[SessionRecord, dict]:
         t_start = time.perf_counter()
         info = self._check_jpeg(jpeg)
         box = parse_box(box)
         check_box_in_frame(box, info)
         effective = validate_config(config)
         if await self.store.count() >= self.limits.max_sessions:  # fail before computing
-            raise ServiceError("too_many_sessions",
-                               f"{self.limits.max_sessions} sessions are open",
-                               retry_after_s=max(1.0, self.limits.session_ttl_s))
+            raise ServiceError(
+                "too_many_sessions",
+                f"{self.limits.max_sessions} sessions are open",
+                retry_after_s=max(1.0, self.limits.session_ttl_s),
+            )
         sid = "s_" + secrets.token_hex(12)
-        state, out = await self._compute(None, jpeg, {"op": "init", "box": list(box),
-                                                      "config": effective}, wait=False,
-                                         session=(sid, 0))
+        state, out = await self._compute(
+            None, jpeg, {"op": "init", "box": list(box), "config": effective}, wait=False, session=(sid, 0)
+        )
         now_ms = int(time.time() * 1000)
-        meta = {"config": out.get("config", effective), "frame_size": out["frame_size"],
-                "init_box": list(box), "created_at_ms": now_ms, "owner": owner}
+        meta = {
+            "config": out.get("config", effective),
+            "frame_size": out["frame_size"],
+            "init_box": list(box),
+            "created_at_ms": now_ms,
+            "owner": owner,
+        }
         t_io = time.perf_counter()
-        result = self._result(sid, seq, out, previous=None, dropped=0, lease_ms=0.0,
-                              t_start=t_start)
-        rec = await self.store.create(sid, meta=meta, state=state, last=result, seq=seq,
-                                      ttl_ms=self.limits.ttl_ms,
-                                      max_sessions=self.limits.max_sessions)
+        result = self._result(sid, seq, out, previous=None, dropped=0, lease_ms=0.0, t_start=t_start)
+        rec = await self.store.create(
+            sid,
+            meta=meta,
+            state=state,
+            last=result,
+            seq=seq,
+            ttl_ms=self.limits.ttl_ms,
+            max_sessions=self.limits.max_sessions,
+        )
         self.pool.committed(sid, rec.ver)
         result["latency_ms"]["state_io"] = round((time.perf_counter() - t_io) * 1000.0, 3)
         result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
         return rec, result
 
-    async def push_frame(self, sid: str, seq: int, jpeg: bytes, *, owner: str | None,
-                         wait_for_pool: bool = False, dropped: int = 0,
-                         t_start: float | None = None) -> tuple[dict, bool]:
+    async def push_frame(
+        self,
+        sid: str,
+        seq: int,
+        jpeg: bytes,
+        *,
+        owner: str | None,
+        wait_for_pool: bool = False,
+        dropped: int = 0,
+        t_start: float | None = None,
+    ) -> tuple[dict, bool]:
         """Track one frame; returns (result, replayed) where replayed means `seq` was the last
         applied one and the stored result came back (every field but latency_ms identical)."""
-        return await self._apply(sid, seq, jpeg, owner=owner, box=None, wait=wait_for_pool,
-                                 dropped=dropped, t_start=t_start)
+        return await self._apply(
+            sid, seq, jpeg, owner=owner, box=None, wait=wait_for_pool, dropped=dropped, t_start=t_start
+        )
 
-    async def reinit(self, sid: str, seq: int, jpeg: bytes, box, *, owner: str | None,
-                     wait_for_pool: bool = False,
-                     t_start: float | None = None) -> tuple[dict, bool]:
-        return await self._apply(sid, seq, jpeg, owner=owner, box=box, wait=wait_for_pool,
-                                 dropped=0, t_start=t_start)
+    async def reinit(
+        self,
+        sid: str,
+        seq: int,
+        jpeg: bytes,
+        box,
+        *,
+        owner: str | None,
+        wait_for_pool: bool = False,
+        t_start: float | None = None,
+    ) -> tuple[dict, bool]:
+        return await self._apply(
+            sid, seq, jpeg, owner=owner, box=box, wait=wait_for_pool, dropped=0, t_start=t_start
+        )
 
     async def _apply(self, sid, seq, jpeg, *, owner, box, wait, dropped, t_start):
         t_start = t_start if t_start is not None else time.perf_counter()
         if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq <= MAX_SEQ:
-            raise ServiceError("bad_request",
-                               "seq must be an integer in [0, 2**53 - 1]")
+            raise ServiceError("bad_request", "seq must be an integer in [0, 2**53 - 1]")
         info = self._check_jpeg(jpeg)
         if box is not None:
             box = parse_box(box)
@@ -232,26 +273,38 @@ class SessionManager:
             if seq == rec.seq and rec.last is not None:
                 return rec.last, True  # idempotent replay: the stored result, not tracked twice
             if seq < rec.seq:
-                raise ServiceError("stale_frame", f"seq {seq} <= last applied seq {rec.seq}",
-                                   session_id=sid, seq=seq, last_seq=rec.seq)
+                raise ServiceError(
+                    "stale_frame",
+                    f"seq {seq} <= last applied seq {rec.seq}",
+                    session_id=sid,
+                    seq=seq,
+                    last_seq=rec.seq,
+                )
             meta = rec.meta
             if box is None:
                 check_frame_size(info, meta["frame_size"])
                 params = {"op": "update"}
             else:
                 params = {"op": "reinit", "box": list(box), "config": meta["config"]}
-            state, out = await self._compute(rec.state, jpeg, params, wait=wait,
-                                             session=(sid, rec.ver))
+            state, out = await self._compute(rec.state, jpeg, params, wait=wait, session=(sid, rec.ver))
             new_meta = None
             if box is not None:
                 new_meta = {**meta, "frame_size": out["frame_size"], "init_box": list(box)}
-            result = self._result(sid, seq, out, previous=rec.last, dropped=dropped,
-                                  lease_ms=lease_ms, t_start=t_start)
+            result = self._result(
+                sid, seq, out, previous=rec.last, dropped=dropped, lease_ms=lease_ms, t_start=t_start
+            )
             t_io = time.perf_counter()
-            new_ver = await self.store.commit(sid, token=token, ver=rec.ver, seq=seq,
-                                              state=state, last=result,
-                                              ttl_ms=self.limits.ttl_ms, meta=new_meta,
-                                              dropped=dropped)
+            new_ver = await self.store.commit(
+                sid,
+                token=token,
+                ver=rec.ver,
+                seq=seq,
+                state=state,
+                last=result,
+                ttl_ms=self.limits.ttl_ms,
+                meta=new_meta,
+                dropped=dropped,
+            )
             committed = True
             self.pool.committed(sid, new_ver)
             io_ms += (time.perf_counter() - t_io) * 1000.0

@@ -15,6 +15,7 @@ params:
               by all processes on Linux, so the difference is the pool's queueing time)
     delay_ms  test-only fault injection: sleep inside the worker (SERVICE.md §3.6)
 """
+
 from __future__ import annotations
 
 import time
@@ -51,8 +52,13 @@ def advance(state, jpeg: bytes, params: dict):
     from pydantic import ValidationError
 
     from core import Tracker, TrackerConfig
-    from core.errors import (FrameSizeMismatchError, InvalidBoxError, InvalidFrameError,
-                             StateFormatError, TrackerError)
+    from core.errors import (
+        FrameSizeMismatchError,
+        InvalidBoxError,
+        InvalidFrameError,
+        StateFormatError,
+        TrackerError,
+    )
 
     t0 = time.perf_counter()
     try:
@@ -106,6 +112,7 @@ def advance(state, jpeg: bytes, params: dict):
         return _error("internal", f"stored tracker state is unreadable: {exc}")
     except TrackerError as exc:
         from core.deep.errors import DeepConfigError, ModelFileError
+
         if isinstance(exc, (ModelFileError, DeepConfigError)):  # a deep preset this install cannot run
             return _error("invalid_config", str(exc))
         return _error("internal", f"{type(exc).__name__}: {exc}")
@@ -114,9 +121,13 @@ def advance(state, jpeg: bytes, params: dict):
     if op == "reinit":
         out["state"] = "reinitialized"
     out["frame_size"] = {"w": int(frame.shape[1]), "h": int(frame.shape[0])}
-    out["latency_ms"] = {"queue": queue_ms, "decode": decode_ms, "track": track_ms,
-                         "state_codec": codec_ms,
-                         "worker": (time.perf_counter() - started) * 1000.0}
+    out["latency_ms"] = {
+        "queue": queue_ms,
+        "decode": decode_ms,
+        "track": track_ms,
+        "state_codec": codec_ms,
+        "worker": (time.perf_counter() - started) * 1000.0,
+    }
     out["state_bytes"] = len(new_state)
     if config_out is not None:
         out["config"] = config_out
@@ -137,6 +148,7 @@ def validate_config(config: dict | None) -> dict:
 
     from core import TrackerConfig
     from service.errors import ServiceError
+
     if config is not None and not isinstance(config, dict):
         raise ServiceError("invalid_config", "config must be a JSON object")
     try:
@@ -150,17 +162,19 @@ def validate_config(config: dict | None) -> dict:
 def warm_worker(max_pixels: int) -> None:
     """Process-pool initializer: one thread per library, a decoder pixel cap, features warmed."""
     import os
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                "NUMBA_NUM_THREADS"):
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[var] = "1"
     # Second line of defence behind the header check: cv2 refuses anything bigger.
     os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(max_pixels)
     cv2.setNumThreads(1)
     import core.features
+
     core.features.warmup()
     # One init + update of the default tracker on a synthetic frame compiles and caches every
     # numba path now, so the first real session does not pay for it.
     from core import Tracker
+
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
     tracker = Tracker()
@@ -171,6 +185,7 @@ def warm_worker(max_pixels: int) -> None:
     # deep presets answer 422 invalid_config naming `make models`; the worker still starts.
     from core import TrackerConfig
     from core.errors import TrackerError
+
     try:
         deep = Tracker(TrackerConfig(preset="full-deep"))
         deep.init(frame, (60.0, 40.0, 24.0, 30.0))

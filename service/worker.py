@@ -11,6 +11,7 @@ one request at a time, so a session's state is only ever touched by one process 
 It keeps the trackers it produced last (`TrackerCache`), so the next frame of a session that
 comes back to it needs neither the state blob on the socket nor `Tracker.from_state`.
 """
+
 from __future__ import annotations
 
 import os
@@ -73,10 +74,11 @@ class TrackerCache:
 
 def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
     from service.step import advance
+
     op = header.get("op")
     if op == "step":
         sid, tag = header.get("sid"), header.get("cached")
-        if tag:
+        if tag and sid:
             state = cache.take(sid, tag)
             if state is None:
                 return {"ok": False, "error": "cache_miss"}, b""
@@ -89,8 +91,7 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
                 cache.take(sid, "")  # whatever this worker held for sid is superseded
         new_state, result, tracker = advance(state, jpeg, header["params"])
         new_state = new_state or b""
-        reply = {"ok": True, "result": result, "state_len": len(new_state),
-                 "cached_hit": bool(tag)}
+        reply = {"ok": True, "result": result, "state_len": len(new_state), "cached_hit": bool(tag)}
         if sid and tracker is not None:
             reply["tag"] = cache.put(sid, tracker)
         return reply, new_state
@@ -104,10 +105,12 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
 def worker_main(sock: socket.socket, max_pixels: int) -> None:
     """Entry point of a worker process (multiprocessing spawn target)."""
     import signal
+
     # Ctrl-C in a terminal reaches the whole process group: let the API process shut down
     # gracefully and finish the frames in flight instead of losing its workers first.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     from service.step import warm_worker
+
     warm_worker(max_pixels)
     sock.sendall(pack({"op": "ready", "pid": os.getpid()}))
     cache = TrackerCache()

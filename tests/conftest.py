@@ -9,6 +9,7 @@
 - `jpeg_sequence`: the first frames of a real shared sequence, re-encoded as JPEG, with the
   0-based first ground-truth box. Tests that need ../shared/data skip when it is absent.
 """
+
 from __future__ import annotations
 
 import os
@@ -45,9 +46,11 @@ def require_data() -> Path:
 
 # ---------------------------------------------------------------- Redis
 
+
 @pytest.fixture(scope="session")
 def redis_url() -> str:
     import redis
+
     url = os.environ.get("TRACKER_TEST_REDIS_URL", DEFAULT_REDIS_URL)
     try:
         redis.Redis.from_url(url, socket_connect_timeout=1).ping()
@@ -59,6 +62,7 @@ def redis_url() -> str:
 def _private_prefix(redis_url: str, tag: str):
     """Yield a fresh key prefix, then delete every key under it."""
     import redis
+
     prefix = f"{tag}-{secrets.token_hex(4)}"
     yield prefix
     client = redis.Redis.from_url(redis_url)
@@ -83,6 +87,7 @@ def module_redis_prefix(redis_url, request):
 
 # ---------------------------------------------------------------- service processes
 
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -96,18 +101,25 @@ class ServiceProcess:
     log_prefix = "service-"
     own_process_group = False  # Replica: API process and workers in one group, killed at once
 
-    def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0,
-                 ready_path: str = "/readyz"):
+    def __init__(self, env: dict[str, str], ready_timeout_s: float = 90.0, ready_path: str = "/readyz"):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.ws_url = f"ws://127.0.0.1:{self.port}"
         self.log = tempfile.NamedTemporaryFile(prefix=self.log_prefix, suffix=".log", delete=False)
-        full_env = {**os.environ, "OMP_NUM_THREADS": "1", "TRACKER_POOL_SIZE": "1",
-                    **{k: str(v) for k, v in env.items()}}
+        full_env = {
+            **os.environ,
+            "OMP_NUM_THREADS": "1",
+            "TRACKER_POOL_SIZE": "1",
+            **{k: str(v) for k, v in env.items()},
+        }
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "api", "--host", "127.0.0.1", "--port", str(self.port)],
-            cwd=REPO, env=full_env, stdout=self.log, stderr=subprocess.STDOUT,
-            start_new_session=self.own_process_group)
+            cwd=REPO,
+            env=full_env,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=self.own_process_group,
+        )
         try:
             self.wait_ready(ready_timeout_s, ready_path)
         except RuntimeError:
@@ -116,12 +128,12 @@ class ServiceProcess:
 
     def wait_ready(self, timeout_s: float = 30.0, path: str = "/readyz") -> None:
         import httpx
+
         name = type(self).__name__
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with {self.proc.returncode}:\n"
-                                   f"{self.log_tail()}")
+                raise RuntimeError(f"{name} exited with {self.proc.returncode}:\n{self.log_tail()}")
             try:
                 if httpx.get(self.url + path, timeout=1).status_code == 200:
                     return
@@ -169,6 +181,7 @@ def memory_replica():
     """One `Replica` (own process group, see test_reliability_helpers) with the embedded memory
     store, shared by a module."""
     from test_reliability_helpers import Replica  # imported late: that module imports this one
+
     replica = Replica({"TRACKER_REDIS_URL": ""})
     yield replica
     replica.stop()
@@ -182,20 +195,23 @@ def service_url(service_factory) -> str:
 
 # ---------------------------------------------------------------- real JPEG frames
 
+
 @dataclass
 class JpegSequence:
     name: str
-    frames: list[bytes]          # JPEG bytes, as a client would send them
+    frames: list[bytes]  # JPEG bytes, as a client would send them
     first_box: tuple[float, float, float, float]  # 0-based x, y, w, h
     width: int
     height: int
 
 
-def load_jpeg_sequence(name: str = "Crossing", n: int = 40, size: tuple[int, int] | None = None,
-                       quality: int = 90) -> JpegSequence:
+def load_jpeg_sequence(
+    name: str = "Crossing", n: int = 40, size: tuple[int, int] | None = None, quality: int = 90
+) -> JpegSequence:
     """First `n` frames of a shared sequence re-encoded as JPEG (optionally resized to `size`,
     with the ground-truth box scaled along)."""
     import cv2
+
     seq_dir = require_data() / "sequences" / name
     paths = sorted((seq_dir / "img").glob("*.jpg"))[:n]
     gt_line = (seq_dir / "groundtruth_rect.txt").read_text().splitlines()[0]

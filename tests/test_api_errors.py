@@ -1,5 +1,6 @@
 """Every problem code of docs/api.md, reached over a real socket against real service processes,
 each answered as application/problem+json with its documented status."""
+
 from __future__ import annotations
 
 import json
@@ -18,13 +19,23 @@ def create(url, jpeg, box, config=None, headers=None):
     data = {"box": box if isinstance(box, str) else ",".join(str(v) for v in box)}
     if config is not None:
         data["config"] = config if isinstance(config, str) else json.dumps(config)
-    return httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
-                      data=data, headers=headers, timeout=60)
+    return httpx.post(
+        f"{url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        data=data,
+        headers=headers,
+        timeout=60,
+    )
 
 
 def frame(url, sid, seq, body, content_type="image/jpeg", headers=None):
-    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=body,
-                      headers={"content-type": content_type, **(headers or {})}, timeout=60)
+    return httpx.post(
+        f"{url}/v1/sessions/{sid}/frames",
+        params={"seq": seq},
+        content=body,
+        headers={"content-type": content_type, **(headers or {})},
+        timeout=60,
+    )
 
 
 def assert_problem(resp, status, code):
@@ -38,20 +49,28 @@ def assert_problem(resp, status, code):
 
 @pytest.fixture(scope="module")
 def session(service_url, jpeg_sequence):
-    r = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box,
-               {"preset": "baseline"})
+    r = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"})
     assert r.status_code == 201, r.text
     return r.json()["session_id"]
 
 
 # ------------------------------------------------------------------ 400 / 404 / 409 / 410
 
+
 def test_bad_request(service_url, session, jpeg_frame):
     assert_problem(frame(service_url, session, "abc", jpeg_frame), 400, "bad_request")
-    assert_problem(httpx.post(f"{service_url}/v1/sessions/{session}/frames", content=jpeg_frame,
-                              headers={"content-type": "image/jpeg"}), 400, "bad_request")
-    missing_box = httpx.post(f"{service_url}/v1/sessions",
-                             files={"image": ("f.jpg", jpeg_frame, "image/jpeg")})
+    assert_problem(
+        httpx.post(
+            f"{service_url}/v1/sessions/{session}/frames",
+            content=jpeg_frame,
+            headers={"content-type": "image/jpeg"},
+        ),
+        400,
+        "bad_request",
+    )
+    missing_box = httpx.post(
+        f"{service_url}/v1/sessions", files={"image": ("f.jpg", jpeg_frame, "image/jpeg")}
+    )
     assert_problem(missing_box, 400, "bad_request")
 
 
@@ -61,16 +80,19 @@ def test_not_found(service_url, jpeg_frame):
     assert_problem(httpx.get(f"{service_url}/v2/whatever"), 404, "not_found")
 
 
-@pytest.mark.parametrize("method,path,allow", [
-    ("TRACE", "/v1/sessions", "POST"),
-    ("PATCH", "/v1/sessions", "POST"),
-    ("PATCH", "/v1/sessions/s_any", "DELETE, GET"),
-    ("GET", "/v1/sessions/s_any/frames", "POST"),
-    ("POST", "/v1/sessions/s_any/target", "PUT"),
-    ("PUT", "/healthz", "GET"),
-    ("DELETE", "/metrics", "GET"),
-    ("POST", "/", "GET, HEAD"),
-])
+@pytest.mark.parametrize(
+    "method,path,allow",
+    [
+        ("TRACE", "/v1/sessions", "POST"),
+        ("PATCH", "/v1/sessions", "POST"),
+        ("PATCH", "/v1/sessions/s_any", "DELETE, GET"),
+        ("GET", "/v1/sessions/s_any/frames", "POST"),
+        ("POST", "/v1/sessions/s_any/target", "PUT"),
+        ("PUT", "/healthz", "GET"),
+        ("DELETE", "/metrics", "GET"),
+        ("POST", "/", "GET, HEAD"),
+    ],
+)
 def test_method_not_allowed_names_the_allowed_methods(service_url, method, path, allow):
     """A wrong method on a known path is 405 with every method that path does take in `Allow`
     (not the demo page's `GET, HEAD`), and an unknown path stays 404 whatever the method."""
@@ -89,8 +111,7 @@ def test_demo_page_files_answer_get_and_head(service_url):
 
 def test_stale_frame_and_frame_size_mismatch(service_url, session, jpeg_sequence):
     assert frame(service_url, session, 5, jpeg_sequence.frames[1]).status_code == 200
-    body = assert_problem(frame(service_url, session, 4, jpeg_sequence.frames[2]), 409,
-                          "stale_frame")
+    body = assert_problem(frame(service_url, session, 4, jpeg_sequence.frames[2]), 409, "stale_frame")
     assert body["last_seq"] == 5
     small = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
     assert_problem(frame(service_url, session, 6, small), 409, "frame_size_mismatch")
@@ -100,13 +121,15 @@ def test_stale_frame_and_frame_size_mismatch(service_url, session, jpeg_sequence
 
 
 def test_deleted_session_is_gone(service_url, jpeg_sequence):
-    sid = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box,
-                 {"preset": "baseline"}).json()["session_id"]
+    sid = create(
+        service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"}
+    ).json()["session_id"]
     assert httpx.delete(f"{service_url}/v1/sessions/{sid}").status_code == 204
     assert_problem(frame(service_url, sid, 1, jpeg_sequence.frames[1]), 410, "session_expired")
 
 
 # ------------------------------------------------------------------ 413 / 415 / 422
+
 
 def test_payload_too_large_with_and_without_content_length(service_url, session):
     limit = httpx.get(f"{service_url}/v1/info").json()["limits"]["max_image_bytes"]
@@ -115,13 +138,23 @@ def test_payload_too_large_with_and_without_content_length(service_url, session)
 
     def chunks():  # no Content-Length: chunked transfer, refused while streaming
         for i in range(0, len(body), 256 * 1024):
-            yield body[i:i + 256 * 1024]
-    resp = httpx.post(f"{service_url}/v1/sessions/{session}/frames", params={"seq": 100},
-                      content=chunks(), headers={"content-type": "image/jpeg"}, timeout=60)
+            yield body[i : i + 256 * 1024]
+
+    resp = httpx.post(
+        f"{service_url}/v1/sessions/{session}/frames",
+        params={"seq": 100},
+        content=chunks(),
+        headers={"content-type": "image/jpeg"},
+        timeout=60,
+    )
     assert "content-length" not in resp.request.headers
     assert_problem(resp, 413, "payload_too_large")
-    big_create = httpx.post(f"{service_url}/v1/sessions", data={"box": "1,1,5,5"},
-                            files={"image": ("f.jpg", body, "image/jpeg")}, timeout=60)
+    big_create = httpx.post(
+        f"{service_url}/v1/sessions",
+        data={"box": "1,1,5,5"},
+        files={"image": ("f.jpg", body, "image/jpeg")},
+        timeout=60,
+    )
     assert_problem(big_create, 413, "payload_too_large")
 
 
@@ -132,16 +165,17 @@ def test_unsupported_media_type(service_url, session, jpeg_frame):
     png = cv2.imencode(".png", np.zeros((20, 20, 3), np.uint8))[1].tobytes()
     assert_problem(frame(service_url, session, 100, png), 415, "unsupported_media_type")
     assert_problem(create(service_url, png, "1,1,5,5"), 415, "unsupported_media_type")
-    not_multipart = httpx.post(f"{service_url}/v1/sessions", content=jpeg_frame,
-                               headers={"content-type": "image/jpeg"})
+    not_multipart = httpx.post(
+        f"{service_url}/v1/sessions", content=jpeg_frame, headers={"content-type": "image/jpeg"}
+    )
     assert_problem(not_multipart, 415, "unsupported_media_type")
 
 
 def test_invalid_and_oversized_images(service_url, session, jpeg_frame):
-    assert_problem(frame(service_url, session, 100, jpeg_frame[: len(jpeg_frame) // 2]), 422,
-                   "invalid_image")
-    assert_problem(frame(service_url, session, 100, b"\xff\xd8" + bytes(range(256)) * 8), 422,
-                   "invalid_image")
+    assert_problem(frame(service_url, session, 100, jpeg_frame[: len(jpeg_frame) // 2]), 422, "invalid_image")
+    assert_problem(
+        frame(service_url, session, 100, b"\xff\xd8" + bytes(range(256)) * 8), 422, "invalid_image"
+    )
     bomb = cv2.imencode(".jpg", np.zeros((6000, 6000), np.uint8))[1].tobytes()
     assert_problem(frame(service_url, session, 100, bomb), 422, "image_too_large")
     assert_problem(create(service_url, bomb, "1,1,5,5"), 422, "image_too_large")
@@ -149,27 +183,33 @@ def test_invalid_and_oversized_images(service_url, session, jpeg_frame):
     assert info["counters"]["processed"] <= 2  # none of these reached the tracker
 
 
-@pytest.mark.parametrize("box", ["0,0,0,10", "10,10,5,-3", "nan,1,5,5", "1,2,3", "a,b,c,d",
-                                 "5000,5000,10,10", "-100,-100,50,50"])
+@pytest.mark.parametrize(
+    "box", ["0,0,0,10", "10,10,5,-3", "nan,1,5,5", "1,2,3", "a,b,c,d", "5000,5000,10,10", "-100,-100,50,50"]
+)
 def test_invalid_box(service_url, jpeg_frame, box):
     assert_problem(create(service_url, jpeg_frame, box), 422, "invalid_box")
 
 
-@pytest.mark.parametrize("config", [{"no_such_knob": 1}, {"preset": "nope"},
-                                    {"learning_rate": 7}, "not json", "[1, 2]"])
+@pytest.mark.parametrize(
+    "config", [{"no_such_knob": 1}, {"preset": "nope"}, {"learning_rate": 7}, "not json", "[1, 2]"]
+)
 def test_invalid_config(service_url, jpeg_sequence, config):
     r = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, config)
     assert_problem(r, 422, "invalid_config")
 
 
 def test_invalid_box_at_reinit(service_url, session, jpeg_sequence):
-    r = httpx.put(f"{service_url}/v1/sessions/{session}/target", params={"seq": 50},
-                  files={"image": ("f.jpg", jpeg_sequence.frames[3], "image/jpeg")},
-                  data={"box": "1,1,0,0"})
+    r = httpx.put(
+        f"{service_url}/v1/sessions/{session}/target",
+        params={"seq": 50},
+        files={"image": ("f.jpg", jpeg_sequence.frames[3], "image/jpeg")},
+        data={"box": "1,1,0,0"},
+    )
     assert_problem(r, 422, "invalid_box")
 
 
 # ------------------------------------------------------------------ 401 / 403 / 429
+
 
 @pytest.fixture(scope="module")
 def keyed_url(service_factory):
@@ -180,8 +220,11 @@ def test_auth_and_ownership(keyed_url, jpeg_sequence):
     seq = jpeg_sequence
     a, b = {"Authorization": "Bearer key-a"}, {"X-API-Key": "key-b"}
     r = assert_problem(create(keyed_url, seq.frames[0], seq.first_box), 401, "unauthenticated")
-    assert_problem(create(keyed_url, seq.frames[0], seq.first_box,
-                          headers={"Authorization": "Bearer wrong"}), 401, "unauthenticated")
+    assert_problem(
+        create(keyed_url, seq.frames[0], seq.first_box, headers={"Authorization": "Bearer wrong"}),
+        401,
+        "unauthenticated",
+    )
     assert r  # the problem body
     made = create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a)
     assert made.status_code == 201, made.text
@@ -196,25 +239,29 @@ def test_auth_and_ownership(keyed_url, jpeg_sequence):
 
 def test_too_many_sessions(keyed_url, jpeg_sequence):
     seq, a = jpeg_sequence, {"Authorization": "Bearer key-a"}
-    made = [create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a)
-            for _ in range(2)]
+    made = [
+        create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a) for _ in range(2)
+    ]
     assert [m.status_code for m in made] == [201, 201]
     r = create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a)
     assert_problem(r, 429, "too_many_sessions")
     assert int(r.headers["retry-after"]) >= 1
     for m in made:
         httpx.delete(f"{keyed_url}/v1/sessions/{m.json()['session_id']}", headers=a)
-    assert create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"},
-                  headers=a).status_code == 201
+    assert (
+        create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a).status_code == 201
+    )
 
 
 # ------------------------------------------------------------------ 409 busy / 503
 
+
 @pytest.fixture(scope="module")
 def slow_url(service_factory):
     """Every step sleeps 1.5 s in the worker; one pool slot; no waiting for a busy lease."""
-    return service_factory({"TRACKER_STEP_DELAY_MS": "1500", "TRACKER_MAX_INFLIGHT": "1",
-                            "TRACKER_LEASE_WAIT_MS": "0"}).url
+    return service_factory(
+        {"TRACKER_STEP_DELAY_MS": "1500", "TRACKER_MAX_INFLIGHT": "1", "TRACKER_LEASE_WAIT_MS": "0"}
+    ).url
 
 
 def _concurrently(*calls):
@@ -222,6 +269,7 @@ def _concurrently(*calls):
 
     def run(i, fn):
         results[i] = fn()
+
     threads = [threading.Thread(target=run, args=(i, fn)) for i, fn in enumerate(calls)]
     for i, t in enumerate(threads):
         t.start()
@@ -235,12 +283,14 @@ def test_session_busy_and_overloaded(slow_url, jpeg_sequence):
     seq = jpeg_sequence
     a = create(slow_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
     b = create(slow_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
-    first, busy = _concurrently(lambda: frame(slow_url, a, 1, seq.frames[1]),
-                                lambda: frame(slow_url, a, 2, seq.frames[2]))
+    first, busy = _concurrently(
+        lambda: frame(slow_url, a, 1, seq.frames[1]), lambda: frame(slow_url, a, 2, seq.frames[2])
+    )
     assert first.status_code == 200
     assert_problem(busy, 409, "session_busy")
-    first, over = _concurrently(lambda: frame(slow_url, a, 2, seq.frames[2]),
-                                lambda: frame(slow_url, b, 1, seq.frames[1]))
+    first, over = _concurrently(
+        lambda: frame(slow_url, a, 2, seq.frames[2]), lambda: frame(slow_url, b, 1, seq.frames[1])
+    )
     assert first.status_code == 200
     assert_problem(over, 503, "overloaded")
     assert int(over.headers["retry-after"]) >= 1
@@ -250,8 +300,10 @@ def test_session_busy_and_overloaded(slow_url, jpeg_sequence):
 
 
 def test_state_store_unavailable(service_factory, jpeg_sequence):
-    url = service_factory({"TRACKER_REDIS_URL": "redis://127.0.0.1:1/0",
-                           "TRACKER_REDIS_TIMEOUT_S": "0.3"}, ready_path="/healthz").url
+    url = service_factory(
+        {"TRACKER_REDIS_URL": "redis://127.0.0.1:1/0", "TRACKER_REDIS_TIMEOUT_S": "0.3"},
+        ready_path="/healthz",
+    ).url
     ready = httpx.get(f"{url}/readyz")
     assert ready.status_code == 503 and ready.json()["checks"]["store"] is False
     r = create(url, jpeg_sequence.frames[0], jpeg_sequence.first_box)
@@ -262,6 +314,7 @@ def test_state_store_unavailable(service_factory, jpeg_sequence):
 
 
 # ------------------------------------------------------------------ TTL
+
 
 @pytest.fixture(scope="module")
 def short_ttl_url(service_factory):
@@ -276,7 +329,6 @@ def test_idle_session_expires_but_traffic_keeps_it(short_ttl_url, jpeg_sequence)
     for i in range(1, 6):  # a frame every 0.5 s for 2.5 s: longer than the TTL
         time.sleep(0.5)
         assert frame(short_ttl_url, busy_id, i, seq.frames[i]).status_code == 200
-    body = assert_problem(httpx.get(f"{short_ttl_url}/v1/sessions/{idle_id}"), 410,
-                          "session_expired")
+    body = assert_problem(httpx.get(f"{short_ttl_url}/v1/sessions/{idle_id}"), 410, "session_expired")
     assert body["reason"] == "expired"
     assert httpx.get(f"{short_ttl_url}/v1/sessions/{busy_id}").json()["last_seq"] == 5

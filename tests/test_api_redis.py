@@ -5,6 +5,7 @@
   between them and the boxes equal a single process's; the same `seq` sent to both at once is
   applied exactly once; the version rises by one per applied frame.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -34,29 +35,35 @@ def create(url, jpeg, box, config=None):
     data = {"box": ",".join(str(v) for v in box)}
     if config is not None:
         data["config"] = json.dumps(config)
-    r = httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
-                   data=data, timeout=60)
+    r = httpx.post(
+        f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")}, data=data, timeout=60
+    )
     assert r.status_code == 201, r.text
     return r.json()
 
 
 def frame(url, sid, seq, jpeg):
-    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=jpeg,
-                      headers={"content-type": "image/jpeg"}, timeout=60)
+    return httpx.post(
+        f"{url}/v1/sessions/{sid}/frames",
+        params={"seq": seq},
+        content=jpeg,
+        headers={"content-type": "image/jpeg"},
+        timeout=60,
+    )
 
 
 def library_boxes(frames, box, config=None):
     tracker = Tracker(TrackerConfig(**(config or {})))
     decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
-    return [tracker.init(decoded[0], box).to_dict()["box"]] + \
-        [tracker.update(img).to_dict()["box"] for img in decoded[1:]]
+    return [tracker.init(decoded[0], box).to_dict()["box"]] + [
+        tracker.update(img).to_dict()["box"] for img in decoded[1:]
+    ]
 
 
 def test_redis_store_is_used(replicas, redis_url, module_redis_prefix, jpeg_sequence):
     a, _ = replicas
     assert httpx.get(f"{a}/v1/info").json()["store"] == "redis"
-    sid = create(a, jpeg_sequence.frames[0], jpeg_sequence.first_box,
-                 {"preset": "baseline"})["session_id"]
+    sid = create(a, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"})["session_id"]
     client = redis.Redis.from_url(redis_url)
     stored = client.hmget(f"{module_redis_prefix}:{{{sid}}}:s", "ver", "seq")
     assert stored == [b"1", b"0"]
@@ -85,9 +92,10 @@ def test_same_seq_to_both_replicas_is_applied_once(replicas, jpeg_sequence):
         responses = [None, None]
         barrier = threading.Barrier(2)
 
-        def send(k):
+        def send(k, n=n, barrier=barrier, responses=responses):
             barrier.wait()
             responses[k] = frame(replicas[k], sid, n, seq.frames[n])
+
         threads = [threading.Thread(target=send, args=(k,)) for k in (0, 1)]
         for t in threads:
             t.start()
@@ -109,8 +117,11 @@ async def test_websocket_on_redis_equals_the_library(replicas, jpeg_sequence):
     expected = library_boxes(seq.frames[:20], seq.first_box, {"preset": "baseline"})
     url = replicas[1].replace("http://", "ws://")
     async with connect(f"{url}/v1/stream?mode=lossless", compression=None) as ws:
-        await ws.send(encode_message({"type": "init", "box": list(seq.first_box),
-                                      "config": {"preset": "baseline"}}, seq.frames[0]))
+        await ws.send(
+            encode_message(
+                {"type": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}, seq.frames[0]
+            )
+        )
         hello = json.loads(await asyncio.wait_for(ws.recv(), 30))
         results = [json.loads(await asyncio.wait_for(ws.recv(), 30))]
         for i in range(1, 20):

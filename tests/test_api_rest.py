@@ -1,6 +1,7 @@
 """REST against a real `python -m api` process (embedded memory store) over a real socket:
 session lifecycle, idempotent replay, re-init, batch, ops endpoints, and boxes identical to
 core.Tracker run on the same decoded JPEG frames."""
+
 from __future__ import annotations
 
 import json
@@ -12,21 +13,44 @@ import pytest
 
 from core import Tracker, TrackerConfig
 
-RESULT_FIELDS = {"session_id", "seq", "box", "frame_size", "confidence", "psr", "state", "lost",
-                 "age", "scale", "frames_since_confident", "dropped_since_last", "latency_ms"}
+RESULT_FIELDS = {
+    "session_id",
+    "seq",
+    "box",
+    "frame_size",
+    "confidence",
+    "psr",
+    "state",
+    "lost",
+    "age",
+    "scale",
+    "frames_since_confident",
+    "dropped_since_last",
+    "latency_ms",
+}
 
 
 def create(url, jpeg, box, config=None, headers=None):
     data = {"box": ",".join(str(v) for v in box)}
     if config is not None:
         data["config"] = json.dumps(config)
-    return httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
-                      data=data, headers=headers, timeout=60)
+    return httpx.post(
+        f"{url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        data=data,
+        headers=headers,
+        timeout=60,
+    )
 
 
 def frame(url, sid, seq, jpeg, headers=None):
-    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=jpeg,
-                      headers={"content-type": "image/jpeg", **(headers or {})}, timeout=60)
+    return httpx.post(
+        f"{url}/v1/sessions/{sid}/frames",
+        params={"seq": seq},
+        content=jpeg,
+        headers={"content-type": "image/jpeg", **(headers or {})},
+        timeout=60,
+    )
 
 
 def library_boxes(frames, box, config=None, reinit_at=None):
@@ -50,8 +74,12 @@ def test_ops_endpoints(service_url):
     assert info["store"] == "memory" and info["version"]
     assert {"max_image_bytes", "max_pixels", "ws_max_message_bytes"} <= set(info["limits"])
     spec = httpx.get(f"{service_url}/openapi.json").json()
-    for path in ("/v1/sessions", "/v1/sessions/{session_id}/frames",
-                 "/v1/sessions/{session_id}/frames:batch", "/v1/sessions/{session_id}/target"):
+    for path in (
+        "/v1/sessions",
+        "/v1/sessions/{session_id}/frames",
+        "/v1/sessions/{session_id}/frames:batch",
+        "/v1/sessions/{session_id}/target",
+    ):
         assert path in spec["paths"]
     assert httpx.get(f"{service_url}/docs").status_code == 200
 
@@ -92,9 +120,11 @@ def test_lifecycle_and_replay(service_url, jpeg_sequence):
     assert strip(info["last_result"]) == strip(res1)
 
     assert httpx.delete(f"{service_url}/v1/sessions/{sid}").status_code == 204
-    for resp in (httpx.get(f"{service_url}/v1/sessions/{sid}"),
-                 frame(service_url, sid, 2, seq.frames[2]),
-                 httpx.delete(f"{service_url}/v1/sessions/{sid}")):
+    for resp in (
+        httpx.get(f"{service_url}/v1/sessions/{sid}"),
+        frame(service_url, sid, 2, seq.frames[2]),
+        httpx.delete(f"{service_url}/v1/sessions/{sid}"),
+    ):
         assert resp.status_code == 410
         assert (resp.json()["code"], resp.json()["reason"]) == ("session_expired", "deleted")
 
@@ -104,8 +134,7 @@ def test_rest_boxes_equal_library(service_url, jpeg_sequence):
     """40 frames: 0 creates, 1..19 one by one, 20 re-inits on the ground-truth-ish box, 21..39
     in one frames:batch call. Every box equals the library's on the same decoded frames."""
     seq = jpeg_sequence
-    reinit_box = (seq.first_box[0] - 2.0, seq.first_box[1] - 1.0, seq.first_box[2],
-                  seq.first_box[3])
+    reinit_box = (seq.first_box[0] - 2.0, seq.first_box[1] - 1.0, seq.first_box[2], seq.first_box[3])
     expected = library_boxes(seq.frames, seq.first_box, reinit_at=(20, reinit_box))
     r = create(service_url, seq.frames[0], seq.first_box)  # default config
     assert r.status_code == 201, r.text
@@ -115,15 +144,20 @@ def test_rest_boxes_equal_library(service_url, jpeg_sequence):
         resp = frame(service_url, sid, i, seq.frames[i])
         assert resp.status_code == 200, resp.text
         got.append(resp.json())
-    resp = httpx.put(f"{service_url}/v1/sessions/{sid}/target", params={"seq": 20},
-                     files={"image": ("f.jpg", seq.frames[20], "image/jpeg")},
-                     data={"box": ",".join(map(str, reinit_box))}, timeout=60)
+    resp = httpx.put(
+        f"{service_url}/v1/sessions/{sid}/target",
+        params={"seq": 20},
+        files={"image": ("f.jpg", seq.frames[20], "image/jpeg")},
+        data={"box": ",".join(map(str, reinit_box))},
+        timeout=60,
+    )
     assert resp.status_code == 200, resp.text
     assert resp.json()["state"] == "reinitialized"
     got.append(resp.json())
     files = [("image", (f"{i}.jpg", seq.frames[i], "image/jpeg")) for i in range(21, 40)]
-    resp = httpx.post(f"{service_url}/v1/sessions/{sid}/frames:batch",
-                      params={"start_seq": 21}, files=files, timeout=120)
+    resp = httpx.post(
+        f"{service_url}/v1/sessions/{sid}/frames:batch", params={"start_seq": 21}, files=files, timeout=120
+    )
     assert resp.status_code == 200, resp.text
     assert resp.json()["error"] is None
     got.extend(resp.json()["results"])
@@ -137,16 +171,19 @@ def test_rest_boxes_equal_library(service_url, jpeg_sequence):
 
 def test_reinit_may_change_resolution(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}) \
-        .json()["session_id"]
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
     img = cv2.imdecode(np.frombuffer(seq.frames[1], np.uint8), cv2.IMREAD_COLOR)
     big = cv2.imencode(".jpg", cv2.resize(img, (seq.width * 2, seq.height * 2)))[1].tobytes()
     mismatch = frame(service_url, sid, 1, big)
     assert mismatch.status_code == 409 and mismatch.json()["code"] == "frame_size_mismatch"
     box = [2 * v for v in seq.first_box]
-    resp = httpx.put(f"{service_url}/v1/sessions/{sid}/target", params={"seq": 1},
-                     files={"image": ("f.jpg", big, "image/jpeg")},
-                     data={"box": ",".join(map(str, box))}, timeout=60)
+    resp = httpx.put(
+        f"{service_url}/v1/sessions/{sid}/target",
+        params={"seq": 1},
+        files={"image": ("f.jpg", big, "image/jpeg")},
+        data={"box": ",".join(map(str, box))},
+        timeout=60,
+    )
     assert resp.status_code == 200, resp.text
     assert resp.json()["frame_size"] == {"w": seq.width * 2, "h": seq.height * 2}
     assert frame(service_url, sid, 2, big).status_code == 200
@@ -155,8 +192,7 @@ def test_reinit_may_change_resolution(service_url, jpeg_sequence):
 
 def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}) \
-        .json()["session_id"]
+    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
     frame(service_url, sid, 1, seq.frames[1])
     text = httpx.get(f"{service_url}/metrics").text
     assert 'tracker_frames_processed_total{transport="rest"}' in text
@@ -168,6 +204,7 @@ def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence)
 
 def test_demo_page_served_at_root(service_url):
     from pathlib import Path
+
     index = Path(__file__).resolve().parents[1] / "api" / "static" / "index.html"
     if not index.is_file():
         pytest.skip("api/static/index.html is not there (the demo page is shipped separately)")

@@ -1,12 +1,21 @@
 """The Python client against a real service process (uvicorn on a free port, real sockets)."""
+
 from __future__ import annotations
 
 import httpx
 import pytest
 
-from client import (AsyncTrackerClient, AsyncTrackerStream, BadRequestError, ConflictError,
-                    SessionGoneError, SessionNotFoundError, TrackerAPIError, TrackerClient,
-                    TrackerStream)
+from client import (
+    AsyncTrackerClient,
+    AsyncTrackerStream,
+    BadRequestError,
+    ConflictError,
+    SessionGoneError,
+    SessionNotFoundError,
+    TrackerAPIError,
+    TrackerClient,
+    TrackerStream,
+)
 
 N_FRAMES = 12
 

@@ -1,5 +1,6 @@
 """`astabscf-track` end to end: image folders and video files, in-process and through a real
 service over REST and WebSocket, CSV/JSON boxes and the annotated video."""
+
 from __future__ import annotations
 
 import csv
@@ -32,8 +33,9 @@ def video_file(tmp_path_factory, jpeg_sequence) -> Path:
     import numpy as np
 
     path = tmp_path_factory.mktemp("video") / "clip.mp4"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0,
-                             (jpeg_sequence.width, jpeg_sequence.height))
+    writer = cv2.VideoWriter(
+        str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (jpeg_sequence.width, jpeg_sequence.height)
+    )
     for jpeg in jpeg_sequence.frames[:N_FRAMES]:
         writer.write(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
     writer.release()
@@ -56,8 +58,22 @@ def _boxes(rows) -> list[float]:
 @pytest.fixture(scope="module")
 def local_rows(frame_folder, jpeg_sequence, tmp_path_factory) -> list[dict]:
     out = tmp_path_factory.mktemp("local") / "boxes.csv"
-    assert main([str(frame_folder), "--box", _box_arg(jpeg_sequence), "--local", "--preset", PRESET,
-                 "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                str(frame_folder),
+                "--box",
+                _box_arg(jpeg_sequence),
+                "--local",
+                "--preset",
+                PRESET,
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return _read_csv(out)
 
 
@@ -71,10 +87,27 @@ def test_local_run_writes_one_row_per_frame(local_rows, jpeg_sequence):
     assert _boxes(local_rows[-1:]) != pytest.approx(_boxes(local_rows[:1]), abs=0.5)
 
 
-def test_server_rest_gives_the_same_boxes_as_local(service_url, frame_folder, jpeg_sequence, local_rows, tmp_path):
+def test_server_rest_gives_the_same_boxes_as_local(
+    service_url, frame_folder, jpeg_sequence, local_rows, tmp_path
+):
     out = tmp_path / "boxes.csv"
-    assert main([str(frame_folder), "--box", _box_arg(jpeg_sequence), "--server", service_url,
-                 "--preset", PRESET, "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                str(frame_folder),
+                "--box",
+                _box_arg(jpeg_sequence),
+                "--server",
+                service_url,
+                "--preset",
+                PRESET,
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     rows = _read_csv(out)
     assert len(rows) == N_FRAMES
     assert _boxes(rows) == pytest.approx(_boxes(local_rows), abs=0.011)  # CSV keeps 2 decimals
@@ -86,8 +119,26 @@ def test_server_websocket_json_output_and_annotated_video(service_url, video_fil
 
     out = tmp_path / "boxes.json"
     annotated = tmp_path / "annotated.mp4"
-    assert main([str(video_file), "--box", _box_arg(jpeg_sequence), "--server", service_url, "--ws",
-                 "--preset", PRESET, "--out", str(out), "--video-out", str(annotated), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                str(video_file),
+                "--box",
+                _box_arg(jpeg_sequence),
+                "--server",
+                service_url,
+                "--ws",
+                "--preset",
+                PRESET,
+                "--out",
+                str(out),
+                "--video-out",
+                str(annotated),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     report = json.loads(out.read_text())
     assert report["frames_tracked"] == N_FRAMES and report["backend"].startswith("websocket")
     assert [f["frame"] for f in report["frames"]] == list(range(N_FRAMES))
@@ -103,8 +154,24 @@ def test_server_websocket_json_output_and_annotated_video(service_url, video_fil
 def test_video_and_folder_sources_agree_locally(video_file, jpeg_sequence, tmp_path):
     """The video path decodes every frame: same count, boxes stay in the image."""
     out = tmp_path / "boxes.csv"
-    assert main([str(video_file), "--box", _box_arg(jpeg_sequence), "--local", "--preset", PRESET,
-                 "--max-frames", "6", "--out", str(out), "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                str(video_file),
+                "--box",
+                _box_arg(jpeg_sequence),
+                "--local",
+                "--preset",
+                PRESET,
+                "--max-frames",
+                "6",
+                "--out",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     rows = _read_csv(out)
     assert len(rows) == 6
     assert all(-float(r["w"]) < float(r["x"]) < jpeg_sequence.width for r in rows)
@@ -115,16 +182,35 @@ def test_command_line_errors_exit_non_zero(frame_folder, tmp_path):
         main([str(frame_folder), "--box", "1,2,3"])
     assert bad_box.value.code == 2
     assert main([str(tmp_path / "missing.avi"), "--box", "1,2,3,4", "--local"]) == 2
-    assert main([str(frame_folder), "--box", "10,10,20,20", "--server", "http://127.0.0.1:9",
-                 "--no-progress"]) == 2
+    assert (
+        main([str(frame_folder), "--box", "10,10,20,20", "--server", "http://127.0.0.1:9", "--no-progress"])
+        == 2
+    )
 
 
 def test_module_entry_point_and_console_script(frame_folder, jpeg_sequence):
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts["astabscf-track"] == "client.cli:main"
-    done = subprocess.run([sys.executable, "-m", "client.cli", str(frame_folder), "--box",
-                           _box_arg(jpeg_sequence), "--local", "--preset", PRESET, "--max-frames", "3",
-                           "--no-progress"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "client.cli",
+            str(frame_folder),
+            "--box",
+            _box_arg(jpeg_sequence),
+            "--local",
+            "--preset",
+            PRESET,
+            "--max-frames",
+            "3",
+            "--no-progress",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     lines = done.stdout.strip().splitlines()
     assert lines[0] == "frame,x,y,w,h,confidence,state" and len(lines) == 4

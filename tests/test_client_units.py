@@ -1,4 +1,5 @@
 """Client pieces that need no server: framing, error mapping, image handling, result parsing."""
+
 from __future__ import annotations
 
 import json
@@ -7,22 +8,30 @@ import struct
 import numpy as np
 import pytest
 
-from client.errors import (AuthError, BadRequestError, ConflictError, SessionGoneError,
-                           SessionNotFoundError, TrackerAPIError, UnavailableError,
-                           error_from_problem, error_from_ws_message)
+from client._common import websocket_url
+from client.errors import (
+    AuthError,
+    BadRequestError,
+    ConflictError,
+    ProtocolError,
+    SessionGoneError,
+    SessionNotFoundError,
+    TrackerAPIError,
+    UnavailableError,
+    error_from_problem,
+    error_from_ws_message,
+)
 from client.framing import decode_frame_message, encode_frame_message
 from client.images import box_to_form, to_jpeg
 from client.models import FrameResult
-from client._common import websocket_url
-from client.errors import ProtocolError
 
 
 def test_frame_message_layout_is_u32_be_length_json_then_jpeg():
     jpeg = b"\xff\xd8" + bytes(range(256)) + b"\xff\xd9"
     message = encode_frame_message({"type": "frame", "seq": 7}, jpeg)
     (length,) = struct.unpack(">I", message[:4])
-    assert json.loads(message[4:4 + length]) == {"type": "frame", "seq": 7}
-    assert message[4 + length:] == jpeg
+    assert json.loads(message[4 : 4 + length]) == {"type": "frame", "seq": 7}
+    assert message[4 + length :] == jpeg
     assert decode_frame_message(message) == ({"type": "frame", "seq": 7}, jpeg)
 
 
@@ -39,16 +48,21 @@ def test_decode_rejects_malformed_messages(bad):
         decode_frame_message(bad)
 
 
-@pytest.mark.parametrize("status,code,cls", [
-    (404, "session_not_found", SessionNotFoundError),
-    (410, "session_deleted", SessionGoneError),
-    (409, "stale_frame", ConflictError),
-    (422, "invalid_box", BadRequestError),
-    (401, "unauthenticated", AuthError),
-    (503, "overloaded", UnavailableError),
-])
+@pytest.mark.parametrize(
+    "status,code,cls",
+    [
+        (404, "session_not_found", SessionNotFoundError),
+        (410, "session_deleted", SessionGoneError),
+        (409, "stale_frame", ConflictError),
+        (422, "invalid_box", BadRequestError),
+        (401, "unauthenticated", AuthError),
+        (503, "overloaded", UnavailableError),
+    ],
+)
 def test_problem_json_maps_to_typed_errors(status, code, cls):
-    error = error_from_problem(status, {"type": "about:blank", "status": status, "code": code, "detail": "why"})
+    error = error_from_problem(
+        status, {"type": "about:blank", "status": status, "code": code, "detail": "why"}
+    )
     assert type(error) is cls and error.code == code and error.status == status and error.detail == "why"
 
 
@@ -83,8 +97,16 @@ def test_box_form_field():
 
 
 def test_result_parsing_and_malformed_result():
-    body = {"session_id": "s1", "seq": 3, "box": {"x": 1, "y": 2, "w": 3, "h": 4}, "confidence": 0.5,
-            "state": "tracking", "lost": False, "psr": 8.0, "latency_ms": {"total": 12.5}}
+    body = {
+        "session_id": "s1",
+        "seq": 3,
+        "box": {"x": 1, "y": 2, "w": 3, "h": 4},
+        "confidence": 0.5,
+        "state": "tracking",
+        "lost": False,
+        "psr": 8.0,
+        "latency_ms": {"total": 12.5},
+    }
     result = FrameResult.from_json(body)
     assert result.box == (1.0, 2.0, 3.0, 4.0) and result.seq == 3 and result.latency_ms["total"] == 12.5
     with pytest.raises(ProtocolError):
@@ -92,7 +114,9 @@ def test_result_parsing_and_malformed_result():
 
 
 def test_websocket_url_follows_the_base_url():
-    assert websocket_url("http://h:8000", "/v1/stream", "mode=realtime") == "ws://h:8000/v1/stream?mode=realtime"
+    assert (
+        websocket_url("http://h:8000", "/v1/stream", "mode=realtime") == "ws://h:8000/v1/stream?mode=realtime"
+    )
     assert websocket_url("https://h/prefix/", "/v1/stream") == "wss://h/prefix/v1/stream"
     with pytest.raises(ValueError):
         websocket_url("ftp://h", "/v1/stream")

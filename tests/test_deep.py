@@ -25,11 +25,25 @@ import onnxruntime as ort
 import pytest
 from pydantic import ValidationError
 
-from core.deep import BUILD_COMMAND, SHIPPED, BackboneSpec, FeatureExtractor, ModelFileError, get_extractor
+from core.deep import (
+    BUILD_COMMAND,
+    SHIPPED,
+    BackboneSpec,
+    FeatureExtractor,
+    ModelFileError,
+    efficientnet_lite,
+    get_extractor,
+    resnet_1by2,
+)
 from core.deep import build as deep_build
-from core.deep import efficientnet_lite, resnet_1by2
 from core.deep.extractor import session_for
-from core.deep.pth_reader import LEGACY_MAGIC, LEGACY_PROTOCOL, PthFormatError, UnsafePickleError, load_state_dict
+from core.deep.pth_reader import (
+    LEGACY_MAGIC,
+    LEGACY_PROTOCOL,
+    PthFormatError,
+    UnsafePickleError,
+    load_state_dict,
+)
 from core.deep.sources import EFFICIENTNET_LITE0, OPENNSFW, fetch
 from core.deep.spec import load_spec, sha256_of, write_spec
 
@@ -106,7 +120,12 @@ def test_spec_accepts_valid_and_computes_ceil_grid():
         dict(scale=0),
         dict(fixed_input_size=(0, 224)),
         dict(outputs=[]),
-        dict(outputs=[dict(name="a", tensor="t", stride=8, channels=4), dict(name="a", tensor="u", stride=16, channels=8)]),
+        dict(
+            outputs=[
+                dict(name="a", tensor="t", stride=8, channels=4),
+                dict(name="a", tensor="u", stride=16, channels=8),
+            ]
+        ),
         dict(outputs=[dict(name="a", tensor="t", stride=0, channels=4)]),
         dict(name="has space"),
         dict(format_version=2),
@@ -194,7 +213,11 @@ def _toy_state(monkeypatch):
             ("b", _Tensor(_Storage("1", [7.0, 8.0]), 0, (2,), (1,), rebuild)),
         ]
     )
-    expected = {"w": flat[2:14].reshape(3, 4), "wT": flat[:12].reshape(3, 4).T, "b": np.array([7.0, 8.0], np.float32)}
+    expected = {
+        "w": flat[2:14].reshape(3, 4),
+        "wT": flat[:12].reshape(3, 4).T,
+        "b": np.array([7.0, 8.0], np.float32),
+    }
     return state, storage_type, expected, [storage, state["b"].args[0]]
 
 
@@ -214,7 +237,11 @@ def test_pth_reader_zip_layout(tmp_path, monkeypatch):
 
 def test_pth_reader_legacy_layout(tmp_path, monkeypatch):
     state, storage_type, expected, storages = _toy_state(monkeypatch)
-    parts = [pickle.dumps(LEGACY_MAGIC, 2), pickle.dumps(LEGACY_PROTOCOL, 2), pickle.dumps({"little_endian": True}, 2)]
+    parts = [
+        pickle.dumps(LEGACY_MAGIC, 2),
+        pickle.dumps(LEGACY_PROTOCOL, 2),
+        pickle.dumps({"little_endian": True}, 2),
+    ]
     parts.append(_pickle_state(state, storage_type, legacy=True))
     parts.append(pickle.dumps([s.key for s in storages], 2))
     for s in storages:
@@ -358,7 +385,9 @@ def test_extractor_normalisation_follows_spec(built):
     patch[..., 0], patch[..., 2] = 10, 200  # B = 10, R = 200
     x = lite.network_input(patch)  # NCHW, RGB, (x - 127) / 128
     assert x.shape == (1, 3, 8, 8)
-    assert x[0, 0, 0, 0] == pytest.approx((200 - 127) / 128) and x[0, 2, 0, 0] == pytest.approx((10 - 127) / 128)
+    assert x[0, 0, 0, 0] == pytest.approx((200 - 127) / 128) and x[0, 2, 0, 0] == pytest.approx(
+        (10 - 127) / 128
+    )
     y = nsfw.network_input(patch)  # NHWC, BGR, minus [104, 117, 123]
     assert y.shape == (1, 8, 8, 3)
     assert y[0, 0, 0, 0] == pytest.approx(10 - 104) and y[0, 0, 0, 2] == pytest.approx(200 - 123)
@@ -374,17 +403,27 @@ def _toy_backbone(tmp_path: Path, channels_claimed: int = 3) -> Path:
         helper.make_node("Transpose", ["pooled"], ["pooled_nhwc"], perm=[0, 2, 3, 1]),
     ]
     graph = helper.make_graph(
-        nodes, "toy",
+        nodes,
+        "toy",
         [helper.make_tensor_value_info("img", TensorProto.FLOAT, [1, 3, 16, 16])],
-        [helper.make_tensor_value_info("pooled", TensorProto.FLOAT, [1, 3, 2, 2]),
-         helper.make_tensor_value_info("pooled_nhwc", TensorProto.FLOAT, [1, 2, 2, 3])],
+        [
+            helper.make_tensor_value_info("pooled", TensorProto.FLOAT, [1, 3, 2, 2]),
+            helper.make_tensor_value_info("pooled_nhwc", TensorProto.FLOAT, [1, 2, 2, 3]),
+        ],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = 8
     onnx.save(model, str(tmp_path / "toy.onnx"))
     spec = BackboneSpec(
-        name="toy", model_file="toy.onnx", input_name="img", input_layout="NCHW", colour_order="RGB",
-        scale=1 / 255, mean=(0.5, 0.25, 0.0), std=(0.5, 0.25, 2.0), fixed_input_size=(16, 16),
+        name="toy",
+        model_file="toy.onnx",
+        input_name="img",
+        input_layout="NCHW",
+        colour_order="RGB",
+        scale=1 / 255,
+        mean=(0.5, 0.25, 0.0),
+        std=(0.5, 0.25, 2.0),
+        fixed_input_size=(16, 16),
         outputs=(
             dict(name="a", tensor="pooled", stride=8, channels=channels_claimed),
             dict(name="b", tensor="pooled_nhwc", stride=8, channels=3, layout="NHWC"),
@@ -458,12 +497,12 @@ def test_corrupt_model_names_the_build_command(built, tmp_path):
     shutil.copy(built / "efficientnet_lite0_s8.json", tmp_path)
     data = bytearray((built / "efficientnet_lite0_s8.onnx").read_bytes())
     (tmp_path / "efficientnet_lite0_s8.onnx").write_bytes(bytes(data[: len(data) // 2]))
-    with pytest.raises(ModelFileError, match="corrupt.*make models"):
+    with pytest.raises(ModelFileError, match=r"corrupt.*make models"):
         FeatureExtractor(tmp_path / "efficientnet_lite0_s8.json")
     # without a checksum in the spec, onnxruntime's own failure is reported the same way
     spec, _ = load_spec(tmp_path / "efficientnet_lite0_s8.json")
     write_spec(spec.model_copy(update={"sha256": None, "name": "nochecksum"}), tmp_path / "nochecksum.json")
-    with pytest.raises(ModelFileError, match="cannot be loaded.*make models"):
+    with pytest.raises(ModelFileError, match=r"cannot be loaded.*make models"):
         FeatureExtractor(tmp_path / "nochecksum.json")
 
 
@@ -475,7 +514,8 @@ GYMNASTICS = {416, 602, 702}  # balance beam, horizontal bar, parallel bars
 
 def _imagenet_probabilities(state, patch_bgr):
     session = ort.InferenceSession(
-        efficientnet_lite.build_efficientnet_lite0(state, None).SerializeToString(), providers=["CPUExecutionProvider"]
+        efficientnet_lite.build_efficientnet_lite0(state, None).SerializeToString(),
+        providers=["CPUExecutionProvider"],
     )
     x = ((patch_bgr[:, :, ::-1].astype(np.float32) - 127.0) / 128.0).transpose(2, 0, 1)[None]
     logits = session.run(None, {"input": np.ascontiguousarray(x)})[0][0]
@@ -493,8 +533,12 @@ def test_efficientnet_classifies_real_frames(lite_state):
     diver = _imagenet_probabilities(lite_state, _frame_patch("Diving"))
     assert set(np.argsort(-diver)[:2]) <= GYMNASTICS
     rng = np.random.default_rng(0)
-    shuffled = {k: rng.permutation(v.ravel()).reshape(v.shape) if v.ndim > 1 else v for k, v in lite_state.items()}
-    assert not set(np.argsort(-_imagenet_probabilities(shuffled, _frame_patch("Dog1")))[:5]) <= set(DOG_CLASSES)
+    shuffled = {
+        k: rng.permutation(v.ravel()).reshape(v.shape) if v.ndim > 1 else v for k, v in lite_state.items()
+    }
+    assert not set(np.argsort(-_imagenet_probabilities(shuffled, _frame_patch("Dog1")))[:5]) <= set(
+        DOG_CLASSES
+    )
 
 
 @needs_data
@@ -526,7 +570,9 @@ def test_torchvision_export_runs_through_the_same_spec(tmp_path):
     import subprocess
 
     script = REPO / "scripts" / "export_torchvision_resnet.py"
-    subprocess.run([sys.executable, str(script), "--random-init", "--out-dir", str(tmp_path)], check=True, cwd=REPO)
+    subprocess.run(
+        [sys.executable, str(script), "--random-init", "--out-dir", str(tmp_path)], check=True, cwd=REPO
+    )
     extractor = FeatureExtractor(tmp_path / "torchvision_resnet50_layer3.json")
     features = extractor.extract(np.random.default_rng(4).integers(0, 256, (200, 200, 3), dtype=np.uint8))
     assert features["layer2"].shape == (25, 25, 512)

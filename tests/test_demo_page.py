@@ -2,6 +2,7 @@
 Playwright) against a real service process: load a real video, draw the box with the mouse,
 stream over the WebSocket, and check that the boxes come back and follow the person, compared
 with core.Tracker run on the same frames. A screenshot is kept under test-artifacts/."""
+
 from __future__ import annotations
 
 import math
@@ -15,19 +16,27 @@ VIDEOS = REPO.parent / "shared" / "data" / "videos"
 VIDEO = VIDEOS / "oneperson.mp4"
 ARTIFACTS = REPO / "test-artifacts"
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--no-first-run", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+    "--disable-sync",
+]
 
 # The person walking in oneperson.mp4, first frame, video pixels (checked by eye on frame 0).
 FIRST_BOX = (198.0, 110.0, 72.0, 178.0)
-TRACK_SECONDS = 6.0      # of video; the person walks ~150 px to the right in that time
-PLAYBACK_RATE = "0.5"    # half speed, so a shared 2-core CI machine still tracks many frames
+TRACK_SECONDS = 6.0  # of video; the person walks ~150 px to the right in that time
+PLAYBACK_RATE = "0.5"  # half speed, so a shared 2-core CI machine still tracks many frames
 STATES = {"initialized", "tracking", "uncertain", "lost"}
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (dev extra) not installed")
 if not CHROMIUM.exists():
-    pytest.skip("Debian chromium missing at /usr/bin/chromium (run scripts/ensure-browser.sh)",
-                allow_module_level=True)
+    pytest.skip(
+        "Debian chromium missing at /usr/bin/chromium (run scripts/ensure-browser.sh)",
+        allow_module_level=True,
+    )
 if not VIDEO.is_file():
     pytest.skip(f"shared video not found at {VIDEO} (clone shared/ beside the repo)", allow_module_level=True)
 
@@ -94,8 +103,11 @@ def frame_at(stamps: list[float], ts_ms: float) -> int:
 
 def draw_box(page, box) -> None:
     """Drag from the box's top-left to its bottom-right corner over the canvas, like a user."""
-    rect = page.eval_on_selector("#view", "c => { const r = c.getBoundingClientRect(); "
-                                          "return {x: r.x, y: r.y, w: r.width, h: r.height, cw: c.width, ch: c.height}; }")
+    rect = page.eval_on_selector(
+        "#view",
+        "c => { const r = c.getBoundingClientRect(); "
+        "return {x: r.x, y: r.y, w: r.width, h: r.height, cw: c.width, ch: c.height}; }",
+    )
     sx, sy = rect["w"] / rect["cw"], rect["h"] / rect["ch"]
     x0, y0 = rect["x"] + box[0] * sx, rect["y"] + box[1] * sy
     x1, y1 = rect["x"] + (box[0] + box[2]) * sx, rect["y"] + (box[1] + box[3]) * sy
@@ -119,7 +131,8 @@ def browser():
     with sync_api.sync_playwright() as playwright:
         chromium = playwright.chromium.launch(
             executable_path=str(CHROMIUM),
-            args=CHROMIUM_ARGS + ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream"])
+            args=CHROMIUM_ARGS + ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream"],
+        )
         yield chromium
         chromium.close()
 
@@ -144,7 +157,9 @@ def test_demo_page_tracks_a_video_live(browser, service_url, tmp_path):
         if load_video(page, video) == "error":  # this Chromium cannot decode H.264
             video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
             assert load_video(page, video) == "select", "Chromium could not decode the WebM either"
-        size = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
+        size = page.evaluate(
+            "[document.getElementById('view').width, document.getElementById('view').height]"
+        )
         assert size == [620, 370]
 
         page.select_option("#speed", PLAYBACK_RATE)
@@ -157,15 +172,22 @@ def test_demo_page_tracks_a_video_live(browser, service_url, tmp_path):
         page.wait_for_function("window.trackerDemo.phase === 'tracking'", timeout=30_000)
         page.wait_for_function(
             f"document.getElementById('video').currentTime >= {TRACK_SECONDS}"
-            " || window.trackerDemo.phase !== 'tracking'", timeout=90_000)
+            " || window.trackerDemo.phase !== 'tracking'",
+            timeout=90_000,
+        )
         page.wait_for_timeout(300)  # let the frames in flight come back and be drawn
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "demo-page.png"), full_page=True)
 
-        readout = {name: page.text_content(f"#stat-{name}") for name in ("state", "confidence", "fps", "latency", "session")}
+        readout = {
+            name: page.text_content(f"#stat-{name}")
+            for name in ("state", "confidence", "fps", "latency", "session")
+        }
         page.click("#stop-button")
-        demo = page.evaluate("({phase: window.trackerDemo.phase, results: window.trackerDemo.results,"
-                             " errors: window.trackerDemo.errors, sessionId: window.trackerDemo.sessionId})")
+        demo = page.evaluate(
+            "({phase: window.trackerDemo.phase, results: window.trackerDemo.results,"
+            " errors: window.trackerDemo.errors, sessionId: window.trackerDemo.sessionId})"
+        )
     finally:
         page.close()
 
@@ -197,8 +219,10 @@ def test_demo_page_tracks_a_video_live(browser, service_url, tmp_path):
     last_ref = reference[frame_at(stamps, last["tsMs"])]
     moved_ref = centre(last_ref)[0] - centre(FIRST_BOX)[0]
     moved_page = centre(last["box"])[0] - centre(FIRST_BOX)[0]
-    summary = (f"{len(results)} results, median centre error {statistics.median(errors):.1f} px, "
-               f"max {max(errors):.1f} px; person moved {moved_ref:.0f} px, page box {moved_page:.0f} px")
+    summary = (
+        f"{len(results)} results, median centre error {statistics.median(errors):.1f} px, "
+        f"max {max(errors):.1f} px; person moved {moved_ref:.0f} px, page box {moved_page:.0f} px"
+    )
     print(summary)
     assert last["tsMs"] >= (TRACK_SECONDS - 1.5) * 1000, "tracking stopped early: " + summary
     assert moved_ref > 60, "the reference says the person barely moved: " + summary
@@ -218,11 +242,15 @@ def test_demo_page_runs_a_short_clip_to_its_end(browser, service_url, tmp_path):
         page.click("#start-button")
         page.wait_for_function("window.trackerDemo.phase === 'finished'", timeout=60_000)
         page.wait_for_function("window.trackerDemo.ws === null", timeout=10_000)
-        demo = page.evaluate("({results: window.trackerDemo.results, hint: document.getElementById('hint').textContent})")
+        demo = page.evaluate(
+            "({results: window.trackerDemo.results, hint: document.getElementById('hint').textContent})"
+        )
     finally:
         page.close()
     assert not problems, problems
-    assert len(demo["results"]) >= 3 and demo["hint"].startswith(f"Done: {len(demo['results'])} frames tracked")
+    assert len(demo["results"]) >= 3 and demo["hint"].startswith(
+        f"Done: {len(demo['results'])} frames tracked"
+    )
     assert all(r["state"] in STATES for r in demo["results"])
 
 
@@ -233,7 +261,9 @@ def test_demo_page_tracks_the_webcam(browser, service_url):
     try:
         page.click("#webcam-button")
         page.wait_for_function("window.trackerDemo.phase === 'select'", timeout=20_000)
-        width, height = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
+        width, height = page.evaluate(
+            "[document.getElementById('view').width, document.getElementById('view').height]"
+        )
         assert width > 0 and height > 0
         box = (width * 0.3, height * 0.3, width * 0.25, height * 0.25)
         draw_box(page, box)

@@ -1,6 +1,7 @@
 """The deploy files (Dockerfile, docker-compose.yml, docker/nginx.conf) are valid and say what
 the deployment needs. No Docker engine runs here: `docker compose config` and `nginx -t` are
 used where those tools are installed, and a structural parse checks the rest everywhere."""
+
 from __future__ import annotations
 
 import re
@@ -105,8 +106,13 @@ def _docker_compose_works() -> bool:
 
 @pytest.mark.skipif(not _docker_compose_works(), reason="docker client with the compose plugin not installed")
 def test_docker_compose_config_accepts_the_file():
-    done = subprocess.run(["docker", "compose", "-f", str(COMPOSE), "config", "--quiet"],
-                          capture_output=True, text=True, cwd=REPO, timeout=60)
+    done = subprocess.run(
+        ["docker", "compose", "-f", str(COMPOSE), "config", "--quiet"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr
 
 
@@ -140,7 +146,9 @@ def test_dockerfile_installs_the_project_and_builds_models_like_ci():
     assert re.search(r"pip install '?\.(\[[a-z,]+\])?'?( |$)", runs), "the image installs this project"
     assert "python -m core.deep.build --out /app/models" in runs
     envs = " ".join(args for word, args in _dockerfile_instructions() if word == "ENV")
-    assert f"{models_dir_env()}=/app/models" in envs, "the service must look for the models where they were built"
+    assert f"{models_dir_env()}=/app/models" in envs, (
+        "the service must look for the models where they were built"
+    )
     # CI builds the models through `make models`; the image must use the same module.
     makefile = (REPO / "Makefile").read_text()
     assert "-m core.deep.build --out" in makefile
@@ -151,14 +159,21 @@ def _ignored(relative: str, patterns: list[str]) -> bool:
     for pattern in patterns:
         negate = pattern.startswith("!")
         pattern = pattern.lstrip("!").rstrip("/")
-        if fnmatch(relative, pattern) or fnmatch(relative, pattern + "/*") or fnmatch(relative.split("/")[0], pattern):
+        if (
+            fnmatch(relative, pattern)
+            or fnmatch(relative, pattern + "/*")
+            or fnmatch(relative.split("/")[0], pattern)
+        ):
             ignored = not negate
     return ignored
 
 
 def test_dockerfile_copies_only_what_exists_and_is_not_dockerignored():
-    patterns = [line.strip() for line in DOCKERIGNORE.read_text().splitlines()
-                if line.strip() and not line.startswith("#")]
+    patterns = [
+        line.strip()
+        for line in DOCKERIGNORE.read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
     for word, args in _dockerfile_instructions():
         if word != "COPY" or "--from=" in args:
             continue
@@ -182,7 +197,7 @@ def _nginx_tokens(text: str) -> list[str]:
             i += 1
         elif c in "'\"":
             end = text.index(c, i + 1)
-            tokens.append(text[i + 1:end])
+            tokens.append(text[i + 1 : end])
             i = end + 1
         else:
             j = i
@@ -318,21 +333,30 @@ def test_nginx_upstream_points_at_the_api_service(nginx_tree, compose):
     assert str(api_port) == port
 
 
-@pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead")
+@pytest.mark.skipif(
+    shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead"
+)
 def test_nginx_t_accepts_the_config(tmp_path):
     # `api` resolves only inside compose's network; the one change for this offline check is
     # to point the upstream at a loopback address nginx can resolve.
     conf = NGINX_CONF.read_text().replace("server api:8000;", "server 127.0.0.1:8000;")
     assert conf != NGINX_CONF.read_text()
     (tmp_path / "nginx.conf").write_text(conf)
-    done = subprocess.run(["nginx", "-t", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path)],
-                          capture_output=True, text=True, timeout=30)
+    done = subprocess.run(
+        ["nginx", "-t", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert done.returncode == 0, done.stderr
 
 
-@pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead")
-def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(tmp_path, service_factory, redis_url,
-                                                                   redis_prefix, jpeg_sequence):
+@pytest.mark.skipif(
+    shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead"
+)
+def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(
+    tmp_path, service_factory, redis_url, redis_prefix, jpeg_sequence
+):
     """Our nginx.conf in front of two real replicas sharing Redis, as compose runs them. Only the
     upstream addresses and the listen port differ from the shipped file."""
     import time
@@ -350,9 +374,19 @@ def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(tmp_path, servi
     conf = NGINX_CONF.read_text().replace("        server api:8000;", servers)
     conf = conf.replace("listen 80;", f"listen 127.0.0.1:{port};")
     (tmp_path / "nginx.conf").write_text(conf)
-    proxy = subprocess.Popen(["nginx", "-c", str(tmp_path / "nginx.conf"), "-p", str(tmp_path),
-                              "-g", f"daemon off; pid {tmp_path / 'nginx.pid'};"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proxy = subprocess.Popen(
+        [
+            "nginx",
+            "-c",
+            str(tmp_path / "nginx.conf"),
+            "-p",
+            str(tmp_path),
+            "-g",
+            f"daemon off; pid {tmp_path / 'nginx.pid'};",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 10
@@ -379,8 +413,10 @@ def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(tmp_path, servi
             assert stream.track(seq.frames[4]).seq == 4
         page = httpx.get(url + "/")
         assert page.status_code == 200 and "demo.js" in page.text
-        processed = [_metric_total(httpx.get(r.url + "/metrics").text, "tracker_frames_processed_total")
-                     for r in replicas]
+        processed = [
+            _metric_total(httpx.get(r.url + "/metrics").text, "tracker_frames_processed_total")
+            for r in replicas
+        ]
         assert all(n > 0 for n in processed), f"nginx should spread frames over both replicas: {processed}"
     finally:
         proxy.terminate()

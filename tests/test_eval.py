@@ -15,9 +15,9 @@ import pytest
 
 from core.eval import metrics, otb
 from core.eval.metrics import (
+    average_scores,
     center_errors,
     evaluate_boxes,
-    average_scores,
     overlaps,
     precision_curve,
     success_curve,
@@ -250,8 +250,18 @@ def _run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
 def test_cli_end_to_end_on_a_truncated_shared_sequence(tmp_path):
     out = tmp_path / "eval"
     done = _run_cli(
-        "--sequences", str(SEQUENCES), "--peer", "cv-KCF", "--sequence", "Couple",
-        "--max-frames", "30", "--threads", "1", "--out", str(out),
+        "--sequences",
+        str(SEQUENCES),
+        "--peer",
+        "cv-KCF",
+        "--sequence",
+        "Couple",
+        "--max-frames",
+        "30",
+        "--threads",
+        "1",
+        "--out",
+        str(out),
     )
     assert done.returncode == 0, done.stderr
     assert "| cv-KCF |" in done.stdout and "Couple / cv-KCF" in done.stderr  # table, progress bar
@@ -296,7 +306,16 @@ def test_cli_rejects_unusable_preset_and_unknown_sequence(tmp_path):
     assert done.returncode == 2
     assert "--preset no-such-preset" in done.stderr
     if SEQUENCES.is_dir():
-        done = _run_cli("--sequences", str(SEQUENCES), "--peer", "cv-KCF", "--sequence", "Nope", "--out", str(tmp_path / "o"))
+        done = _run_cli(
+            "--sequences",
+            str(SEQUENCES),
+            "--peer",
+            "cv-KCF",
+            "--sequence",
+            "Nope",
+            "--out",
+            str(tmp_path / "o"),
+        )
         assert done.returncode == 2 and "Nope" in done.stderr
     assert not (tmp_path / "o" / "report.json").exists()
 

@@ -1,5 +1,6 @@
 """core.features: fHOG against its known properties and a slow reference written here, the
 ColorNames / intensity tables, grey-frame detection on the real sequences, and the patch rule."""
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,20 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from core.features import (HC_CHANNELS, colornames, extract_hc, extract_hc_windowed, fhog, gray_cells,
-                           hc_channel_count, intensity_channels, is_grey_frame, sample_patch,
-                           sample_patches, warmup)
+from core.features import (
+    HC_CHANNELS,
+    colornames,
+    extract_hc,
+    extract_hc_windowed,
+    fhog,
+    gray_cells,
+    hc_channel_count,
+    intensity_channels,
+    is_grey_frame,
+    sample_patch,
+    sample_patches,
+    warmup,
+)
 from core.features.color import CN_TABLE, IC_TABLE
 from core.features.hog import fhog_windowed
 from core.features.resize import resize_area, resize_area_window
@@ -44,6 +56,7 @@ def rng():
 
 
 # --------------------------------------------------------------------------- slow reference fHOG
+
 
 def reference_fhog(image: np.ndarray, cell: int) -> np.ndarray:
     """fHOG written plainly from the definition (hog.py's module docstring), in float64 loops,
@@ -85,27 +98,31 @@ def reference_fhog(image: np.ndarray, cell: int) -> np.ndarray:
                 for cx in (math.floor(pos_x), math.floor(pos_x) + 1):
                     if 0 <= cy < hb and 0 <= cx < wb:
                         weight = (1 - abs(pos_y - cy)) * (1 - abs(pos_x - cx))
-                        hist[cy, cx, o] += math.sqrt(m2) / cell ** 2 * weight
+                        hist[cy, cx, o] += math.sqrt(m2) / cell**2 * weight
     for cy in range(hb):
         for cx in range(wb):
             borders = (cy == 0) + (cy == hb - 1) + (cx == 0) + (cx == wb - 1)
             hist[cy, cx] *= (8 / 7) ** borders
     insensitive = hist[:, :, :9] + hist[:, :, 9:]
-    energy = (insensitive ** 2).sum(axis=2)
-    eps = 1e-4 / 4 / cell ** 4
+    energy = (insensitive**2).sum(axis=2)
+    eps = 1e-4 / 4 / cell**4
 
     def block_norm(top: int, left: int) -> float:
         # blocks off the grid are replaced by the nearest one; a grid 1 cell wide has 1-cell blocks
         top = min(max(top, 0), max(hb - 2, 0))
         left = min(max(left, 0), max(wb - 2, 0))
-        return 1 / math.sqrt(energy[top:top + 2, left:left + 2].sum() + eps)
+        return 1 / math.sqrt(energy[top : top + 2, left : left + 2].sum() + eps)
 
     out = np.zeros((hb, wb, 31))
     for cy in range(hb):
         for cx in range(wb):
             # blocks by top-left cell: down-right, up-right, down-left, up-left of the cell
-            norms = [block_norm(cy, cx), block_norm(cy - 1, cx),
-                     block_norm(cy, cx - 1), block_norm(cy - 1, cx - 1)]
+            norms = [
+                block_norm(cy, cx),
+                block_norm(cy - 1, cx),
+                block_norm(cy, cx - 1),
+                block_norm(cy - 1, cx - 1),
+            ]
             for k, n in enumerate(norms):
                 t_sens = np.minimum(hist[cy, cx] * n, 0.2)
                 t_insens = np.minimum(insensitive[cy, cx] * n, 0.2)
@@ -115,8 +132,9 @@ def reference_fhog(image: np.ndarray, cell: int) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("shape, cell", [((16, 16, 3), 4), ((16, 16), 4), ((18, 14, 3), 4),
-                                         ((15, 17, 3), 3), ((12, 10), 2)])
+@pytest.mark.parametrize(
+    "shape, cell", [((16, 16, 3), 4), ((16, 16), 4), ((18, 14, 3), 4), ((15, 17, 3), 3), ((12, 10), 2)]
+)
 def test_fhog_equals_slow_reference(rng, shape, cell):
     image = rng.integers(0, 256, shape, dtype=np.uint8)
     # a few flat patches and exact horizontal/vertical edges exercise the zero-gradient and
@@ -130,8 +148,14 @@ def test_fhog_equals_slow_reference(rng, shape, cell):
 
 
 @settings(max_examples=30, deadline=None)
-@given(h=st.integers(1, 14), w=st.integers(1, 14), colour=st.booleans(), cell=st.integers(1, 4),
-       seed=st.integers(0, 2**32 - 1), levels=st.sampled_from([2, 5, 256]))
+@given(
+    h=st.integers(1, 14),
+    w=st.integers(1, 14),
+    colour=st.booleans(),
+    cell=st.integers(1, 4),
+    seed=st.integers(0, 2**32 - 1),
+    levels=st.sampled_from([2, 5, 256]),
+)
 def test_fhog_equals_slow_reference_on_random_images(h, w, colour, cell, seed, levels):
     assume(h >= cell and w >= cell)
     shape = (h, w, 3) if colour else (h, w)
@@ -148,9 +172,17 @@ def test_fhog_reference_on_a_real_patch():
 
 # --------------------------------------------------------------------------- fHOG properties
 
-@pytest.mark.parametrize("shape, cell, grid", [((200, 200, 3), 4, (50, 50)), ((37, 53), 4, (9, 13)),
-                                               ((30, 31, 3), 1, (30, 31)), ((7, 9, 3), 3, (2, 3)),
-                                               ((3, 50, 3), 4, (0, 12))])
+
+@pytest.mark.parametrize(
+    "shape, cell, grid",
+    [
+        ((200, 200, 3), 4, (50, 50)),
+        ((37, 53), 4, (9, 13)),
+        ((30, 31, 3), 1, (30, 31)),
+        ((7, 9, 3), 3, (2, 3)),
+        ((3, 50, 3), 4, (0, 12)),
+    ],
+)
 def test_fhog_shape_and_dtype(rng, shape, cell, grid):
     out = fhog(rng.integers(0, 256, shape, dtype=np.uint8), cell)
     assert out.shape == (*grid, 31)
@@ -221,9 +253,11 @@ def check_value_bounds(out: np.ndarray) -> None:
 
 
 def test_value_bounds(rng):
-    for image in (rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
-                  np.kron(rng.integers(0, 2, (8, 8)), np.ones((8, 8))).astype(np.uint8) * 255,
-                  rng.integers(0, 2, (30, 34), dtype=np.uint8) * 255):
+    for image in (
+        rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+        np.kron(rng.integers(0, 2, (8, 8)), np.ones((8, 8))).astype(np.uint8) * 255,
+        rng.integers(0, 2, (30, 34), dtype=np.uint8) * 255,
+    ):
         check_value_bounds(fhog(image, 4))
     # the orientation bound is reached: a clean step edge saturates its bin at 0.4
     step = np.zeros((32, 32), np.uint8)
@@ -253,8 +287,9 @@ def test_texture_channels_are_sums_of_the_clipped_histograms(rng):
     out = fhog(rng.integers(0, 256, (48, 48, 3), dtype=np.uint8), 4)
     # sensitive[o] = 0.5 sum_k t[o, k] and texture[k] = 0.2357 sum_o t[o, k], so both are the
     # same total of the clipped, normalised sensitive histogram
-    np.testing.assert_allclose(out[:, :, TEXTURE].sum(axis=2) / 0.2357,
-                               2 * out[:, :, SENS].sum(axis=2), rtol=1e-5)
+    np.testing.assert_allclose(
+        out[:, :, TEXTURE].sum(axis=2) / 0.2357, 2 * out[:, :, SENS].sum(axis=2), rtol=1e-5
+    )
 
 
 def test_grey_image_equals_three_equal_channels(rng):
@@ -281,15 +316,22 @@ def test_fhog_rejects_bad_input():
 
 # --------------------------------------------------------------------------- colour features
 
+
 def solid(bgr: tuple[int, int, int], shape=(8, 12)) -> np.ndarray:
     return np.full((*shape, 3), bgr, np.uint8)
 
 
-@pytest.mark.parametrize("bgr, index", [((0, 0, 255), 31),          # pure red: R//8 = 31
-                                        ((0, 255, 0), 32 * 31),     # pure green
-                                        ((255, 0, 0), 1024 * 31),   # pure blue
-                                        ((10, 100, 200), 200 // 8 + 32 * (100 // 8) + 1024 * (10 // 8)),
-                                        ((0, 0, 0), 0), ((255, 255, 255), 32767)])
+@pytest.mark.parametrize(
+    "bgr, index",
+    [
+        ((0, 0, 255), 31),  # pure red: R//8 = 31
+        ((0, 255, 0), 32 * 31),  # pure green
+        ((255, 0, 0), 1024 * 31),  # pure blue
+        ((10, 100, 200), 200 // 8 + 32 * (100 // 8) + 1024 * (10 // 8)),
+        ((0, 0, 0), 0),
+        ((255, 255, 255), 32767),
+    ],
+)
 def test_colornames_index_is_rgb_order(bgr, index):
     out = colornames(solid(bgr), 4)
     assert out.shape == (2, 3, 10) and out.dtype == np.float32
@@ -321,8 +363,9 @@ def test_intensity_channels_and_gray_cells(rng):
     assert g.shape == (6, 5, 1) and g.dtype == np.float32
     np.testing.assert_allclose(g[:, :, 0], expected, atol=1e-6)
     for value in (0, 77, 255):
-        np.testing.assert_allclose(intensity_channels(np.full((4, 4), value, np.uint8), 4)[0, 0],
-                                   IC_TABLE[value], atol=1e-7)
+        np.testing.assert_allclose(
+            intensity_channels(np.full((4, 4), value, np.uint8), 4)[0, 0], IC_TABLE[value], atol=1e-7
+        )
         assert gray_cells(np.full((4, 4), value, np.uint8), 4)[0, 0, 0] == pytest.approx(value / 255 - 0.5)
 
 
@@ -354,12 +397,17 @@ def test_is_grey_frame_agrees_with_the_manifest():
 
 # --------------------------------------------------------------------------- patch sampling
 
+
 def clamped_window(frame, center_yx, window_hw):
     """get_pixels by hand: rows floor(cy) - floor(h/2) + 1 + i clipped to the frame."""
-    rows = [min(max(math.floor(center_yx[0]) - window_hw[0] // 2 + 1 + i, 0), frame.shape[0] - 1)
-            for i in range(window_hw[0])]
-    cols = [min(max(math.floor(center_yx[1]) - window_hw[1] // 2 + 1 + j, 0), frame.shape[1] - 1)
-            for j in range(window_hw[1])]
+    rows = [
+        min(max(math.floor(center_yx[0]) - window_hw[0] // 2 + 1 + i, 0), frame.shape[0] - 1)
+        for i in range(window_hw[0])
+    ]
+    cols = [
+        min(max(math.floor(center_yx[1]) - window_hw[1] // 2 + 1 + j, 0), frame.shape[1] - 1)
+        for j in range(window_hw[1])
+    ]
     return frame[np.ix_(rows, cols)] if frame.ndim == 2 else frame[np.ix_(rows, cols, [0, 1, 2])]
 
 
@@ -372,8 +420,9 @@ def test_window_inside_equals_plain_slice(rng):
     assert frame[31:52, 46:76].any()  # a copy, never a view into the frame
 
 
-@pytest.mark.parametrize("center", [(2.0, 3.0), (88.5, 117.9), (-30.0, 50.0), (200.0, -80.0),
-                                    (45.0, 300.0), (-500.0, -500.0)])
+@pytest.mark.parametrize(
+    "center", [(2.0, 3.0), (88.5, 117.9), (-30.0, 50.0), (200.0, -80.0), (45.0, 300.0), (-500.0, -500.0)]
+)
 @pytest.mark.parametrize("channels", [1, 3])
 def test_clamping_replicates_the_border(rng, center, channels):
     shape = (90, 120) if channels == 1 else (90, 120, 3)
@@ -398,16 +447,27 @@ def test_resize_uses_area_when_shrinking_and_linear_when_enlarging(rng):
 
 
 def test_resize_area_is_bit_identical_to_opencv(rng):
-    cases = [((240, 240), (200, 200)), ((239, 241), (50, 50)), ((100, 100), (50, 50)),  # integer
-             ((90, 200), (90, 120)), ((7, 300), (3, 299)), ((1, 40), (1, 17)), ((64, 64), (64, 64)),
-             ((50, 40), (80, 20))]  # one side enlarging: OpenCV's own path
-    cases += [((int(h), int(w)), (int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))))
-              for h, w in rng.integers(2, 260, (40, 2))]
+    cases = [
+        ((240, 240), (200, 200)),
+        ((239, 241), (50, 50)),
+        ((100, 100), (50, 50)),  # integer
+        ((90, 200), (90, 120)),
+        ((7, 300), (3, 299)),
+        ((1, 40), (1, 17)),
+        ((64, 64), (64, 64)),
+        ((50, 40), (80, 20)),
+    ]  # one side enlarging: OpenCV's own path
+    cases += [
+        ((int(h), int(w)), (int(rng.integers(1, h + 1)), int(rng.integers(1, w + 1))))
+        for h, w in rng.integers(2, 260, (40, 2))
+    ]
     for i, ((h, w), (oh, ow)) in enumerate(cases):
         shape = (h + 3, w + 5, 3) if i % 2 else (h + 3, w + 5)
-        image = rng.integers(0, 256, shape, dtype=np.uint8)[1:h + 1, 2:w + 2]  # a view, as sampled
+        image = rng.integers(0, 256, shape, dtype=np.uint8)[1 : h + 1, 2 : w + 2]  # a view, as sampled
         expected = cv2.resize(image, (ow, oh), interpolation=cv2.INTER_AREA)
-        np.testing.assert_array_equal(resize_area(image, (oh, ow)), expected, err_msg=f"{(h, w)} -> {(oh, ow)}")
+        np.testing.assert_array_equal(
+            resize_area(image, (oh, ow)), expected, err_msg=f"{(h, w)} -> {(oh, ow)}"
+        )
 
 
 def test_windows_past_the_border_are_bit_identical_to_opencv(rng):
@@ -423,10 +483,15 @@ def test_windows_past_the_border_are_bit_identical_to_opencv(rng):
         shape = (90, 120, 3) if i % 2 else (90, 120)
         frame = rng.integers(0, 256, shape, dtype=np.uint8)
         if i % 3 == 0:
-            frame = np.ascontiguousarray(np.pad(frame, [(4, 4), (3, 3)] + [(0, 0)] * (frame.ndim - 2)))[4:-4, 3:-3]
-        expected = cv2.resize(clamped_window(frame, center, window), out_hw[::-1], interpolation=cv2.INTER_AREA)
-        np.testing.assert_array_equal(sample_patch(frame, center, window, out_hw), expected,
-                                      err_msg=f"{window} at {center} -> {out_hw}")
+            frame = np.ascontiguousarray(np.pad(frame, [(4, 4), (3, 3)] + [(0, 0)] * (frame.ndim - 2)))[
+                4:-4, 3:-3
+            ]
+        expected = cv2.resize(
+            clamped_window(frame, center, window), out_hw[::-1], interpolation=cv2.INTER_AREA
+        )
+        np.testing.assert_array_equal(
+            sample_patch(frame, center, window, out_hw), expected, err_msg=f"{window} at {center} -> {out_hw}"
+        )
 
 
 @pytest.mark.parametrize("grey", [False, True])
@@ -437,8 +502,9 @@ def test_large_target_window_on_a_real_frame(grey):
         frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
     center = (128.36 - 1 + 132 // 2, 292.23 - 1 + 146 // 2)
     for side in (688, 695, 702, 303):
-        expected = cv2.resize(clamped_window(frame, center, (side, side)), (200, 200),
-                              interpolation=cv2.INTER_AREA)
+        expected = cv2.resize(
+            clamped_window(frame, center, (side, side)), (200, 200), interpolation=cv2.INTER_AREA
+        )
         np.testing.assert_array_equal(sample_patch(frame, center, (side, side), (200, 200)), expected)
 
 
@@ -450,15 +516,16 @@ def test_resize_area_window_needs_an_overlap(rng):
         resize_area_window(frame, (0, -9), (9, 9), (4, 4))
     # a window wholly outside the frame is still sampled (every pixel clamps to one border pixel)
     out = sample_patch(frame, (-50.0, 10.0), (9, 9), (4, 4))
-    np.testing.assert_array_equal(out, cv2.resize(clamped_window(frame, (-50.0, 10.0), (9, 9)), (4, 4),
-                                                  interpolation=cv2.INTER_AREA))
+    np.testing.assert_array_equal(
+        out, cv2.resize(clamped_window(frame, (-50.0, 10.0), (9, 9)), (4, 4), interpolation=cv2.INTER_AREA)
+    )
 
 
 @pytest.mark.parametrize("channels", [1, 3])
 def test_sample_patches_equals_one_call_per_window(rng, channels):
     shape = (90, 120) if channels == 1 else (90, 120, 3)
     frame = rng.integers(0, 256, shape, dtype=np.uint8)
-    scales_around = [(round(150 * 1.01 ** k), round(150 * 1.01 ** k)) for k in (-2, -1, 0, 1, 2)]
+    scales_around = [(round(150 * 1.01**k), round(150 * 1.01**k)) for k in (-2, -1, 0, 1, 2)]
     mixed = [(150, 150), (100, 100), (40, 40), (33, 61), (300, 17), (1, 1), (50, 50), (149, 152)]
     for center in [(45.0, 60.0), (-20.5, 130.2), (88.0, 3.0), (-300.0, 40.0)]:
         for windows in (scales_around, mixed):
@@ -469,7 +536,9 @@ def test_sample_patches_equals_one_call_per_window(rng, channels):
                 reference = clamped_window(frame, center, window)
                 method = cv2.INTER_AREA if 50 * 50 < window[0] * window[1] else cv2.INTER_LINEAR
                 if window != (50, 50):
-                    np.testing.assert_array_equal(patch, cv2.resize(reference, (50, 50), interpolation=method))
+                    np.testing.assert_array_equal(
+                        patch, cv2.resize(reference, (50, 50), interpolation=method)
+                    )
     assert sample_patches(frame, (45.0, 60.0), [], (50, 50)) == []
 
 
@@ -481,6 +550,7 @@ def test_tiny_window_is_at_least_one_pixel(rng):
 
 
 # --------------------------------------------------------------------------- extract_hc
+
 
 def test_extract_hc_concatenates_in_the_given_order(rng):
     patch = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
@@ -510,16 +580,28 @@ def test_extract_hc_errors_and_counts(rng):
         hc_channel_count(("deep",))
 
 
-@pytest.mark.parametrize("kinds,grey", [(("hog", "cn"), False), (("cn", "hog", "gray"), False),
-                                         (("hog", "ic"), True), (("ic", "gray", "hog"), True),
-                                         (("cn",), False), (("hog",), True)])
+@pytest.mark.parametrize(
+    "kinds,grey",
+    [
+        (("hog", "cn"), False),
+        (("cn", "hog", "gray"), False),
+        (("hog", "ic"), True),
+        (("ic", "gray", "hog"), True),
+        (("cn",), False),
+        (("hog",), True),
+    ],
+)
 @pytest.mark.parametrize("cell", [1, 3, 4])
 def test_extract_hc_windowed_is_the_windowed_channel_first_extract_hc(rng, kinds, grey, cell):
     """What the tracker computes per scale, np.multiply(cells.transpose(2, 0, 1), window), byte
     for byte, on a real patch and on noise."""
-    frame = first_frame("Couple") if DATA_DIR.is_dir() else rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    for patch in (sample_patch(frame, (100.0, 150.0), (61, 86), (57, 82)),
-                  rng.integers(0, 256, (40, 52, 3), dtype=np.uint8)):
+    frame = (
+        first_frame("Couple") if DATA_DIR.is_dir() else rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    )
+    for patch in (
+        sample_patch(frame, (100.0, 150.0), (61, 86), (57, 82)),
+        rng.integers(0, 256, (40, 52, 3), dtype=np.uint8),
+    ):
         if grey:
             patch = cv2.cvtColor(patch, cv2.COLOR_BGR2GRAY)
         hb, wb = patch.shape[0] // cell, patch.shape[1] // cell
@@ -538,9 +620,14 @@ def test_extract_hc_windowed_rejects_mismatched_arrays(rng):
     good = np.empty((41, 10, 10), np.float32)
     extract_hc_windowed(patch, 4, ("hog", "cn"), window, good)
     strided = np.empty((10, 10, 41), np.float32).transpose(2, 0, 1)
-    for out, win in [(np.empty((41, 10, 9), np.float32), window), (np.empty((40, 10, 10), np.float32), window),
-                     (np.empty((41, 10, 10), np.float64), window), (strided, window),
-                     (good, np.ones((10, 10), np.float64)), (good, np.ones((9, 10), np.float32))]:
+    for out, win in [
+        (np.empty((41, 10, 9), np.float32), window),
+        (np.empty((40, 10, 10), np.float32), window),
+        (np.empty((41, 10, 10), np.float64), window),
+        (strided, window),
+        (good, np.ones((10, 10), np.float64)),
+        (good, np.ones((9, 10), np.float32)),
+    ]:
         with pytest.raises(ValueError):
             extract_hc_windowed(patch, 4, ("hog", "cn"), win, out)
     with pytest.raises(ValueError):

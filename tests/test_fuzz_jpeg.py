@@ -11,6 +11,7 @@ Properties:
 - over a real socket, a mutated JPEG answers 200 (and the version rises by one) or a 4xx with
   the documented code (and nothing changes); never a 5xx.
 """
+
 from __future__ import annotations
 
 import struct
@@ -20,11 +21,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from test_reliability_helpers import FAST_CONFIG, create_sid, frame, info
 
 from service.errors import ServiceError
 from service.jpeg import check_jpeg
 from service.step import step
-from test_reliability_helpers import FAST_CONFIG, create_sid, frame, info
 
 CHECK_CODES = {"payload_too_large", "unsupported_media_type", "invalid_image", "image_too_large"}
 STEP_CODES = {"invalid_image", "image_too_large", "invalid_box", "frame_size_mismatch"}
@@ -51,7 +52,7 @@ def _sof_offset(data: bytes) -> int:
     i = 2
     while i < len(data):
         marker = data[i + 1]
-        length = struct.unpack(">H", data[i + 2:i + 4])[0]
+        length = struct.unpack(">H", data[i + 2 : i + 4])[0]
         if marker in (0xC0, 0xC1, 0xC2):
             return i + 5  # height, width follow the precision byte
         i += 2 + length
@@ -81,9 +82,12 @@ def mutated_jpegs(draw, base: bytes = BASE):
     return bytes(data)
 
 
-any_bytes = st.one_of(st.binary(max_size=4096), mutated_jpegs(),
-                      st.binary(max_size=512).map(lambda b: b"\xff\xd8" + b),
-                      st.binary(max_size=512).map(lambda b: b"\xff\xd8\xff" + b))
+any_bytes = st.one_of(
+    st.binary(max_size=4096),
+    mutated_jpegs(),
+    st.binary(max_size=512).map(lambda b: b"\xff\xd8" + b),
+    st.binary(max_size=512).map(lambda b: b"\xff\xd8\xff" + b),
+)
 
 
 @settings(max_examples=400, deadline=None)
@@ -102,15 +106,14 @@ def test_header_check_never_escapes(data):
 @given(width=st.integers(0, 65535), height=st.integers(0, 65535))
 def test_claimed_size_is_reported_or_refused(width, height):
     data = bytearray(BASE)
-    data[SOF:SOF + 4] = struct.pack(">HH", height, width)
+    data[SOF : SOF + 4] = struct.pack(">HH", height, width)
     try:
         got = check_jpeg(bytes(data), max_bytes=1 << 20, max_pixels=MAX_PIXELS)
     except ServiceError as err:
         assert err.code in {"image_too_large", "invalid_image"}, err.code
         if err.code == "invalid_image":  # unreadable: zero sizes or beyond what libjpeg lays out
             # libjpeg refuses any side above JPEG_MAX_DIMENSION (65500) whatever the pixel count
-            assert (width == 0 or height == 0 or width * height > MAX_PIXELS
-                    or max(width, height) > 65500)
+            assert width == 0 or height == 0 or width * height > MAX_PIXELS or max(width, height) > 65500
         return
     assert (got.width, got.height) == (width, height)
     assert width * height <= MAX_PIXELS
@@ -124,8 +127,7 @@ def test_worker_step_never_raises(data):
         check_jpeg(data, max_bytes=1 << 20, max_pixels=MAX_PIXELS)
     except ServiceError:
         assume(False)
-    state, out = step(None, data, {"op": "init", "box": list(BASE_BOX),
-                                   "config": FAST_CONFIG})
+    state, out = step(None, data, {"op": "init", "box": list(BASE_BOX), "config": FAST_CONFIG})
     if "error" in out:
         assert out["error"]["code"] in STEP_CODES, out
         assert state is None
@@ -135,6 +137,7 @@ def test_worker_step_never_raises(data):
 
 # ---------------------------------------------------------------- over a real socket
 
+
 @pytest.fixture(scope="module")
 def live(memory_replica):
     """One session on 128x96 frames; the test keeps the expected version and seq."""
@@ -142,8 +145,7 @@ def live(memory_replica):
     return {"sid": sid, "version": 1, "seq": 0}
 
 
-@settings(max_examples=80, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=any_bytes)
 def test_live_session_mutated_jpegs(memory_replica, live, data):
     next_seq = live["seq"] + 1

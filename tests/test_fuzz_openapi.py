@@ -8,6 +8,7 @@ documented, 405 with `Allow` for undeclared methods, ...). Beyond those:
   replaced by a live session's id, whose version and last seq must be the same afterwards.
 Examples per operation are bounded so the file runs in well under a minute.
 """
+
 from __future__ import annotations
 
 import zlib
@@ -17,11 +18,11 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
+from test_fuzz_jpeg import base_session
+from test_reliability_helpers import Replica
 
 from api.app import create_app
 from api.settings import Settings
-from test_fuzz_jpeg import base_session
-from test_reliability_helpers import Replica
 
 EXAMPLES_PER_OPERATION = 30
 # Excluded, so that everything else is checked: "schema-valid data must be accepted" cannot
@@ -63,11 +64,12 @@ def test_served_document_is_the_fuzzed_one(svc):
 
 
 @schema.parametrize()
-@settings(max_examples=EXAMPLES_PER_OPERATION, deadline=None,
-          suppress_health_check=list(HealthCheck))
+@settings(max_examples=EXAMPLES_PER_OPERATION, deadline=None, suppress_health_check=list(HealthCheck))
 def test_generated_requests(case, svc, live):
-    aimed = "session_id" in (case.path_parameters or {}) and \
-        zlib.crc32(repr(case.path_parameters).encode()) % 2 == 0
+    aimed = (
+        "session_id" in (case.path_parameters or {})
+        and zlib.crc32(repr(case.path_parameters).encode()) % 2 == 0
+    )
     if aimed:
         case.path_parameters["session_id"] = live["sid"]
     before = _snapshot(svc, live["sid"])

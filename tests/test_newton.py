@@ -35,7 +35,9 @@ def test_newton_finds_known_subpixel_peak(M, N, cy, cx):
 
 def test_zero_iterations_returns_grid_peak_and_stack_is_independent():
     M = N = 40
-    stack = np.stack([_periodic_gaussian(M, N, 5.2, -3.7, 2.5), 0.5 * _periodic_gaussian(M, N, -11.0, 8.4, 2.5)])
+    stack = np.stack(
+        [_periodic_gaussian(M, N, 5.2, -3.7, 2.5), 0.5 * _periodic_gaussian(M, N, -11.0, 8.4, 2.5)]
+    )
     stack = stack.astype(np.float32)
     r_hat = scipy.fft.rfft2(stack)
     dy, dx, value = refine_peaks(r_hat, stack, 0)

@@ -6,6 +6,7 @@
   (the shared one on 6379 is never touched).
 - small REST helpers and a Prometheus text parser.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,7 +21,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-
 from conftest import ServiceProcess, free_port
 
 # The speed of the tracker is not under test here; the cheapest preset keeps the suite short.
@@ -126,10 +126,24 @@ class RedisServer:
 
     def start(self) -> None:
         self.proc = subprocess.Popen(
-            [self.exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-             "--appendonly", "no", "--protected-mode", "yes"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                self.exe,
+                "--port",
+                str(self.port),
+                "--bind",
+                "127.0.0.1",
+                "--save",
+                "",
+                "--appendonly",
+                "no",
+                "--protected-mode",
+                "yes",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         import redis
+
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             try:
@@ -147,6 +161,7 @@ class RedisServer:
 
 # ---------------------------------------------------------------- REST helpers
 
+
 def box_text(box) -> str:
     return ",".join(str(float(v)) for v in box)
 
@@ -155,8 +170,13 @@ def create(url, jpeg, box, *, config=FAST_CONFIG, headers=None, timeout=60):
     data = {"box": box if isinstance(box, str) else box_text(box)}
     if config is not None:
         data["config"] = json.dumps(config)
-    return httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
-                      data=data, headers=headers, timeout=timeout)
+    return httpx.post(
+        f"{url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        data=data,
+        headers=headers,
+        timeout=timeout,
+    )
 
 
 def create_sid(url, jpeg, box, **kw) -> str:
@@ -167,8 +187,13 @@ def create_sid(url, jpeg, box, **kw) -> str:
 
 def frame(url, sid, seq, jpeg, *, headers=None, content_type="image/jpeg", timeout=60):
     hdrs = {"content-type": content_type} if content_type else {}
-    return httpx.post(f"{url}/v1/sessions/{sid}/frames", params={"seq": seq}, content=jpeg,
-                      headers={**hdrs, **(headers or {})}, timeout=timeout)
+    return httpx.post(
+        f"{url}/v1/sessions/{sid}/frames",
+        params={"seq": seq},
+        content=jpeg,
+        headers={**hdrs, **(headers or {})},
+        timeout=timeout,
+    )
 
 
 def info(url, sid, *, headers=None):
@@ -185,6 +210,7 @@ def assert_problem(r, status: int, code: str) -> dict:
 
 # ---------------------------------------------------------------- a WS client that never reads
 
+
 class RawWebSocket:
     """A minimal RFC 6455 client over a plain socket with a tiny receive buffer. Unlike a library
     client it has no background reader, so when the test does not read, nothing does: the
@@ -193,6 +219,7 @@ class RawWebSocket:
     def __init__(self, port: int, path: str, *, rcvbuf: int = 4096, headers: dict | None = None):
         import base64
         import socket
+
         self.sock = socket.socket()
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
         self.sock.connect(("127.0.0.1", port))
@@ -201,7 +228,8 @@ class RawWebSocket:
         self.sock.sendall(
             f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
             f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-            f"Sec-WebSocket-Version: 13\r\n{extra}\r\n".encode())
+            f"Sec-WebSocket-Version: 13\r\n{extra}\r\n".encode()
+        )
         head = b""
         while b"\r\n\r\n" not in head:
             chunk = self.sock.recv(1)
@@ -219,8 +247,9 @@ class RawWebSocket:
         else:
             header = bytes([0x80 | opcode, 0x80 | 127]) + struct.pack(">Q", n)
         mask = os.urandom(4)
-        masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload)) if n < 4096 else \
-            _xor_mask(payload, mask)
+        masked = (
+            bytes(b ^ mask[i % 4] for i, b in enumerate(payload)) if n < 4096 else _xor_mask(payload, mask)
+        )
         self.sock.sendall(header + mask + masked)
 
     def close(self) -> None:
@@ -232,6 +261,7 @@ class RawWebSocket:
 
 def _xor_mask(payload: bytes, mask: bytes) -> bytes:
     import numpy as np
+
     data = np.frombuffer(payload, np.uint8)
     tiled = np.resize(np.frombuffer(mask, np.uint8), data.shape)
     return (data ^ tiled).tobytes()

@@ -3,6 +3,7 @@
 Every rejected request must answer the documented problem code AND leave the session exactly as
 it was (same version, same last seq), and the session must go on tracking afterwards.
 """
+
 from __future__ import annotations
 
 import select
@@ -14,17 +15,20 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-
-from test_reliability_helpers import (Replica, assert_problem, box_text, create, create_sid,
-                                      frame, info)
+from test_reliability_helpers import Replica, assert_problem, box_text, create, create_sid, frame, info
 
 MAX_IMAGE_BYTES = 256 * 1024
 
 
 @pytest.fixture(scope="module")
 def svc():
-    replica = Replica({"TRACKER_REDIS_URL": "", "TRACKER_MAX_IMAGE_BYTES": MAX_IMAGE_BYTES,
-                       "TRACKER_MAX_PIXELS": 1920 * 1080})
+    replica = Replica(
+        {
+            "TRACKER_REDIS_URL": "",
+            "TRACKER_MAX_IMAGE_BYTES": MAX_IMAGE_BYTES,
+            "TRACKER_MAX_PIXELS": 1920 * 1080,
+        }
+    )
     yield replica
     replica.stop()
 
@@ -56,15 +60,16 @@ def with_dimensions(jpeg: bytes, width: int, height: int) -> bytes:
     while i < len(data):
         assert data[i] == 0xFF
         marker = data[i + 1]
-        length = struct.unpack(">H", data[i + 2:i + 4])[0]
+        length = struct.unpack(">H", data[i + 2 : i + 4])[0]
         if marker in (0xC0, 0xC1, 0xC2):  # SOF0/1/2: length, precision, height, width
-            data[i + 5:i + 9] = struct.pack(">HH", height, width)
+            data[i + 5 : i + 9] = struct.pack(">HH", height, width)
             return bytes(data)
         i += 2 + length
     raise AssertionError("no SOF marker")
 
 
 # ------------------------------------------------------------------ body size
+
 
 def test_oversized_body_with_content_length(svc, session, jpeg_sequence):
     big = b"\xff\xd8" + b"\0" * (MAX_IMAGE_BYTES + 10)
@@ -81,9 +86,11 @@ def test_oversized_body_without_content_length(svc, session, jpeg_sequence):
     rss_before = svc.process_rss_kib()["api"]
     limit = 40 * 1024 * 1024
     sock = socket.create_connection(("127.0.0.1", svc.port), timeout=10)
-    sock.sendall(f"POST /v1/sessions/{session}/frames?seq=2 HTTP/1.1\r\nHost: t\r\n"
-                 "Content-Type: image/jpeg\r\nTransfer-Encoding: chunked\r\n\r\n"
-                 "2\r\n\xff\xd8\r\n".encode("latin-1"))
+    sock.sendall(
+        f"POST /v1/sessions/{session}/frames?seq=2 HTTP/1.1\r\nHost: t\r\n"
+        "Content-Type: image/jpeg\r\nTransfer-Encoding: chunked\r\n\r\n"
+        "2\r\n\xff\xd8\r\n".encode("latin-1")
+    )
     chunk = b"4000\r\n" + b"\0" * 0x4000 + b"\r\n"
     sent, answer = 0, b""
     with sock:
@@ -111,17 +118,21 @@ def test_oversized_multipart_create(svc, jpeg_sequence):
 
 # ------------------------------------------------------------------ not / broken JPEG
 
-@pytest.mark.parametrize("body, content_type, status, code", [
-    (b"\x89PNG\r\n\x1a\n" + b"\0" * 64, "image/jpeg", 415, "unsupported_media_type"),
-    (b"GIF89a" + b"\1" * 64, "image/jpeg", 415, "unsupported_media_type"),
-    (b"", "image/jpeg", 415, "unsupported_media_type"),
-    (bytes(range(256)) * 4, "image/jpeg", 415, "unsupported_media_type"),
-    (b"\xff\xd8" + b"\x00" * 300, "image/jpeg", 422, "invalid_image"),
-    (b"\xff\xd8\xff\xe0" + b"\xff" * 300, "image/jpeg", 422, "invalid_image"),
-    (None, "image/png", 415, "unsupported_media_type"),            # a real JPEG, wrong type
-    (None, "application/octet-stream", 415, "unsupported_media_type"),
-    (None, "", 415, "unsupported_media_type"),
-])
+
+@pytest.mark.parametrize(
+    "body, content_type, status, code",
+    [
+        (b"\x89PNG\r\n\x1a\n" + b"\0" * 64, "image/jpeg", 415, "unsupported_media_type"),
+        (b"GIF89a" + b"\1" * 64, "image/jpeg", 415, "unsupported_media_type"),
+        (b"", "image/jpeg", 415, "unsupported_media_type"),
+        (bytes(range(256)) * 4, "image/jpeg", 415, "unsupported_media_type"),
+        (b"\xff\xd8" + b"\x00" * 300, "image/jpeg", 422, "invalid_image"),
+        (b"\xff\xd8\xff\xe0" + b"\xff" * 300, "image/jpeg", 422, "invalid_image"),
+        (None, "image/png", 415, "unsupported_media_type"),  # a real JPEG, wrong type
+        (None, "application/octet-stream", 415, "unsupported_media_type"),
+        (None, "", 415, "unsupported_media_type"),
+    ],
+)
 def test_not_a_jpeg(svc, session, jpeg_sequence, body, content_type, status, code):
     body = jpeg_sequence.frames[2] if body is None else body
     r = frame(svc.url, session, 2, body, content_type=content_type or None)
@@ -163,12 +174,16 @@ def test_corrupted_scan_data_never_5xx(svc, session, jpeg_sequence):
 
 # ------------------------------------------------------------------ decompression bombs
 
-@pytest.mark.parametrize("width, height, codes", [
-    (30000, 30000, {"image_too_large"}),
-    (1921, 1081, {"image_too_large"}),      # one pixel over the cap each way
-    # libjpeg-turbo cannot even lay out MCUs for this header: refused as unreadable instead
-    (65535, 65535, {"image_too_large", "invalid_image"}),
-])
+
+@pytest.mark.parametrize(
+    "width, height, codes",
+    [
+        (30000, 30000, {"image_too_large"}),
+        (1921, 1081, {"image_too_large"}),  # one pixel over the cap each way
+        # libjpeg-turbo cannot even lay out MCUs for this header: refused as unreadable instead
+        (65535, 65535, {"image_too_large", "invalid_image"}),
+    ],
+)
 def test_decompression_bomb_on_frame(svc, session, jpeg_sequence, width, height, codes):
     bomb = with_dimensions(jpeg_sequence.frames[2], width, height)
     assert len(bomb) < 100_000
@@ -193,6 +208,7 @@ def test_decompression_bomb_on_create(svc, jpeg_sequence):
 
 # ------------------------------------------------------------------ resolution change
 
+
 def test_resolution_change_needs_reinit(svc, session, jpeg_sequence):
     seq = jpeg_sequence
     img = cv2.imdecode(np.frombuffer(seq.frames[2], np.uint8), cv2.IMREAD_COLOR)
@@ -201,9 +217,13 @@ def test_resolution_change_needs_reinit(svc, session, jpeg_sequence):
     assert f"{seq.width}x{seq.height}" in body["detail"]
     _unchanged(svc.url, session)
     box = [v / 2 for v in seq.first_box]
-    r = httpx.put(f"{svc.url}/v1/sessions/{session}/target", params={"seq": 2},
-                  files={"image": ("f.jpg", small, "image/jpeg")}, data={"box": box_text(box)},
-                  timeout=60)
+    r = httpx.put(
+        f"{svc.url}/v1/sessions/{session}/target",
+        params={"seq": 2},
+        files={"image": ("f.jpg", small, "image/jpeg")},
+        data={"box": box_text(box)},
+        timeout=60,
+    )
     assert r.status_code == 200, r.text
     assert r.json()["state"] == "reinitialized"
     assert r.json()["frame_size"] == {"w": seq.width // 2, "h": seq.height // 2}
@@ -213,14 +233,18 @@ def test_resolution_change_needs_reinit(svc, session, jpeg_sequence):
 
 # ------------------------------------------------------------------ unknown / deleted sessions
 
+
 def test_unknown_session(svc, jpeg_sequence):
     sid = "s_" + "0" * 24
     assert_problem(info(svc.url, sid), 404, "session_not_found")
     assert_problem(frame(svc.url, sid, 1, jpeg_sequence.frames[1]), 404, "session_not_found")
     assert_problem(httpx.delete(f"{svc.url}/v1/sessions/{sid}"), 404, "session_not_found")
-    r = httpx.put(f"{svc.url}/v1/sessions/{sid}/target", params={"seq": 1},
-                  files={"image": ("f.jpg", jpeg_sequence.frames[1], "image/jpeg")},
-                  data={"box": "1,1,10,10"})
+    r = httpx.put(
+        f"{svc.url}/v1/sessions/{sid}/target",
+        params={"seq": 1},
+        files={"image": ("f.jpg", jpeg_sequence.frames[1], "image/jpeg")},
+        data={"box": "1,1,10,10"},
+    )
     assert_problem(r, 404, "session_not_found")
     for weird in ("..%2F..%2Fetc", "x" * 500, "s_%00", "*"):
         r = httpx.get(f"{svc.url}/v1/sessions/{weird}")
@@ -229,13 +253,17 @@ def test_unknown_session(svc, jpeg_sequence):
 
 def test_deleted_session_is_410(svc, session, jpeg_sequence):
     assert httpx.delete(f"{svc.url}/v1/sessions/{session}").status_code == 204
-    for r in (info(svc.url, session), frame(svc.url, session, 2, jpeg_sequence.frames[2]),
-              httpx.delete(f"{svc.url}/v1/sessions/{session}")):
+    for r in (
+        info(svc.url, session),
+        frame(svc.url, session, 2, jpeg_sequence.frames[2]),
+        httpx.delete(f"{svc.url}/v1/sessions/{session}"),
+    ):
         body = assert_problem(r, 410, "session_expired")
         assert body.get("reason") == "deleted"
 
 
 # ------------------------------------------------------------------ seq rules
+
 
 def test_seq_duplicate_replays_and_regression_is_stale(svc, session, jpeg_sequence):
     seq = jpeg_sequence
@@ -257,25 +285,44 @@ def test_seq_duplicate_replays_and_regression_is_stale(svc, session, jpeg_sequen
 
 @pytest.mark.parametrize("raw", ["-1", "abc", "1.5", "", "99999999999999999999999999"])
 def test_bad_seq_is_400(svc, session, jpeg_sequence, raw):
-    r = httpx.post(f"{svc.url}/v1/sessions/{session}/frames?seq={raw}",
-                   content=jpeg_sequence.frames[2], headers={"content-type": "image/jpeg"})
+    r = httpx.post(
+        f"{svc.url}/v1/sessions/{session}/frames?seq={raw}",
+        content=jpeg_sequence.frames[2],
+        headers={"content-type": "image/jpeg"},
+    )
     assert r.status_code in (400, 422), r.text
     assert r.status_code < 500
     _unchanged(svc.url, session)
 
 
 def test_missing_seq_is_400(svc, session, jpeg_sequence):
-    r = httpx.post(f"{svc.url}/v1/sessions/{session}/frames", content=jpeg_sequence.frames[2],
-                   headers={"content-type": "image/jpeg"})
+    r = httpx.post(
+        f"{svc.url}/v1/sessions/{session}/frames",
+        content=jpeg_sequence.frames[2],
+        headers={"content-type": "image/jpeg"},
+    )
     assert_problem(r, 400, "bad_request")
     _unchanged(svc.url, session)
 
 
 # ------------------------------------------------------------------ bad boxes and configs
 
-@pytest.mark.parametrize("box", ["0,0,0,10", "0,0,10,-5", "5000,10,20,20", "-50,-50,10,10",
-                                 "nan,1,10,10", "1,1,inf,10", "1,2,3", "1,2,3,4,5", "a,b,c,d",
-                                 ""])
+
+@pytest.mark.parametrize(
+    "box",
+    [
+        "0,0,0,10",
+        "0,0,10,-5",
+        "5000,10,20,20",
+        "-50,-50,10,10",
+        "nan,1,10,10",
+        "1,1,inf,10",
+        "1,2,3",
+        "1,2,3,4,5",
+        "a,b,c,d",
+        "",
+    ],
+)
 def test_bad_box_on_create(svc, jpeg_sequence, box):
     before = svc.metrics()["tracker_sessions_created_total"]
     r = create(svc.url, jpeg_sequence.frames[0], box)
@@ -286,29 +333,36 @@ def test_bad_box_on_create(svc, jpeg_sequence, box):
 
 def test_bad_box_on_reinit(svc, session, jpeg_sequence):
     for box in ("0,0,0,0", "9999,9999,5,5", "x"):
-        r = httpx.put(f"{svc.url}/v1/sessions/{session}/target", params={"seq": 2},
-                      files={"image": ("f.jpg", jpeg_sequence.frames[2], "image/jpeg")},
-                      data={"box": box})
+        r = httpx.put(
+            f"{svc.url}/v1/sessions/{session}/target",
+            params={"seq": 2},
+            files={"image": ("f.jpg", jpeg_sequence.frames[2], "image/jpeg")},
+            data={"box": box},
+        )
         assert_problem(r, 422, "invalid_box")
     _unchanged(svc.url, session)
 
 
-@pytest.mark.parametrize("config", ['{"no_such_knob": 1}', '[1, 2]', 'not json',
-                                    '{"preset": "nope"}'])
+@pytest.mark.parametrize("config", ['{"no_such_knob": 1}', "[1, 2]", "not json", '{"preset": "nope"}'])
 def test_bad_config_on_create(svc, jpeg_sequence, config):
-    r = httpx.post(f"{svc.url}/v1/sessions",
-                   files={"image": ("f.jpg", jpeg_sequence.frames[0], "image/jpeg")},
-                   data={"box": box_text(jpeg_sequence.first_box), "config": config})
+    r = httpx.post(
+        f"{svc.url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg_sequence.frames[0], "image/jpeg")},
+        data={"box": box_text(jpeg_sequence.first_box), "config": config},
+    )
     assert_problem(r, 422, "invalid_config")
 
 
 def test_batch_stops_at_first_bad_frame(svc, session, jpeg_sequence):
     seq = jpeg_sequence
-    parts = [("image", ("a.jpg", seq.frames[2], "image/jpeg")),
-             ("image", ("b.jpg", seq.frames[3][:500], "image/jpeg")),
-             ("image", ("c.jpg", seq.frames[4], "image/jpeg"))]
-    r = httpx.post(f"{svc.url}/v1/sessions/{session}/frames:batch", params={"start_seq": 2},
-                   files=parts, timeout=60)
+    parts = [
+        ("image", ("a.jpg", seq.frames[2], "image/jpeg")),
+        ("image", ("b.jpg", seq.frames[3][:500], "image/jpeg")),
+        ("image", ("c.jpg", seq.frames[4], "image/jpeg")),
+    ]
+    r = httpx.post(
+        f"{svc.url}/v1/sessions/{session}/frames:batch", params={"start_seq": 2}, files=parts, timeout=60
+    )
     assert r.status_code == 200, r.text
     body = r.json()
     assert [x["seq"] for x in body["results"]] == [2]

@@ -5,6 +5,7 @@ worker process crash (pool rebuilt, service goes on), and graceful shutdown on S
 The replica has one worker, one in-flight slot and a test-only step delay
 (TRACKER_STEP_DELAY_MS), so "the pool is busy" is a fact the test controls, not a race.
 """
+
 from __future__ import annotations
 
 import json
@@ -15,17 +16,21 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
+from test_reliability_helpers import Replica, assert_problem, create_sid, frame, info
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from service.framing import encode_message
-from test_reliability_helpers import Replica, assert_problem, create_sid, frame, info
 
 pytestmark = pytest.mark.slow
 
 DELAY_MS = 1000
-ENV = {"TRACKER_REDIS_URL": "", "TRACKER_POOL_SIZE": 1, "TRACKER_MAX_INFLIGHT": 1,
-       "TRACKER_STEP_DELAY_MS": DELAY_MS}
+ENV = {
+    "TRACKER_REDIS_URL": "",
+    "TRACKER_POOL_SIZE": 1,
+    "TRACKER_MAX_INFLIGHT": 1,
+    "TRACKER_STEP_DELAY_MS": DELAY_MS,
+}
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +59,16 @@ def test_overload_rest_503_with_retry_after(svc, jpeg_sequence):
     r = frame(svc.url, other, 1, seq.frames[1])
     body = assert_problem(r, 503, "overloaded")
     assert int(r.headers["retry-after"]) >= 1 and body["detail"]
-    assert_problem(httpx.post(f"{svc.url}/v1/sessions", timeout=30,
-                              files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
-                              data={"box": ",".join(map(str, seq.first_box))}), 503, "overloaded")
+    assert_problem(
+        httpx.post(
+            f"{svc.url}/v1/sessions",
+            timeout=30,
+            files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
+            data={"box": ",".join(map(str, seq.first_box))},
+        ),
+        503,
+        "overloaded",
+    )
     assert info(svc.url, other).json()["version"] == 1  # refused: nothing changed
     assert running.result(timeout=30).status_code == 200
     # once the slot is free, the refused frame goes through as sent
@@ -161,8 +173,7 @@ def test_graceful_shutdown_on_sigterm(jpeg_sequence):
             with pytest.raises(ConnectionClosed) as closed:
                 while True:
                     ws.recv(timeout=20)
-            assert closed.value.rcvd is not None and closed.value.rcvd.code in (1001, 1012), \
-                closed.value
+            assert closed.value.rcvd is not None and closed.value.rcvd.code in (1001, 1012), closed.value
         # uvicorn finishes its shutdown, then re-raises the signal it caught: -SIGTERM
         assert replica.proc.wait(timeout=30) in (0, -signal.SIGTERM)
         with pytest.raises(httpx.ConnectError):

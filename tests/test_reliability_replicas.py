@@ -5,6 +5,7 @@ Replica A injects a step delay (TRACKER_STEP_DELAY_MS) so a frame is reliably "i
 test acts; replica B runs at full speed. Both share the real Redis on 127.0.0.1:6379 under a key
 prefix private to this module. The Redis-restart test runs its own redis-server on a free port.
 """
+
 from __future__ import annotations
 
 import threading
@@ -13,9 +14,16 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-
-from test_reliability_helpers import (FAST_CONFIG, RedisServer, Replica, assert_problem, create,
-                                      create_sid, frame, info)
+from test_reliability_helpers import (
+    FAST_CONFIG,
+    RedisServer,
+    Replica,
+    assert_problem,
+    create,
+    create_sid,
+    frame,
+    info,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -26,9 +34,14 @@ TTL_S = 4
 
 @pytest.fixture(scope="module")
 def replicas(redis_url, module_redis_prefix):
-    common = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": module_redis_prefix,
-              "TRACKER_LEASE_MS": LEASE_MS, "TRACKER_LEASE_WAIT_MS": 300,
-              "TRACKER_SESSION_TTL_S": TTL_S, "TRACKER_TOMBSTONE_GRACE_S": 600}
+    common = {
+        "TRACKER_REDIS_URL": redis_url,
+        "TRACKER_REDIS_PREFIX": module_redis_prefix,
+        "TRACKER_LEASE_MS": LEASE_MS,
+        "TRACKER_LEASE_WAIT_MS": 300,
+        "TRACKER_SESSION_TTL_S": TTL_S,
+        "TRACKER_TOMBSTONE_GRACE_S": 600,
+    }
     with ThreadPoolExecutor(2) as ex:  # start both at once: half the wait
         fa = ex.submit(Replica, {**common, "TRACKER_STEP_DELAY_MS": DELAY_MS})
         fb = ex.submit(Replica, common)
@@ -154,6 +167,7 @@ def test_redis_restarted_mid_stream(jpeg_sequence):
     the service recovers without a restart, the old session is 404, and the project's own client
     re-creates the session from its last box on the current frame."""
     from client import TrackerClient, UnavailableError
+
     seq = jpeg_sequence
     redis_server = RedisServer()
     replica = Replica({"TRACKER_REDIS_URL": redis_server.url, "TRACKER_REDIS_TIMEOUT_S": 0.5})

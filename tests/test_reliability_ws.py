@@ -6,6 +6,7 @@ frames it could not track are counted as dropped, the connection is closed after
 (protocol ping timeout, or the sender's send timeout once the socket is full), and another
 session on the same replica keeps being served meanwhile.
 """
+
 from __future__ import annotations
 
 import json
@@ -15,9 +16,9 @@ import threading
 import time
 
 import pytest
+from test_reliability_helpers import RawWebSocket, Replica, create_sid, frame
 
 from service.framing import encode_message
-from test_reliability_helpers import RawWebSocket, Replica, create_sid, frame
 
 pytestmark = pytest.mark.slow
 
@@ -27,8 +28,14 @@ PING_S = 3
 
 @pytest.fixture(scope="module")
 def svc():
-    replica = Replica({"TRACKER_REDIS_URL": "", "TRACKER_WS_SEND_TIMEOUT_S": SEND_TIMEOUT_S,
-                       "TRACKER_WS_PING_INTERVAL_S": PING_S, "TRACKER_POOL_SIZE": 1})
+    replica = Replica(
+        {
+            "TRACKER_REDIS_URL": "",
+            "TRACKER_WS_SEND_TIMEOUT_S": SEND_TIMEOUT_S,
+            "TRACKER_WS_PING_INTERVAL_S": PING_S,
+            "TRACKER_POOL_SIZE": 1,
+        }
+    )
     yield replica
     replica.stop()
 
@@ -66,7 +73,7 @@ def _flood(svc, ws: RawWebSocket, make_message, max_s: float) -> tuple[int, int,
             ws.send(msg)
             n += 1
             sent_bytes += len(msg)
-        except socket.timeout:
+        except TimeoutError:
             pass  # our send buffer is full: the server is not reading us right now
         except OSError as exc:  # reset / broken pipe: the server closed the socket
             ended = type(exc).__name__
@@ -82,8 +89,7 @@ def _flood(svc, ws: RawWebSocket, make_message, max_s: float) -> tuple[int, int,
 def _peer_closed(sock: socket.socket) -> bool:
     """True once the server has closed or reset the connection, read from /proc/net/tcp so that
     no data is read from the socket (FIN: we are no longer ESTABLISHED; RST: we left the table)."""
-    local = "%08X:%04X" % (int.from_bytes(socket.inet_aton("127.0.0.1"), "little"),
-                           sock.getsockname()[1])
+    local = f"{int.from_bytes(socket.inet_aton('127.0.0.1'), 'little'):08X}:{sock.getsockname()[1]:04X}"
     with open("/proc/net/tcp") as fh:
         for line in fh.readlines()[1:]:
             parts = line.split()
@@ -112,8 +118,11 @@ def test_realtime_client_that_never_reads(svc, jpeg_sequence):
     assert ws.status == 101
     try:
         n, sent, took, ended = _flood(
-            svc, ws, lambda i: encode_message({"type": "frame", "seq": i}, seq.frames[1 + i % 19]),
-            max_s=4 * PING_S + 10)
+            svc,
+            ws,
+            lambda i: encode_message({"type": "frame", "seq": i}, seq.frames[1 + i % 19]),
+            max_s=4 * PING_S + 10,
+        )
         rss_peak = svc.process_rss_kib()["api"]
     finally:
         ws.close()
@@ -122,12 +131,15 @@ def test_realtime_client_that_never_reads(svc, jpeg_sequence):
     assert ended != "timeout", f"server never dropped a client that does not read ({n} frames)"
     assert took < 4 * PING_S + 5  # ping timeout (2 x PING_S) or send timeout, plus slack
     after = svc.metrics()
-    received = after['tracker_frames_received_total{transport="ws"}'] - \
-        before.get('tracker_frames_received_total{transport="ws"}', 0)
-    processed = after.get('tracker_frames_processed_total{transport="ws"}', 0) - \
-        before.get('tracker_frames_processed_total{transport="ws"}', 0)
-    dropped = after['tracker_frames_dropped_total{reason="superseded"}'] - \
-        before.get('tracker_frames_dropped_total{reason="superseded"}', 0)
+    received = after['tracker_frames_received_total{transport="ws"}'] - before.get(
+        'tracker_frames_received_total{transport="ws"}', 0
+    )
+    processed = after.get('tracker_frames_processed_total{transport="ws"}', 0) - before.get(
+        'tracker_frames_processed_total{transport="ws"}', 0
+    )
+    dropped = after['tracker_frames_dropped_total{reason="superseded"}'] - before.get(
+        'tracker_frames_dropped_total{reason="superseded"}', 0
+    )
     assert received > 50 and dropped > 0.5 * received, (received, processed, dropped)
     # every received frame is either tracked or counted as dropped (at most one in the mailbox
     # and one in the worker when the connection went away)
@@ -137,10 +149,12 @@ def test_realtime_client_that_never_reads(svc, jpeg_sequence):
     # the other session was served all along, at a normal pace
     assert probe.statuses and set(probe.statuses) == {200}, probe.statuses
     assert statistics.median(probe.latencies) < 2.0, probe.latencies
-    print(f"\nflood: {n} frames / {sent / 1e6:.1f} MB in {took:.1f} s, ended: {ended}; "
-          f"received {received:.0f} processed {processed:.0f} dropped {dropped:.0f}; api RSS "
-          f"{rss_before} -> {rss_peak} KiB; other session p50 "
-          f"{1000 * statistics.median(probe.latencies):.0f} ms over {len(probe.latencies)}")
+    print(
+        f"\nflood: {n} frames / {sent / 1e6:.1f} MB in {took:.1f} s, ended: {ended}; "
+        f"received {received:.0f} processed {processed:.0f} dropped {dropped:.0f}; api RSS "
+        f"{rss_before} -> {rss_peak} KiB; other session p50 "
+        f"{1000 * statistics.median(probe.latencies):.0f} ms over {len(probe.latencies)}"
+    )
 
 
 def test_client_whose_socket_fills_is_dropped_by_send_timeout(svc, jpeg_sequence):
@@ -163,7 +177,7 @@ def test_client_whose_socket_fills_is_dropped_by_send_timeout(svc, jpeg_sequence
             try:
                 ws.send(b"\x00\x00")
                 n += 1
-            except socket.timeout:
+            except TimeoutError:
                 pass  # the server stopped reading us: its replies back up
             except OSError:  # reset: the server gave up on us and aborted the connection
                 break
@@ -182,6 +196,7 @@ def test_client_whose_socket_fills_is_dropped_by_send_timeout(svc, jpeg_sequence
         # the session is not held by the dead stream: REST and a new stream both work
         assert frame(svc.url, victim, 1, seq.frames[1]).status_code == 200
         from websockets.sync.client import connect
+
         with connect(f"{svc.ws_url}/v1/sessions/{victim}/stream?mode=lossless") as live:
             assert json.loads(live.recv(timeout=10))["type"] == "hello"
             live.send(encode_message({"type": "frame", "seq": 2}, seq.frames[2]))

@@ -7,6 +7,7 @@ browser that offers only `tracker.v1`) an `{"type": "auth", "token": ...}` first
 2 s; refusals are HTTP 401 before the handshake, or close 1008 after it. Keys are compared in
 constant time and never stored or logged in clear.
 """
+
 from __future__ import annotations
 
 import json
@@ -15,14 +16,14 @@ import time
 
 import httpx
 import pytest
+from test_reliability_helpers import FAST_CONFIG, Replica, assert_problem, create, create_sid, frame, info
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from api.auth import ApiKeyAuth
 from api.settings import Settings
+from service.errors import ServiceError
 from service.framing import encode_message
-from test_reliability_helpers import (FAST_CONFIG, Replica, assert_problem, create, create_sid,
-                                      frame, info)
 
 KEY_A = "ka-" + secrets.token_hex(12)
 KEY_B = "kb-" + secrets.token_hex(12)
@@ -32,9 +33,13 @@ B = {"Authorization": f"Bearer {KEY_B}"}
 
 @pytest.fixture(scope="module")
 def svc(redis_url, module_redis_prefix):
-    replica = Replica({"TRACKER_REDIS_URL": redis_url,
-                       "TRACKER_REDIS_PREFIX": module_redis_prefix,
-                       "TRACKER_API_KEYS": f"{KEY_A}, {KEY_B}"})
+    replica = Replica(
+        {
+            "TRACKER_REDIS_URL": redis_url,
+            "TRACKER_REDIS_PREFIX": module_redis_prefix,
+            "TRACKER_API_KEYS": f"{KEY_A}, {KEY_B}",
+        }
+    )
     yield replica
     replica.stop()
 
@@ -61,30 +66,48 @@ def _closed_code(ws) -> int:
 
 # ---------------------------------------------------------------- REST
 
+
 def _session_calls(url, sid, jpeg, headers):
     """One request per session route."""
     return {
         "get": lambda: httpx.get(f"{url}/v1/sessions/{sid}", headers=headers),
         "frame": lambda: frame(url, sid, 1, jpeg, headers=headers),
-        "batch": lambda: httpx.post(f"{url}/v1/sessions/{sid}/frames:batch",
-                                    params={"start_seq": 1}, headers=headers, timeout=30,
-                                    files=[("image", ("a.jpg", jpeg, "image/jpeg"))]),
-        "target": lambda: httpx.put(f"{url}/v1/sessions/{sid}/target", params={"seq": 1},
-                                    headers=headers, timeout=30, data={"box": "200,150,17,50"},
-                                    files={"image": ("f.jpg", jpeg, "image/jpeg")}),
+        "batch": lambda: httpx.post(
+            f"{url}/v1/sessions/{sid}/frames:batch",
+            params={"start_seq": 1},
+            headers=headers,
+            timeout=30,
+            files=[("image", ("a.jpg", jpeg, "image/jpeg"))],
+        ),
+        "target": lambda: httpx.put(
+            f"{url}/v1/sessions/{sid}/target",
+            params={"seq": 1},
+            headers=headers,
+            timeout=30,
+            data={"box": "200,150,17,50"},
+            files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        ),
         "delete": lambda: httpx.delete(f"{url}/v1/sessions/{sid}", headers=headers),
     }
 
 
-@pytest.mark.parametrize("headers", [
-    {}, {"Authorization": "Bearer wrong"}, {"Authorization": f"Basic {KEY_A}"},
-    {"X-API-Key": KEY_A[:-1]}, {"Authorization": "Bearer"}, {"X-API-Key": KEY_A + "x"},
-], ids=["none", "unknown", "basic-scheme", "prefix-of-key", "empty", "key-plus-one"])
+@pytest.mark.parametrize(
+    "headers",
+    [
+        {},
+        {"Authorization": "Bearer wrong"},
+        {"Authorization": f"Basic {KEY_A}"},
+        {"X-API-Key": KEY_A[:-1]},
+        {"Authorization": "Bearer"},
+        {"X-API-Key": KEY_A + "x"},
+    ],
+    ids=["none", "unknown", "basic-scheme", "prefix-of-key", "empty", "key-plus-one"],
+)
 def test_rest_without_a_valid_key_is_401(svc, sid_a, jpeg_sequence, headers):
     r = create(svc.url, jpeg_sequence.frames[0], jpeg_sequence.first_box, headers=headers)
     assert_problem(r, 401, "unauthenticated")
     assert r.headers["www-authenticate"].lower().startswith("bearer")
-    for name, call in _session_calls(svc.url, sid_a, jpeg_sequence.frames[1], headers).items():
+    for _name, call in _session_calls(svc.url, sid_a, jpeg_sequence.frames[1], headers).items():
         assert_problem(call(), 401, "unauthenticated")
     body = info(svc.url, sid_a, headers=A).json()
     assert (body["version"], body["last_seq"]) == (1, 0)  # nothing was applied or deleted
@@ -117,8 +140,7 @@ def test_shared_store_without_keys_warns_loudly(redis_url, module_redis_prefix):
 def test_both_header_forms_work(svc, sid_a, jpeg_sequence):
     r = frame(svc.url, sid_a, 1, jpeg_sequence.frames[1], headers={"X-API-Key": KEY_A})
     assert r.status_code == 200, r.text
-    r = frame(svc.url, sid_a, 2, jpeg_sequence.frames[2],
-              headers={"authorization": f"bearer {KEY_A}"})
+    r = frame(svc.url, sid_a, 2, jpeg_sequence.frames[2], headers={"authorization": f"bearer {KEY_A}"})
     assert r.status_code == 200, r.text
 
 
@@ -141,20 +163,23 @@ def test_sessions_of_each_key_are_separate(svc, jpeg_sequence):
     assert_problem(frame(svc.url, sid_b, 2, seq.frames[2], headers=A), 403, "forbidden")
 
 
-def test_keys_are_not_stored_or_logged_in_clear(svc, sid_a, redis_url, module_redis_prefix,
-                                                jpeg_sequence):
+def test_keys_are_not_stored_or_logged_in_clear(svc, sid_a, redis_url, module_redis_prefix, jpeg_sequence):
     import redis
+
     frame(svc.url, sid_a, 1, jpeg_sequence.frames[1], headers=A)
-    with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream"),
-                 subprotocols=["tracker.v1", f"bearer.{KEY_A}"]) as ws:
+    with connect(
+        _ws(svc, f"/v1/sessions/{sid_a}/stream"), subprotocols=["tracker.v1", f"bearer.{KEY_A}"]
+    ) as ws:
         assert _recv(ws)["type"] == "hello"
     client = redis.Redis.from_url(redis_url)
     try:
         dump = b"".join(
             b"".join(f"{k}={v}".encode() for k, v in client.hgetall(key).items())
-            if client.type(key) == b"hash" else (client.get(key) or b"")
+            if client.type(key) == b"hash"
+            else (client.get(key) or b"")
             for key in client.scan_iter(match=f"{module_redis_prefix}:*")
-            if client.type(key) != b"zset")
+            if client.type(key) != b"zset"
+        )
     finally:
         client.close()
     assert dump and KEY_A.encode() not in dump and KEY_B.encode() not in dump
@@ -164,9 +189,13 @@ def test_keys_are_not_stored_or_logged_in_clear(svc, sid_a, redis_url, module_re
 
 # ---------------------------------------------------------------- WebSocket
 
+
 def test_ws_without_credentials_is_refused_before_the_handshake(svc, sid_a):
-    for kwargs in ({}, {"additional_headers": {"Authorization": "Bearer nope"}},
-                   {"subprotocols": ["tracker.v1", "bearer.nope"]}):
+    for kwargs in (
+        {},
+        {"additional_headers": {"Authorization": "Bearer nope"}},
+        {"subprotocols": ["tracker.v1", "bearer.nope"]},
+    ):
         with pytest.raises(InvalidStatus) as refused:
             with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream"), **kwargs):
                 pass
@@ -177,8 +206,9 @@ def test_ws_without_credentials_is_refused_before_the_handshake(svc, sid_a):
 def test_ws_header_and_subprotocol_auth(svc, sid_a, jpeg_sequence):
     with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream"), additional_headers=A) as ws:
         assert _recv(ws)["type"] == "hello"
-    with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream?mode=lossless"),
-                 subprotocols=["tracker.v1", f"bearer.{KEY_A}"]) as ws:
+    with connect(
+        _ws(svc, f"/v1/sessions/{sid_a}/stream?mode=lossless"), subprotocols=["tracker.v1", f"bearer.{KEY_A}"]
+    ) as ws:
         assert ws.subprotocol == "tracker.v1"  # the key is never echoed back as the protocol
         assert _recv(ws)["type"] == "hello"
         ws.send(encode_message({"type": "frame", "seq": 1}, jpeg_sequence.frames[1]))
@@ -186,8 +216,7 @@ def test_ws_header_and_subprotocol_auth(svc, sid_a, jpeg_sequence):
 
 
 def test_ws_first_message_auth(svc, sid_a, jpeg_sequence):
-    with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream?mode=lossless"),
-                 subprotocols=["tracker.v1"]) as ws:
+    with connect(_ws(svc, f"/v1/sessions/{sid_a}/stream?mode=lossless"), subprotocols=["tracker.v1"]) as ws:
         assert ws.subprotocol == "tracker.v1"
         ws.send(json.dumps({"type": "auth", "token": KEY_A}))
         assert _recv(ws)["type"] == "hello"
@@ -195,9 +224,16 @@ def test_ws_first_message_auth(svc, sid_a, jpeg_sequence):
         assert _recv(ws, 30)["seq"] == 1
 
 
-@pytest.mark.parametrize("first", [json.dumps({"type": "auth", "token": "nope"}),
-                                   json.dumps({"type": "auth"}), "not json",
-                                   json.dumps({"type": "frame", "seq": 1}), None])
+@pytest.mark.parametrize(
+    "first",
+    [
+        json.dumps({"type": "auth", "token": "nope"}),
+        json.dumps({"type": "auth"}),
+        "not json",
+        json.dumps({"type": "frame", "seq": 1}),
+        None,
+    ],
+)
 def test_ws_first_message_auth_refusals(svc, sid_a, jpeg_sequence, first):
     """Wrong token, no token, garbage, a frame instead of auth, or silence for 2 s: close 1008
     after an error message, and the session is untouched."""
@@ -225,8 +261,9 @@ def test_ws_inband_create_with_first_message_auth(svc, jpeg_sequence):
     seq = jpeg_sequence
     with connect(_ws(svc, "/v1/stream?mode=lossless"), subprotocols=["tracker.v1"]) as ws:
         ws.send(json.dumps({"type": "auth", "token": KEY_B}))
-        ws.send(encode_message({"type": "init", "box": list(seq.first_box),
-                                "config": FAST_CONFIG}, seq.frames[0]))
+        ws.send(
+            encode_message({"type": "init", "box": list(seq.first_box), "config": FAST_CONFIG}, seq.frames[0])
+        )
         hello = _recv(ws, 30)
         assert hello["type"] == "hello"
         sid = hello["session_id"]
@@ -237,8 +274,10 @@ def test_ws_inband_create_with_first_message_auth(svc, jpeg_sequence):
 
 # ---------------------------------------------------------------- unit: comparison, defaults
 
+
 def test_every_key_is_compared_in_constant_time(monkeypatch):
     import api.auth as auth_module
+
     calls = []
     real = auth_module.hmac.compare_digest
 
@@ -251,7 +290,7 @@ def test_every_key_is_compared_in_constant_time(monkeypatch):
     assert auth.authenticate({"authorization": "Bearer first-key"}) is not None
     assert len(calls) == 3  # no early exit on the first match: timing says nothing
     calls.clear()
-    with pytest.raises(Exception):
+    with pytest.raises(ServiceError):
         auth.authenticate({"x-api-key": "third-keY"})
     assert len(calls) == 3
 

@@ -1,5 +1,6 @@
 """The worker pool with real worker processes: a real step, admission control, and recovery from
 a crashed or hung worker."""
+
 from __future__ import annotations
 
 import asyncio
@@ -20,8 +21,9 @@ async def pool():
 
 async def test_step_runs_the_tracker_in_the_worker(pool, jpeg_sequence):
     seq = jpeg_sequence
-    state, out = await pool.step(None, seq.frames[0], {"op": "init", "box": list(seq.first_box),
-                                                       "config": {"preset": "baseline"}})
+    state, out = await pool.step(
+        None, seq.frames[0], {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
+    )
     assert out["state"] == "initialized" and len(state) == out["state_bytes"]
     state2, out2 = await pool.step(state, seq.frames[1], {"op": "update"})
     assert out2["state"] in ("tracking", "uncertain", "lost") and out2["age"] == 1
@@ -31,8 +33,7 @@ async def test_step_runs_the_tracker_in_the_worker(pool, jpeg_sequence):
 
 
 async def test_saturated_pool_refuses_instead_of_queueing(pool, jpeg_frame):
-    slow = {"op": "init", "box": [200, 150, 17, 50], "config": {"preset": "baseline"},
-            "delay_ms": 600}
+    slow = {"op": "init", "box": [200, 150, 17, 50], "config": {"preset": "baseline"}, "delay_ms": 600}
     busy = asyncio.create_task(pool.step(None, jpeg_frame, slow))
     await asyncio.sleep(0.2)
     with pytest.raises(ServiceError) as err:
@@ -73,8 +74,7 @@ async def test_hung_step_times_out_and_the_worker_is_replaced(jpeg_frame):
 
 
 async def test_cancelled_caller_leaves_the_worker_usable(pool, jpeg_frame):
-    slow = {"op": "init", "box": [200, 150, 17, 50], "config": {"preset": "baseline"},
-            "delay_ms": 400}
+    slow = {"op": "init", "box": [200, 150, 17, 50], "config": {"preset": "baseline"}, "delay_ms": 400}
     task = asyncio.create_task(pool.step(None, jpeg_frame, slow))
     await asyncio.sleep(0.1)
     task.cancel()
@@ -87,6 +87,7 @@ async def test_affinity_cache_gives_the_pure_results(pool, jpeg_sequence):
     state blob; the results equal the pure step(), and a frame whose commit was lost is never
     stepped from the worker's newer, uncommitted tracker."""
     from service.step import step
+
     seq = jpeg_sequence
     init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
     ref_states, ref = [None], []
@@ -117,6 +118,7 @@ async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_seq
     """Sessions hop between workers (whichever is idle); cached or not, every result equals the
     pure step() on the committed states."""
     from service.step import step
+
     seq = jpeg_sequence
     init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
     ref_state, ref = None, []
@@ -130,11 +132,13 @@ async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_seq
 
         async def one(sid, i, delay_ms):
             params = init if i == 0 else {"op": "update"}
-            st, out = await pool.step(states[sid], seq.frames[i], {**params, "delay_ms": delay_ms},
-                                      session=(sid, i))
+            st, out = await pool.step(
+                states[sid], seq.frames[i], {**params, "delay_ms": delay_ms}, session=(sid, i)
+            )
             states[sid] = st
             boxes[sid].append(out["box"])
             pool.committed(sid, i + 1)
+
         for i in range(6):  # uneven delays shuffle which worker is idle for whom
             await asyncio.gather(one("a", i, 30 * (i % 2)), one("b", i, 30 * ((i + 1) % 2)))
         assert boxes["a"] == ref and boxes["b"] == ref

@@ -13,7 +13,9 @@ from core.state import decode, encode
 def _arrays():
     rng = np.random.default_rng(0)
     return {
-        "spectrum": (rng.standard_normal((3, 4, 3)) + 1j * rng.standard_normal((3, 4, 3))).astype(np.complex64),
+        "spectrum": (rng.standard_normal((3, 4, 3)) + 1j * rng.standard_normal((3, 4, 3))).astype(
+            np.complex64
+        ),
         "weights": rng.standard_normal((5, 2)).astype(np.float32),
         "mask": np.array([[True, False]]),
         "empty": np.zeros((0, 3), np.float32),
@@ -60,7 +62,9 @@ def test_rejects_malformed_headers(mutate):
         decode(blob)
 
 
-@pytest.mark.parametrize("blob", [b"", b"\x01\x00", b"\xff\xff\xff\xff" + b"x" * 10, struct.pack("<I", 3) + b"{x}", "text"])
+@pytest.mark.parametrize(
+    "blob", [b"", b"\x01\x00", b"\xff\xff\xff\xff" + b"x" * 10, struct.pack("<I", 3) + b"{x}", "text"]
+)
 def test_rejects_garbage(blob):
     with pytest.raises(StateFormatError):
         decode(blob)

@@ -1,5 +1,6 @@
 """One contract, two stores: the memory store and the Redis store (real redis-server) must agree on
 lease, compare-and-set commit, sliding TTL, tombstones and the session cap."""
+
 from __future__ import annotations
 
 import asyncio
@@ -27,16 +28,28 @@ async def store(request):
 
 
 async def _create(store, sid="s1", ttl_ms=TTL_MS, max_sessions=100):
-    return await store.create(sid, meta={"frame_size": {"w": 4, "h": 3}}, state=b"\x00state-0",
-                              last={"seq": 0}, seq=0, ttl_ms=ttl_ms, max_sessions=max_sessions)
+    return await store.create(
+        sid,
+        meta={"frame_size": {"w": 4, "h": 3}},
+        state=b"\x00state-0",
+        last={"seq": 0},
+        seq=0,
+        ttl_ms=ttl_ms,
+        max_sessions=max_sessions,
+    )
 
 
 async def test_create_read_roundtrip(store):
     rec = await _create(store)
     assert rec.ver == 1
     got = await store.read("s1")
-    assert (got.ver, got.seq, got.state, got.last, got.meta) == \
-        (1, 0, b"\x00state-0", {"seq": 0}, {"frame_size": {"w": 4, "h": 3}})
+    assert (got.ver, got.seq, got.state, got.last, got.meta) == (
+        1,
+        0,
+        b"\x00state-0",
+        {"seq": 0},
+        {"frame_size": {"w": 4, "h": 3}},
+    )
     assert got.expires_at_ms > 0 and got.processed == 1
 
 
@@ -45,8 +58,9 @@ async def test_commit_bumps_version_and_releases_lease(store):
     token = await store.acquire("s1", 2000)
     assert token
     assert await store.acquire("s1", 2000) is None  # lease held
-    new_ver = await store.commit("s1", token=token, ver=1, seq=1, state=b"state-1",
-                                 last={"seq": 1}, ttl_ms=TTL_MS, dropped=2)
+    new_ver = await store.commit(
+        "s1", token=token, ver=1, seq=1, state=b"state-1", last={"seq": 1}, ttl_ms=TTL_MS, dropped=2
+    )
     assert new_ver == 2
     rec = await store.read("s1")
     assert (rec.ver, rec.seq, rec.state, rec.dropped, rec.processed) == (2, 1, b"state-1", 2, 2)
@@ -69,8 +83,7 @@ async def test_commit_after_lease_expired_is_refused(store):
     await asyncio.sleep(0.12)
     fast = await store.acquire("s1", 2000)
     assert fast is not None
-    assert await store.commit("s1", token=fast, ver=1, seq=1, state=b"fast", last={},
-                              ttl_ms=TTL_MS) == 2
+    assert await store.commit("s1", token=fast, ver=1, seq=1, state=b"fast", last={}, ttl_ms=TTL_MS) == 2
     with pytest.raises(ServiceError) as err:
         await store.commit("s1", token=slow, ver=1, seq=1, state=b"slow", last={}, ttl_ms=TTL_MS)
     assert err.value.code == "session_busy"
@@ -107,8 +120,7 @@ async def test_idle_session_expires_to_410_and_traffic_slides_ttl(store):
         await asyncio.sleep(0.15)
         token = await store.acquire("s1", 1000)
         rec = await store.read("s1")
-        await store.commit("s1", token=token, ver=rec.ver, seq=seq, state=b"s", last={},
-                           ttl_ms=300)
+        await store.commit("s1", token=token, ver=rec.ver, seq=seq, state=b"s", last={}, ttl_ms=300)
     await asyncio.sleep(0.4)
     with pytest.raises(ServiceError) as err:
         await store.read("s1")
@@ -153,8 +165,9 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
         for i, (writer, reader) in enumerate([(a, b), (b, a), (a, a), (b, b), (a, b)], start=1):
             rec = await writer.read("s1")
             token = await writer.acquire("s1", 2000)
-            await writer.commit("s1", token=token, ver=rec.ver, seq=i, state=f"v{i}".encode(),
-                                last={"seq": i}, ttl_ms=TTL_MS)
+            await writer.commit(
+                "s1", token=token, ver=rec.ver, seq=i, state=f"v{i}".encode(), last={"seq": i}, ttl_ms=TTL_MS
+            )
             got = await reader.read("s1")
             assert (got.ver, got.state, got.seq) == (i + 1, f"v{i}".encode(), i)
     finally:
@@ -166,6 +179,7 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
 async def _store_and_raw_client(redis_url, prefix):
     """A RedisStore under `prefix` and a plain client on the same Redis, to look behind it."""
     import redis.asyncio as aioredis
+
     store = RedisStore(redis_url, prefix=prefix)
     raw = aioredis.Redis.from_url(redis_url)
     try:
@@ -199,8 +213,7 @@ async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url,
         await _create(store)
         await raw.script_flush()
         token = await store.acquire("s1", 2000)
-        assert await store.commit("s1", token=token, ver=1, seq=1, state=b"s", last={},
-                                  ttl_ms=TTL_MS) == 2
+        assert await store.commit("s1", token=token, ver=1, seq=1, state=b"s", last={}, ttl_ms=TTL_MS) == 2
 
 
 async def test_acquire_read_takes_lease_and_record_together(store):

@@ -85,9 +85,9 @@ def test_grey_clip_and_hw_frames():
     frames, boxes = _clip(n_frames=15, seed=3, grey=True)
     tracker = Tracker(TrackerConfig(preset="full"))
     tracker.init(frames[0][:, :, 0], boxes[0])  # an HxW frame is accepted
-    for frame, truth in zip(frames[1:], boxes[1:]):
+    for frame in frames[1:]:
         r = tracker.update(frame)  # and HxWx3 grey frames afterwards
-    assert _iou(r.box, truth) > 0.5
+    assert _iou(r.box, boxes[-1]) > 0.5
 
 
 def test_result_to_dict_is_json_ready(clip):
@@ -96,7 +96,16 @@ def test_result_to_dict_is_json_ready(clip):
     tracker.init(frames[0], boxes[0])
     d = tracker.update(frames[1]).to_dict()
     assert set(d["box"]) == {"x", "y", "w", "h"} and all(type(v) is float for v in d["box"].values())
-    assert set(d) >= {"box", "confidence", "psr", "state", "scale", "model_updated", "age", "frames_since_confident"}
+    assert set(d) >= {
+        "box",
+        "confidence",
+        "psr",
+        "state",
+        "scale",
+        "model_updated",
+        "age",
+        "frames_since_confident",
+    }
     import json
 
     json.dumps(d)
@@ -162,8 +171,13 @@ def test_lost_target_goes_uncertain_then_lost_and_stops_learning(clip):
 def test_bad_frames_raise_typed_errors(clip):
     frames, boxes = clip
     tracker = Tracker(TrackerConfig(preset="baseline"))
-    for bad in (np.zeros((0, 0, 3), np.uint8), frames[0].astype(np.float32), np.zeros((4, 4, 4, 3), np.uint8),
-                np.zeros((10, 10, 2), np.uint8), [[1, 2], [3, 4]]):
+    for bad in (
+        np.zeros((0, 0, 3), np.uint8),
+        frames[0].astype(np.float32),
+        np.zeros((4, 4, 4, 3), np.uint8),
+        np.zeros((10, 10, 2), np.uint8),
+        [[1, 2], [3, 4]],
+    ):
         with pytest.raises(InvalidFrameError):
             tracker.init(bad, boxes[0])
     with pytest.raises(NotInitializedError):
@@ -178,8 +192,18 @@ def test_bad_frames_raise_typed_errors(clip):
 
 @pytest.mark.parametrize(
     "box",
-    [(10, 10, 0, 20), (10, 10, 20, -5), (float("nan"), 10, 20, 20), (10, 10, float("inf"), 20),
-     (W + 5, 10, 20, 20), (-50, 10, 20, 20), (10, H, 20, 20), (1, 2, 3), "abcd", (10, 10, 0.5, 20)],
+    [
+        (10, 10, 0, 20),
+        (10, 10, 20, -5),
+        (float("nan"), 10, 20, 20),
+        (10, 10, float("inf"), 20),
+        (W + 5, 10, 20, 20),
+        (-50, 10, 20, 20),
+        (10, H, 20, 20),
+        (1, 2, 3),
+        "abcd",
+        (10, 10, 0.5, 20),
+    ],
 )
 def test_bad_boxes_raise_typed_errors(clip, box):
     frames, _ = clip
@@ -236,7 +260,7 @@ def test_optional_switches_track_and_roundtrip(clip, overrides):
     for frame in frames[1:8]:
         tracker.update(frame)
     clone = Tracker.from_state(tracker.state_bytes())
-    for frame, truth in zip(frames[8:20], boxes[8:20]):
+    for frame in frames[8:20]:
         a, b = tracker.update(frame), clone.update(frame)
         assert a == b
-    assert _iou(a.box, truth) > 0.5
+    assert _iou(a.box, boxes[19]) > 0.5

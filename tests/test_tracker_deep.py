@@ -11,11 +11,10 @@ import cv2
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from test_tracker import _clip, _iou
 
 from core import Tracker, TrackerConfig, TrackerError
 from core.deep import BUILD_COMMAND, ModelFileError, available
-
-from test_tracker import _clip, _iou
 
 SEQUENCES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sequences"
 DEEP_PRESETS = ["deep", "full-deep"]
@@ -45,7 +44,9 @@ def test_deep_presets_track_the_synthetic_object(clip, preset):
     tracker.init(frames[0], boxes[0])
     assert tracker.deep is not None and tracker.deep.grid.M % 2 == 1
     ious = [_iou(tracker.update(f).box, b) for f, b in zip(frames[1:], boxes[1:])]
-    assert min(ious) > 0.5 and np.mean(ious) > 0.7, f"{preset}: mean IoU {np.mean(ious):.2f}, min {min(ious):.2f}"
+    assert min(ious) > 0.5 and np.mean(ious) > 0.7, (
+        f"{preset}: mean IoU {np.mean(ious):.2f}, min {min(ious):.2f}"
+    )
 
 
 def test_deep_response_is_fused(clip):
@@ -53,8 +54,11 @@ def test_deep_response_is_fused(clip):
     # with weight > 0 the responses differ (the deep block is really in the loop)
     frames, boxes = clip
     results = {}
-    for name, kwargs in {"full": dict(preset="full"), "w0": dict(preset="full-deep", deep_weight=0.0),
-                         "w5": dict(preset="full-deep", deep_weight=0.5)}.items():
+    for name, kwargs in {
+        "full": dict(preset="full"),
+        "w0": dict(preset="full-deep", deep_weight=0.0),
+        "w5": dict(preset="full-deep", deep_weight=0.5),
+    }.items():
         tracker = _tracker(**kwargs)
         tracker.init(frames[0], boxes[0])
         results[name] = [tracker.update(f) for f in frames[1:12]]
@@ -62,12 +66,15 @@ def test_deep_response_is_fused(clip):
     assert [r.psr for r in results["w5"]] != [r.psr for r in results["full"]]
 
 
-@pytest.mark.parametrize("overrides", [
-    dict(preset="full-deep"),
-    dict(preset="deep"),
-    dict(preset="full-deep", deep_channels=16),  # fixed PCA basis travels in the state
-    dict(preset="full-deep", deep_backbone="efficientnet_lite0_s16", deep_layer="block10", deep_cells=13),
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        dict(preset="full-deep"),
+        dict(preset="deep"),
+        dict(preset="full-deep", deep_channels=16),  # fixed PCA basis travels in the state
+        dict(preset="full-deep", deep_backbone="efficientnet_lite0_s16", deep_layer="block10", deep_cells=13),
+    ],
+)
 def test_deep_state_roundtrip_continues_bit_for_bit(clip, overrides):
     frames, boxes = clip
     tracker = _tracker(**overrides)
@@ -104,16 +111,19 @@ def test_deep_state_with_missing_arrays_is_refused(clip):
         Tracker.from_state(codec.encode(header, arrays))
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(deep_backbone="no_such_net"),
-    dict(deep_backbone="../models/efficientnet_lite0_s8.json"),  # paths are not accepted from configs
-    dict(deep_backbone="efficientnet_lite0_s8", deep_layer="layer3"),
-    dict(deep_backbone="efficientnet_lite0_s8", deep_cells=24),
-    dict(deep_backbone="efficientnet_lite0_s8", deep_cells=1),
-    dict(deep_backbone="efficientnet_lite0_s8", deep_cells=5, deep_channels=26),
-    dict(deep_backbone="efficientnet_lite0_s8", deep_weight=1.5),
-    dict(deep_backbone="efficientnet_lite0_s8", deep_threads=0),
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(deep_backbone="no_such_net"),
+        dict(deep_backbone="../models/efficientnet_lite0_s8.json"),  # paths are not accepted from configs
+        dict(deep_backbone="efficientnet_lite0_s8", deep_layer="layer3"),
+        dict(deep_backbone="efficientnet_lite0_s8", deep_cells=24),
+        dict(deep_backbone="efficientnet_lite0_s8", deep_cells=1),
+        dict(deep_backbone="efficientnet_lite0_s8", deep_cells=5, deep_channels=26),
+        dict(deep_backbone="efficientnet_lite0_s8", deep_weight=1.5),
+        dict(deep_backbone="efficientnet_lite0_s8", deep_threads=0),
+    ],
+)
 def test_deep_config_validation(kwargs):
     with pytest.raises(ValidationError):
         TrackerConfig(preset="full", **kwargs)
@@ -124,7 +134,11 @@ def test_deep_presets_and_defaults():
         deep, hc = TrackerConfig(preset=preset), TrackerConfig(preset=base)
         assert deep.deep_backbone is not None and hc.deep_backbone is None
         differing = {k for k, v in deep.model_dump().items() if hc.model_dump()[k] != v}
-        assert {"preset", "deep_backbone", "deep_layer"} <= differing <= {"preset", "deep_backbone", "deep_layer", "deep_cells"}
+        assert (
+            {"preset", "deep_backbone", "deep_layer"}
+            <= differing
+            <= {"preset", "deep_backbone", "deep_layer", "deep_cells"}
+        )
         assert deep.deep_learning_rate == 0.008
         assert TrackerConfig(**deep.model_dump()) == deep
 
@@ -163,8 +177,10 @@ def test_service_step_reports_a_missing_model_as_invalid_config(clip, tmp_path, 
     monkeypatch.setenv("ASTABSCF_MODELS_DIR", str(tmp_path))
     monkeypatch.setattr(extractor_module, "_extractors", {})
     frames, boxes = clip
-    ok, jpeg = cv2.imencode(".jpg", frames[0])
-    result = step(None, jpeg.tobytes(), {"op": "init", "box": list(boxes[0]), "config": {"preset": "full-deep"}})
+    _, jpeg = cv2.imencode(".jpg", frames[0])
+    result = step(
+        None, jpeg.tobytes(), {"op": "init", "box": list(boxes[0]), "config": {"preset": "full-deep"}}
+    )
     error = result[1]["error"]
     assert error["code"] == "invalid_config" and "make models" in error["detail"]
 
@@ -174,6 +190,6 @@ def test_full_deep_on_a_grey_clip():
     frames, boxes = _clip(n_frames=15, seed=3, grey=True)
     tracker = _tracker(preset="full-deep")
     tracker.init(frames[0][:, :, 0], boxes[0])
-    for frame, truth in zip(frames[1:], boxes[1:]):
+    for frame in frames[1:]:
         r = tracker.update(frame)
-    assert _iou(r.box, truth) > 0.5
+    assert _iou(r.box, boxes[-1]) > 0.5

@@ -1,5 +1,6 @@
 """WebSocket streams against real service processes with a real websockets client: lossless and
 realtime modes, in-band init, per-frame errors, one live connection per session, close codes."""
+
 from __future__ import annotations
 
 import asyncio
@@ -24,8 +25,13 @@ def create(url, jpeg, box, config=None, headers=None):
     data = {"box": ",".join(str(v) for v in box)}
     if config is not None:
         data["config"] = json.dumps(config)
-    r = httpx.post(f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")},
-                   data=data, headers=headers, timeout=60)
+    r = httpx.post(
+        f"{url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        data=data,
+        headers=headers,
+        timeout=60,
+    )
     assert r.status_code == 201, r.text
     return r.json()["session_id"]
 
@@ -51,8 +57,9 @@ async def collect_until(ws, last_seq: int, timeout=60.0) -> list[dict]:
 def library_boxes(frames, box, config=None):
     tracker = Tracker(TrackerConfig(**(config or {})))
     decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
-    return [tracker.init(decoded[0], box).to_dict()["box"]] + \
-        [tracker.update(img).to_dict()["box"] for img in decoded[1:]]
+    return [tracker.init(decoded[0], box).to_dict()["box"]] + [
+        tracker.update(img).to_dict()["box"] for img in decoded[1:]
+    ]
 
 
 @pytest.mark.slow
@@ -60,8 +67,9 @@ async def test_lossless_tracks_every_frame_like_the_library(service_url, jpeg_se
     seq = jpeg_sequence
     expected = library_boxes(seq.frames, seq.first_box)
     sid = create(service_url, seq.frames[0], seq.first_box)
-    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"),
-                       compression=None) as ws:
+    async with connect(
+        ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"), compression=None
+    ) as ws:
         hello = await recv_json(ws)
         assert hello["type"] == "hello" and hello["session_id"] == sid
         assert hello["mode"] == "lossless" and hello["last_seq"] == 0
@@ -97,7 +105,7 @@ async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_
     results = [m for m in messages if m["type"] == "result"]
     dropped = [m for m in messages if m["type"] == "dropped"]
     assert dropped and all(d["reason"] == "superseded" for d in dropped)
-    assert results[-1]["seq"] == 12                        # the newest frame was tracked
+    assert results[-1]["seq"] == 12  # the newest frame was tracked
     assert [r["seq"] for r in results] == sorted(r["seq"] for r in results)
     tracked = {r["seq"] for r in results}
     assert not tracked & {d["seq"] for d in dropped}
@@ -115,8 +123,11 @@ async def test_inband_init_then_stream(service_url, jpeg_sequence):
     seq = jpeg_sequence
     expected = library_boxes(seq.frames[:6], seq.first_box, {"preset": "baseline"})
     async with connect(ws_url(service_url, "/v1/stream?mode=lossless"), compression=None) as ws:
-        await ws.send(encode_message({"type": "init", "box": list(seq.first_box),
-                                      "config": {"preset": "baseline"}}, seq.frames[0]))
+        await ws.send(
+            encode_message(
+                {"type": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}, seq.frames[0]
+            )
+        )
         hello = await recv_json(ws)
         assert hello["type"] == "hello" and hello["session_id"].startswith("s_")
         first = await recv_json(ws)
@@ -145,8 +156,7 @@ async def test_inband_init_errors_close_the_stream(service_url, jpeg_frame):
 
 @pytest.mark.parametrize("path", ["/v1/stream", "/v1/sessions/{sid}/stream"])
 async def test_unknown_mode_is_an_error_then_1008(service_url, jpeg_sequence, path):
-    sid = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box,
-                 {"preset": "baseline"})
+    sid = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"})
     url = ws_url(service_url, path.format(sid=sid) + "?mode=fastest")
     async with connect(url, compression=None) as ws:
         err = await recv_json(ws)
@@ -160,8 +170,9 @@ async def test_unknown_mode_is_an_error_then_1008(service_url, jpeg_sequence, pa
 async def test_bad_frames_are_errors_and_the_stream_goes_on(service_url, jpeg_sequence):
     seq = jpeg_sequence
     sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
-    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"),
-                       compression=None) as ws:
+    async with connect(
+        ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"), compression=None
+    ) as ws:
         await recv_json(ws)  # hello
         await ws.send(b"\x00\x00\x00\xffnot a header")
         assert (await recv_json(ws))["code"] == "bad_request"
@@ -220,8 +231,9 @@ async def test_oversized_message_closes_1009(service_url, jpeg_sequence):
     seq = jpeg_sequence
     limit = httpx.get(f"{service_url}/v1/info").json()["limits"]["ws_max_message_bytes"]
     sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
-    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None,
-                       max_size=None) as ws:
+    async with connect(
+        ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None, max_size=None
+    ) as ws:
         await recv_json(ws)
         with pytest.raises(ConnectionClosed) as closed:
             await ws.send(frame_msg(1, b"\xff\xd8" + b"\0" * limit))
@@ -236,20 +248,27 @@ def keyed_url(service_factory):
 
 async def test_websocket_auth(keyed_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"},
-                 headers={"Authorization": "Bearer key-a"})
+    sid = create(
+        keyed_url,
+        seq.frames[0],
+        seq.first_box,
+        {"preset": "baseline"},
+        headers={"Authorization": "Bearer key-a"},
+    )
     path = f"/v1/sessions/{sid}/stream"
     with pytest.raises(InvalidStatus) as refused:
         async with connect(ws_url(keyed_url, path), compression=None):
             pass
     assert refused.value.response.status_code == 401
     # a browser's way: the key as a subprotocol next to tracker.v1
-    async with connect(ws_url(keyed_url, path), compression=None,
-                       subprotocols=["tracker.v1", "bearer.key-a"]) as ws:
+    async with connect(
+        ws_url(keyed_url, path), compression=None, subprotocols=["tracker.v1", "bearer.key-a"]
+    ) as ws:
         assert ws.subprotocol == "tracker.v1"
         assert (await recv_json(ws))["type"] == "hello"
-    async with connect(ws_url(keyed_url, path), compression=None,
-                       additional_headers={"Authorization": "Bearer key-b"}) as ws:
+    async with connect(
+        ws_url(keyed_url, path), compression=None, additional_headers={"Authorization": "Bearer key-b"}
+    ) as ws:
         assert (await recv_json(ws))["code"] == "forbidden"
         with pytest.raises(ConnectionClosed) as closed:
             await asyncio.wait_for(ws.recv(), 10)

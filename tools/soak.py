@@ -11,6 +11,7 @@ is 1 when there were errors or any process grew by 10 % or more, else 0.
 
 This is a tool, not a unit test: it prints numbers, and a person (or CI job) reads them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,6 +36,7 @@ RSS_GROWTH_LIMIT = 0.10
 
 # ---------------------------------------------------------------- the service under test
 
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -45,13 +47,25 @@ class Service:
     def __init__(self, env: dict[str, str]):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.log = tempfile.NamedTemporaryFile(prefix="soak-service-", suffix=".log",
-                                               delete=False)
+        self.log = tempfile.NamedTemporaryFile(prefix="soak-service-", suffix=".log", delete=False)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "api", "--host", "127.0.0.1", "--port", str(self.port),
-             "--log-level", "warning"],
-            cwd=REPO, env={**os.environ, **env}, stdout=self.log, stderr=subprocess.STDOUT,
-            start_new_session=True)
+            [
+                sys.executable,
+                "-m",
+                "api",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+            ],
+            cwd=REPO,
+            env={**os.environ, **env},
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
     def wait_ready(self, timeout_s: float = 120.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -111,6 +125,7 @@ def _rss_kib(pid: int) -> int:
 
 # ---------------------------------------------------------------- frames
 
+
 def load_sequence(name: str) -> tuple[list[bytes], tuple[float, float, float, float]]:
     seq_dir = DATA / name
     if not seq_dir.is_dir():
@@ -122,6 +137,7 @@ def load_sequence(name: str) -> tuple[list[bytes], tuple[float, float, float, fl
 
 
 # ---------------------------------------------------------------- one streaming session
+
 
 @dataclass
 class SessionStats:
@@ -141,9 +157,11 @@ async def create_session(client: httpx.AsyncClient, frames, box, preset) -> str:
     """Create a session, retrying on 503 after Retry-After as a well-behaved client does (all
     sessions start at once, so the pool's admission control refuses some creates at first)."""
     for _ in range(30):
-        r = await client.post("/v1/sessions", data={"box": ",".join(map(str, box)),
-                                                    "config": json.dumps({"preset": preset})},
-                              files={"image": ("f.jpg", frames[0], "image/jpeg")})
+        r = await client.post(
+            "/v1/sessions",
+            data={"box": ",".join(map(str, box)), "config": json.dumps({"preset": preset})},
+            files={"image": ("f.jpg", frames[0], "image/jpeg")},
+        )
         if r.status_code != 503:
             break
         await asyncio.sleep(float(r.headers.get("retry-after", "1")))
@@ -151,8 +169,9 @@ async def create_session(client: httpx.AsyncClient, frames, box, preset) -> str:
     return r.json()["session_id"]
 
 
-async def rest_session(client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event,
-                       stats: SessionStats) -> None:
+async def rest_session(
+    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats
+) -> None:
     sid = await create_session(client, frames, box, args.preset)
     period, seq = 1.0 / args.fps, 0
     while not stop.is_set():
@@ -161,8 +180,12 @@ async def rest_session(client, frames, box, args, stop: asyncio.Event, measure: 
         jpeg = frames[seq % len(frames)]
         t0 = time.perf_counter()
         try:
-            r = await client.post(f"/v1/sessions/{sid}/frames", params={"seq": seq},
-                                  content=jpeg, headers={"content-type": "image/jpeg"})
+            r = await client.post(
+                f"/v1/sessions/{sid}/frames",
+                params={"seq": seq},
+                content=jpeg,
+                headers={"content-type": "image/jpeg"},
+            )
             code = None if r.status_code == 200 else r.json().get("code", str(r.status_code))
         except httpx.HTTPError as exc:
             code = type(exc).__name__
@@ -178,8 +201,9 @@ async def rest_session(client, frames, box, args, stop: asyncio.Event, measure: 
         await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
 
 
-async def ws_session(client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event,
-                     stats: SessionStats) -> None:
+async def ws_session(
+    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats
+) -> None:
     from websockets.asyncio.client import connect
 
     sys.path.insert(0, str(REPO))
@@ -215,8 +239,7 @@ async def ws_session(client, frames, box, args, stop: asyncio.Event, measure: as
                 sent_at[seq] = (time.perf_counter(), measure.is_set())
                 if len(sent_at) > 1000:  # bounded: forget frames never answered
                     sent_at.pop(next(iter(sent_at)))
-                await ws.send(encode_message({"type": "frame", "seq": seq},
-                                             frames[seq % len(frames)]))
+                await ws.send(encode_message({"type": "frame", "seq": seq}, frames[seq % len(frames)]))
                 if measure.is_set():
                     stats.sent += 1
                 await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
@@ -228,11 +251,12 @@ async def ws_session(client, frames, box, args, stop: asyncio.Event, measure: as
 async def guarded(coro, stats: SessionStats) -> None:
     try:
         await coro
-    except Exception as exc:  # noqa: BLE001 - a crashed session is a soak error, not a crash
+    except Exception as exc:
         stats.error(f"{type(exc).__name__}: {str(exc)[:80]}")
 
 
 # ---------------------------------------------------------------- the run
+
 
 def percentile(values: list[float], q: float) -> float:
     if not values:
@@ -251,8 +275,7 @@ async def soak(args, service: Service) -> dict:
             s = SessionStats(transport)
             stats.append(s)
             run = ws_session if transport == "ws" else rest_session
-            tasks.append(asyncio.create_task(guarded(
-                run(client, frames, box, args, stop, measure, s), s)))
+            tasks.append(asyncio.create_task(guarded(run(client, frames, box, args, stop, measure, s), s)))
         await asyncio.sleep(args.warmup)
         rss_start = service.rss_kib()
         measure.set()
@@ -273,15 +296,25 @@ async def soak(args, service: Service) -> dict:
             errors[code] = errors.get(code, 0) + n
     growth = {name: (rss_end.get(name, 0) - kib) / kib for name, kib in rss_start.items() if kib}
     return {
-        "sessions": args.sessions, "transport": args.transport, "fps_per_session": args.fps,
-        "preset": args.preset, "sequence": args.sequence, "pool_size": args.pool_size,
-        "warmup_s": args.warmup, "measured_s": round(measured_s, 1),
-        "frames_sent": sum(s.sent for s in stats), "results": sum(s.results for s in stats),
-        "dropped": sum(s.dropped for s in stats), "errors": errors,
-        "latency_ms": {"p50": round(percentile(latencies, 0.50), 1),
-                       "p99": round(percentile(latencies, 0.99), 1),
-                       "max": round(max(latencies), 1) if latencies else None},
-        "rss_kib_start": rss_start, "rss_kib_end": rss_end,
+        "sessions": args.sessions,
+        "transport": args.transport,
+        "fps_per_session": args.fps,
+        "preset": args.preset,
+        "sequence": args.sequence,
+        "pool_size": args.pool_size,
+        "warmup_s": args.warmup,
+        "measured_s": round(measured_s, 1),
+        "frames_sent": sum(s.sent for s in stats),
+        "results": sum(s.results for s in stats),
+        "dropped": sum(s.dropped for s in stats),
+        "errors": errors,
+        "latency_ms": {
+            "p50": round(percentile(latencies, 0.50), 1),
+            "p99": round(percentile(latencies, 0.99), 1),
+            "max": round(max(latencies), 1) if latencies else None,
+        },
+        "rss_kib_start": rss_start,
+        "rss_kib_end": rss_end,
         "rss_growth_pct": {k: round(100 * v, 2) for k, v in growth.items()},
         "server_pool_restarts": _metric(metrics, "tracker_pool_restarts"),
         "server_errors_internal": _metric(metrics, 'tracker_errors_total{code="internal"}'),
@@ -308,18 +341,28 @@ def report(r: dict) -> str:
         "process   RSS start KiB   RSS end KiB   growth",
     ]
     for name, start in r["rss_kib_start"].items():
-        lines.append(f"{name:<9} {start:>13} {r['rss_kib_end'].get(name, 0):>13}   "
-                     f"{r['rss_growth_pct'].get(name, float('nan')):+.2f} %")
-    lines.append(f"pool restarts {r['server_pool_restarts']:.0f}, internal errors "
-                 f"{r['server_errors_internal']:.0f}, service alive: {r['service_alive']}")
-    lines.append(f"verdict: {'PASS' if passed(r) else 'FAIL'} (needs: no errors, service alive, "
-                 f"every process grew < {100 * RSS_GROWTH_LIMIT:.0f} %)")
+        lines.append(
+            f"{name:<9} {start:>13} {r['rss_kib_end'].get(name, 0):>13}   "
+            f"{r['rss_growth_pct'].get(name, float('nan')):+.2f} %"
+        )
+    lines.append(
+        f"pool restarts {r['server_pool_restarts']:.0f}, internal errors "
+        f"{r['server_errors_internal']:.0f}, service alive: {r['service_alive']}"
+    )
+    lines.append(
+        f"verdict: {'PASS' if passed(r) else 'FAIL'} (needs: no errors, service alive, "
+        f"every process grew < {100 * RSS_GROWTH_LIMIT:.0f} %)"
+    )
     return "\n".join(lines)
 
 
 def passed(r: dict) -> bool:
-    return (not r["errors"] and r["service_alive"] and r["server_errors_internal"] == 0
-            and all(g < 100 * RSS_GROWTH_LIMIT for g in r["rss_growth_pct"].values()))
+    return (
+        not r["errors"]
+        and r["service_alive"]
+        and r["server_errors_internal"] == 0
+        and all(g < 100 * RSS_GROWTH_LIMIT for g in r["rss_growth_pct"].values())
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -335,8 +378,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--redis-url", default="", help="default: the embedded memory store")
     parser.add_argument("--json", type=Path, help="also write the report as JSON here")
     args = parser.parse_args(argv)
-    env = {"TRACKER_REDIS_URL": args.redis_url, "TRACKER_POOL_SIZE": str(args.pool_size),
-           "TRACKER_MAX_SESSIONS": str(max(64, 2 * args.sessions)), "OMP_NUM_THREADS": "1"}
+    env = {
+        "TRACKER_REDIS_URL": args.redis_url,
+        "TRACKER_POOL_SIZE": str(args.pool_size),
+        "TRACKER_MAX_SESSIONS": str(max(64, 2 * args.sessions)),
+        "OMP_NUM_THREADS": "1",
+    }
     if args.redis_url:
         env["TRACKER_REDIS_PREFIX"] = f"soak-{os.getpid()}"
     service = Service(env)

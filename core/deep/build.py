@@ -47,8 +47,13 @@ def resnet_spec(name: str, layers: tuple[str, ...], tensors: dict[str, str]) -> 
         colour_order="BGR",
         mean=(104.0, 117.0, 123.0),
         outputs=tuple(
-            OutputSpec(name=l, tensor=tensors[l], stride=resnet_1by2.STRIDES[l], channels=resnet_1by2.CHANNELS[l])
-            for l in layers
+            OutputSpec(
+                name=layer,
+                tensor=tensors[layer],
+                stride=resnet_1by2.STRIDES[layer],
+                channels=resnet_1by2.CHANNELS[layer],
+            )
+            for layer in layers
         ),
         description=SHIPPED[name][1],
         source=f"{OPENNSFW.requirement}: {OPENNSFW.member} ({OPENNSFW.licence})",
@@ -89,7 +94,9 @@ def build_models(sources_dir: Path) -> dict[str, tuple[onnx.ModelProto, Backbone
             model = resnet_1by2.cut_resnet_1by2(nsfw_path, list(outputs))
             spec = resnet_spec(name, outputs, nsfw_tensors)
         else:
-            model = efficientnet_lite.build_efficientnet_lite0(lite_state, [EFFICIENTNET_BLOCKS[b] for b in outputs])
+            model = efficientnet_lite.build_efficientnet_lite0(
+                lite_state, [EFFICIENTNET_BLOCKS[b] for b in outputs]
+            )
             spec = efficientnet_spec(name, outputs)
         built[name] = (model, spec)
     return built

@@ -64,8 +64,14 @@ class _GraphWriter:
         kernel = list(weight.shape[2:])
         self.nodes.append(
             helper.make_node(
-                "Conv", [x, f"{out}.w", f"{out}.b"], [out], name=out,
-                kernel_shape=kernel, strides=[stride, stride], group=groups, auto_pad=PAD,
+                "Conv",
+                [x, f"{out}.w", f"{out}.b"],
+                [out],
+                name=out,
+                kernel_shape=kernel,
+                strides=[stride, stride],
+                group=groups,
+                auto_pad=PAD,
             )
         )
         return out
@@ -86,7 +92,10 @@ def _mbconv(g: _GraphWriter, x: str, state: dict, i: int) -> str:
     stride = BLOCK_STRIDES[i]
     h = x
     if f"{p}._expand_conv.weight" in state:
-        h = g.relu6(g.conv_bn(h, state, f"{p}._expand_conv", f"{p}._bn0", f"block{i}.expand", 1), f"block{i}.expand_act")
+        h = g.relu6(
+            g.conv_bn(h, state, f"{p}._expand_conv", f"{p}._bn0", f"block{i}.expand", 1),
+            f"block{i}.expand_act",
+        )
     dw_ch = state[f"{p}._depthwise_conv.weight"].shape[0]
     h = g.relu6(
         g.conv_bn(h, state, f"{p}._depthwise_conv", f"{p}._bn1", f"block{i}.depthwise", stride, groups=dw_ch),
@@ -118,7 +127,9 @@ def build_efficientnet_lite0(state: dict[str, np.ndarray], outputs: list[int] | 
         g.nodes.append(helper.make_node("Flatten", ["pooled"], ["pooled_flat"], name="pooled_flat", axis=1))
         g.initializers.append(numpy_helper.from_array(state["_fc.weight"].astype(np.float32), "fc.w"))
         g.initializers.append(numpy_helper.from_array(state["_fc.bias"].astype(np.float32), "fc.b"))
-        g.nodes.append(helper.make_node("Gemm", ["pooled_flat", "fc.w", "fc.b"], ["logits"], name="logits", transB=1))
+        g.nodes.append(
+            helper.make_node("Gemm", ["pooled_flat", "fc.w", "fc.b"], ["logits"], name="logits", transB=1)
+        )
         graph_outputs = [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", 1000])]
     else:
         graph_outputs = [
@@ -132,7 +143,9 @@ def build_efficientnet_lite0(state: dict[str, np.ndarray], outputs: list[int] | 
         graph_outputs,
         initializer=g.initializers,
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="astabscf-build")
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="astabscf-build"
+    )
     model.ir_version = 8  # fixed (not the installed onnx's default) so every machine writes the same bytes
     onnx.checker.check_model(model)
     return model

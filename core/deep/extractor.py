@@ -75,7 +75,9 @@ class FeatureExtractor:
         _check_spec_matches(self._session, self.model_path, self.spec)
         # (x * scale - mean) / std  ==  x * gain + offset, per channel in the network's colour order
         self._gain = (self.spec.scale / np.asarray(self.spec.std, np.float32)).astype(np.float32)
-        self._offset = (-np.asarray(self.spec.mean, np.float32) / np.asarray(self.spec.std, np.float32)).astype(np.float32)
+        self._offset = (
+            -np.asarray(self.spec.mean, np.float32) / np.asarray(self.spec.std, np.float32)
+        ).astype(np.float32)
         self._tensors = [o.tensor for o in self.spec.outputs]
 
     def network_input(self, patch: np.ndarray) -> np.ndarray:
@@ -86,7 +88,9 @@ class FeatureExtractor:
             patch = np.repeat(patch[:, :, None], 3, axis=2)  # grey frames: replicate to three channels
         fixed = self.spec.fixed_input_size
         if fixed is not None and patch.shape[:2] != tuple(fixed):
-            raise ValueError(f"backbone {self.spec.name} takes {fixed[0]}x{fixed[1]} patches, got {patch.shape[:2]}")
+            raise ValueError(
+                f"backbone {self.spec.name} takes {fixed[0]}x{fixed[1]} patches, got {patch.shape[:2]}"
+            )
         if self.spec.colour_order == "RGB":
             patch = patch[:, :, ::-1]
         x = patch.astype(np.float32) * self._gain + self._offset
@@ -114,7 +118,9 @@ class FeatureExtractor:
 _extractors: dict[tuple[int, str, int, str], FeatureExtractor] = {}
 
 
-def get_extractor(backbone: str | Path, threads: int = 1, models_dir: str | Path | None = None) -> FeatureExtractor:
+def get_extractor(
+    backbone: str | Path, threads: int = 1, models_dir: str | Path | None = None
+) -> FeatureExtractor:
     """The process's extractor for ``backbone`` (created on first use, then reused)."""
     key = (os.getpid(), str(backbone), threads, str(models_dir))
     extractor = _extractors.get(key)

@@ -40,7 +40,7 @@ class PthFormatError(ValueError):
 
 
 # torch storage type name -> numpy dtype (little-endian, as torch writes on every platform we run).
-_STORAGE_DTYPES = {
+_STORAGE_DTYPES: dict[str, np.dtype] = {
     "FloatStorage": np.dtype("<f4"),
     "DoubleStorage": np.dtype("<f8"),
     "HalfStorage": np.dtype("<f2"),
@@ -201,7 +201,9 @@ def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
         with zipfile.ZipFile(path) as zf:
             return _load_zip(zf)
     if tarfile.is_tarfile(path):
-        raise PthFormatError(f"{path}: the tar layout of torch < 0.4 is not supported; re-save it with a newer torch")
+        raise PthFormatError(
+            f"{path}: the tar layout of torch < 0.4 is not supported; re-save it with a newer torch"
+        )
     with open(path, "rb") as f:
         try:
             return _load_legacy(f)

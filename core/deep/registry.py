@@ -21,9 +21,15 @@ MODELS_ENV = "ASTABSCF_MODELS_DIR"
 # name -> (output names, one line on what it is). The build writes exactly these.
 SHIPPED = {
     "resnet50_1by2_layer2": (("layer2",), "ResNet-50-1by2 (OpenNSFW trunk) to layer2: 256 ch, stride 8"),
-    "resnet50_1by2_layer3": (("layer2", "layer3"), "ResNet-50-1by2 to layer3: layer2 256 ch /8 + layer3 512 ch /16"),
+    "resnet50_1by2_layer3": (
+        ("layer2", "layer3"),
+        "ResNet-50-1by2 to layer3: layer2 256 ch /8 + layer3 512 ch /16",
+    ),
     "efficientnet_lite0_s8": (("block4",), "EfficientNet-Lite0 to block 4: 40 ch, stride 8"),
-    "efficientnet_lite0_s16": (("block4", "block10"), "EfficientNet-Lite0 to block 10: block4 40 ch /8 + block10 112 ch /16"),
+    "efficientnet_lite0_s16": (
+        ("block4", "block10"),
+        "EfficientNet-Lite0 to block 10: block4 40 ch /8 + block10 112 ch /16",
+    ),
 }
 
 
@@ -33,7 +39,9 @@ def models_dir(override: str | Path | None = None) -> Path:
     return Path(os.environ.get(MODELS_ENV, REPO_ROOT / "models"))
 
 
-def resolve_backbone(name_or_path: str | Path, directory: str | Path | None = None) -> tuple[BackboneSpec, Path]:
+def resolve_backbone(
+    name_or_path: str | Path, directory: str | Path | None = None
+) -> tuple[BackboneSpec, Path]:
     """A backbone by registry name (``<models dir>/<name>.json``) or by the path of a spec JSON."""
     candidate = Path(name_or_path)
     if candidate.suffix == ".json":
@@ -41,7 +49,9 @@ def resolve_backbone(name_or_path: str | Path, directory: str | Path | None = No
     path = models_dir(directory) / f"{name_or_path}.json"
     if not path.is_file():
         known = ", ".join(sorted(SHIPPED))
-        raise ModelFileError(f"backbone {name_or_path!r} is not built ({path} missing; shipped backbones: {known})")
+        raise ModelFileError(
+            f"backbone {name_or_path!r} is not built ({path} missing; shipped backbones: {known})"
+        )
     return load_spec(path)
 
 

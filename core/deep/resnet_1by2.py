@@ -56,7 +56,7 @@ def cut_resnet_1by2(source_onnx: Path, layers: list[str]) -> onnx.ModelProto:
     """The trunk of OpenNSFW up to the deepest of ``layers`` with those stage outputs as outputs."""
     full = _with_free_input_size(onnx.load(str(source_onnx)))
     names = find_stage_outputs(full)
-    outputs = [names[layer] for layer in sorted(layers, key=lambda l: STRIDES[l])]
+    outputs = [names[layer] for layer in sorted(layers, key=lambda name: STRIDES[name])]
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "full.onnx", Path(tmp) / "cut.onnx"
         onnx.save(full, str(src))

@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from core.deep.errors import ModelFileError
 
-SPEC_FORMAT_VERSION = 1
+SPEC_FORMAT_VERSION: Literal[1] = 1
 IDENTIFIER = r"^[A-Za-z][A-Za-z0-9_\-]*$"
 
 
@@ -85,7 +85,9 @@ class BackboneSpec(BaseModel):
         for o in self.outputs:
             if o.name == name:
                 return o
-        raise KeyError(f"backbone {self.name} has no output {name!r}; it has {[o.name for o in self.outputs]}")
+        raise KeyError(
+            f"backbone {self.name} has no output {name!r}; it has {[o.name for o in self.outputs]}"
+        )
 
     def grid(self, name: str, height: int, width: int) -> tuple[int, int]:
         """Cells of output ``name`` for an input patch of ``height x width`` pixels."""

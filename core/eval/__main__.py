@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from datetime import UTC
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 _REEXEC_MARK = "CORE_EVAL_THREADS_SET"
@@ -21,14 +22,24 @@ _HEAVY_MODULES = ("numpy", "cv2", "numba", "scipy", "onnxruntime")
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m core.eval", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sequences", required=True, help="OTB-layout folder: <seq>/img/*.jpg, <seq>/groundtruth_rect.txt")
-    parser.add_argument("--preset", action="append", default=[], help="one of our tracker presets (repeatable)")
+    parser.add_argument(
+        "--sequences", required=True, help="OTB-layout folder: <seq>/img/*.jpg, <seq>/groundtruth_rect.txt"
+    )
+    parser.add_argument(
+        "--preset", action="append", default=[], help="one of our tracker presets (repeatable)"
+    )
     parser.add_argument("--peer", action="append", default=[], help="cv-CSRT or cv-KCF (repeatable)")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--sequence", action="append", default=[], help="evaluate only these sequences (repeatable)")
-    parser.add_argument("--max-frames", type=int, default=None, help="truncate every sequence to its first N frames")
+    parser.add_argument(
+        "--sequence", action="append", default=[], help="evaluate only these sequences (repeatable)"
+    )
+    parser.add_argument(
+        "--max-frames", type=int, default=None, help="truncate every sequence to its first N frames"
+    )
     parser.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP/numba/OpenCV threads (default 1)")
-    parser.add_argument("--manifest", default=None, help="manifest.json (default: inside or next to --sequences)")
+    parser.add_argument(
+        "--manifest", default=None, help="manifest.json (default: inside or next to --sequences)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if not args.preset and not args.peer:
@@ -65,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     pin_threads(args.threads, argv)
 
-    from datetime import datetime, timezone
+    from datetime import datetime
     from pathlib import Path
 
     import cv2
@@ -119,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     attributes = {s.name: s.attributes for s in sequences}
 
-    started = datetime.now(timezone.utc)
+    started = datetime.now(UTC)
     load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     total = sum(len(s) for s in sequences) * len(specs)
     progress = None

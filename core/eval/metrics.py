@@ -125,7 +125,12 @@ class Scores:
         return float(self.success[OP_THRESHOLD_INDEX])
 
     def to_dict(self, with_curves: bool = True) -> dict:
-        out = {"dp": self.dp, "auc": self.auc, "op": self.op, "sequences": self.sequences}
+        out: dict[str, float | int | list[float]] = {
+            "dp": self.dp,
+            "auc": self.auc,
+            "op": self.op,
+            "sequences": self.sequences,
+        }
         if with_curves:
             out["precision_curve"] = [float(v) for v in self.precision]
             out["success_curve"] = [float(v) for v in self.success]

@@ -161,9 +161,7 @@ def load_sequence(
     already starts at frame s, as OTB's David does). ``max_frames`` then keeps the first N.
     """
     folder = Path(sequences_dir) / name
-    frame_paths = sorted(
-        p for p in (folder / "img").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES
-    )
+    frame_paths = sorted(p for p in (folder / "img").iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     groundtruth = read_groundtruth(folder / GROUNDTRUTH_FILE)
     entry = manifest_entry or {}
 

@@ -7,6 +7,7 @@ is missing or broken, and say clearly why a ``--preset`` cannot run.
 from __future__ import annotations
 
 from collections import Counter
+from typing import Any
 
 import numpy as np
 
@@ -17,7 +18,7 @@ class PresetUnavailableError(RuntimeError):
 
 def check_preset(preset: str) -> None:
     """Build one config for ``preset`` now, so a bad preset fails before any frame is decoded."""
-    Tracker, TrackerConfig = _import_core()
+    _, TrackerConfig = _import_core()
     try:
         TrackerConfig(preset=preset)
     except Exception as exc:  # pydantic's ValidationError or the config's own ValueError
@@ -41,7 +42,7 @@ class PresetTracker:
     def __init__(self, preset: str):
         self.name = preset
         self._classes = _import_core()
-        self._tracker = None
+        self._tracker: Any = None
         self.states: Counter[str] = Counter()
 
     def init(self, frame: np.ndarray, box) -> tuple[float, float, float, float]:
@@ -49,14 +50,16 @@ class PresetTracker:
         self._tracker = Tracker(TrackerConfig(preset=self.name))
         self.states = Counter()
         result = self._tracker.init(frame, tuple(float(v) for v in box))
-        return tuple(float(v) for v in result.box)
+        x, y, w, h = (float(v) for v in result.box)
+        return x, y, w, h
 
     def update(self, frame: np.ndarray) -> tuple[float, float, float, float]:
         result = self._tracker.update(frame)
         state = getattr(result, "state", None)
         if state is not None:
             self.states[str(getattr(state, "value", state))] += 1
-        return tuple(float(v) for v in result.box)
+        x, y, w, h = (float(v) for v in result.box)
+        return x, y, w, h
 
     def stats(self) -> dict:
         return {"states": dict(self.states)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,11 @@ PEER_FACTORIES: dict[str, Callable[[], object]] = {
 }
 
 
+def _float_box(box) -> tuple[float, float, float, float]:
+    x, y, w, h = (float(v) for v in box)
+    return x, y, w, h
+
+
 def integer_box(box) -> tuple[int, int, int, int]:
     """Round a float x, y, w, h to OpenCV's integer rectangle (half up, at least 1 px wide)."""
     x, y, w, h = (float(v) for v in box)
@@ -58,14 +64,14 @@ class OpenCVPeer:
             raise ValueError(f"unknown peer {name!r}; known: {', '.join(PEER_FACTORIES)}")
         self.name = name
         self._factory = PEER_FACTORIES[name]
-        self._tracker = None
-        self._last_box: tuple[float, float, float, float] | None = None
+        self._tracker: Any = None
+        self._last_box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self.failures = 0
 
     def init(self, frame: np.ndarray, box) -> tuple[float, float, float, float]:
         self._tracker = self._factory()
         self._tracker.init(frame, integer_box(box))
-        self._last_box = tuple(float(v) for v in box)
+        self._last_box = _float_box(box)
         self.failures = 0
         return self._last_box
 
@@ -77,7 +83,7 @@ class OpenCVPeer:
         except cv2.error:
             ok, rect = False, None
         if ok and rect is not None and rect[2] > 0 and rect[3] > 0:
-            self._last_box = tuple(float(v) for v in rect)
+            self._last_box = _float_box(rect)
         else:
             self.failures += 1
         return self._last_box

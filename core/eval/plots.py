@@ -31,7 +31,11 @@ def plot_group(summaries: list[TrackerSummary], group: str, kind: str, path: str
     figure, axes = plt.subplots(figsize=(6.4, 4.8), dpi=100)
     for index, summary in enumerate(members):
         scores = summary.groups[group]
-        x, y = (PRECISION_THRESHOLDS, scores.precision) if kind == "precision" else (SUCCESS_THRESHOLDS, scores.success)
+        x, y = (
+            (PRECISION_THRESHOLDS, scores.precision)
+            if kind == "precision"
+            else (SUCCESS_THRESHOLDS, scores.success)
+        )
         style = _LINE_STYLES[(index // 10) % len(_LINE_STYLES)]
         axes.plot(x, y, style, linewidth=2, label=f"{summary.name} [{score(summary):.3f}]")
 

@@ -6,8 +6,7 @@ import json
 import os
 import platform
 import subprocess
-import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
@@ -16,7 +15,15 @@ from .runner import ALL_SEQUENCES, SequenceRun, TrackerSummary
 REPORT_VERSION = 1
 CSRT = "cv-CSRT"
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
-_PACKAGES = ("numpy", "scipy", "numba", "opencv-contrib-python-headless", "onnxruntime", "matplotlib", "astabscf-tracking")
+_PACKAGES = (
+    "numpy",
+    "scipy",
+    "numba",
+    "opencv-contrib-python-headless",
+    "onnxruntime",
+    "matplotlib",
+    "astabscf-tracking",
+)
 
 
 def cpu_model() -> str:
@@ -33,11 +40,18 @@ def _git_commit() -> str | None:
     repo = Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(
-            ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
+            ["git", "-C", str(repo), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
         ).stdout.strip()
         dirty = subprocess.run(
             ["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=5, check=True,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
@@ -45,7 +59,7 @@ def _git_commit() -> str | None:
 
 
 def machine_info(threads: int) -> dict:
-    versions = {"python": platform.python_version()}
+    versions: dict[str, str | None] = {"python": platform.python_version()}
     for package in _PACKAGES:
         try:
             versions[package] = metadata.version(package)
@@ -100,7 +114,7 @@ def build_report(
     return {
         "report_version": REPORT_VERSION,
         "started_utc": started.isoformat(),
-        "finished_utc": datetime.now(timezone.utc).isoformat(),
+        "finished_utc": datetime.now(UTC).isoformat(),
         "command": command,
         "sequences_dir": sequences_dir,
         "manifest": manifest,
@@ -207,14 +221,14 @@ def sequence_table(summaries: list[TrackerSummary], runs: dict[str, list[Sequenc
         cells = []
         for s in summaries:
             run = by_key.get((s.name, name))
-            cells.append(
-                f"{_pct(run.scores.auc)} / {_pct(run.scores.dp)} / {run.fps:.0f}" if run else "—"
-            )
+            cells.append(f"{_pct(run.scores.auc)} / {_pct(run.scores.dp)} / {run.fps:.0f}" if run else "—")
         lines.append(f"| {name} ({frames}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def summary_markdown(summaries: list[TrackerSummary], runs: dict[str, list[SequenceRun]], report: dict) -> str:
+def summary_markdown(
+    summaries: list[TrackerSummary], runs: dict[str, list[SequenceRun]], report: dict
+) -> str:
     machine = report["machine"]
     parts = [
         "# OTB one-pass evaluation",

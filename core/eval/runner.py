@@ -94,7 +94,9 @@ def track_sequence(tracker, frames: list[np.ndarray], init_box, on_frame: Callab
     return boxes, seconds, cpu_seconds
 
 
-def run_on_sequence(spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray], on_frame=None) -> SequenceRun:
+def run_on_sequence(
+    spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray], on_frame=None
+) -> SequenceRun:
     tracker = spec.build()
     boxes0, seconds, cpu_seconds = track_sequence(tracker, frames, sequence.init_box, on_frame)
     boxes = to_one_based(boxes0)
@@ -146,7 +148,9 @@ def run_all(
                 run = run_on_sequence(spec, sequence, frames, on_frame)
             except Exception as exc:
                 # A crash is a tracker bug, not a tracking failure: stop, saying where it was.
-                raise RuntimeError(f"{spec.name} crashed on {sequence.name}: {type(exc).__name__}: {exc}") from exc
+                raise RuntimeError(
+                    f"{spec.name} crashed on {sequence.name}: {type(exc).__name__}: {exc}"
+                ) from exc
             runs[spec.name].append(run)
         del frames
     return runs
@@ -176,7 +180,10 @@ def summarise(runs: list[SequenceRun], attributes: dict[str, list[str]]) -> Trac
         members_of[attribute] = [r for r in runs if attribute in attributes.get(r.sequence, [])]
     groups = {g: average_scores([r.scores for r in members]) for g, members in members_of.items()}
     group_fps = {
-        g: (float(statistics.median(r.fps for r in members)), float(statistics.median(r.cpu_fps for r in members)))
+        g: (
+            float(statistics.median(r.fps for r in members)),
+            float(statistics.median(r.cpu_fps for r in members)),
+        )
         for g, members in members_of.items()
     }
     frames = sum(r.frames for r in runs)

@@ -6,6 +6,7 @@ per pixel), 'cn' needs a colour patch, 'gray' and 'ic' use its grey version.
 `extract_hc_windowed(patch, cell, kinds, window, out)` writes the same values channel-first and
 multiplied by a window, i.e. extract_hc(...).transpose(2, 0, 1) * window, straight into `out`.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -18,9 +19,21 @@ from .patch import sample_patch, sample_patches
 
 HC_CHANNELS = {"hog": 31, "cn": 10, "gray": 1, "ic": 5}
 
-__all__ = ["HC_CHANNELS", "colornames", "extract_hc", "extract_hc_windowed", "fhog", "gray_cells",
-           "hc_channel_count", "intensity_channels", "is_grey_frame", "sample_patch", "sample_patches",
-           "to_gray", "warmup"]
+__all__ = [
+    "HC_CHANNELS",
+    "colornames",
+    "extract_hc",
+    "extract_hc_windowed",
+    "fhog",
+    "gray_cells",
+    "hc_channel_count",
+    "intensity_channels",
+    "is_grey_frame",
+    "sample_patch",
+    "sample_patches",
+    "to_gray",
+    "warmup",
+]
 
 
 def hc_channel_count(kinds: Iterable[str]) -> int:
@@ -59,8 +72,9 @@ def extract_hc(patch: np.ndarray, cell: int, kinds: tuple[str, ...]) -> np.ndarr
     return np.concatenate(parts, axis=2)
 
 
-def extract_hc_windowed(patch: np.ndarray, cell: int, kinds: tuple[str, ...], window: np.ndarray,
-                        out: np.ndarray) -> np.ndarray:
+def extract_hc_windowed(
+    patch: np.ndarray, cell: int, kinds: tuple[str, ...], window: np.ndarray, out: np.ndarray
+) -> np.ndarray:
     """extract_hc(patch, cell, kinds).transpose(2, 0, 1) * window, byte for byte, written into
     `out`: C-contiguous float32 (hc_channel_count(kinds), H//cell, W//cell); `window` is float32
     (H//cell, W//cell). What a correlation filter wants per scale (channel-first, windowed),
@@ -81,7 +95,7 @@ def extract_hc_windowed(patch: np.ndarray, cell: int, kinds: tuple[str, ...], wi
     window = np.ascontiguousarray(window)
     k0 = 0
     for kind in kinds:
-        planes = out[k0:k0 + HC_CHANNELS[kind]]  # a C-contiguous block of whole planes
+        planes = out[k0 : k0 + HC_CHANNELS[kind]]  # a C-contiguous block of whole planes
         if kind == "hog":
             fhog_windowed(patch, cell, window, planes)
         elif kind == "cn":

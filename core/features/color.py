@@ -9,6 +9,7 @@
 "Averaged over cells" means the mean over each cell x cell block of the floor(H/cell) x
 floor(W/cell) grid, which is what the MATLAB integral-image averaging computes on that grid.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -22,8 +23,12 @@ from .hog import NO_WINDOW, check_planes
 _DATA = Path(__file__).resolve().parent / "data"
 CN_TABLE = np.load(_DATA / "colornames_cnnorm_32768x10.npy", allow_pickle=False)
 IC_TABLE = np.load(_DATA / "intensity_channels_256x5.npy", allow_pickle=False)
-if CN_TABLE.shape != (32768, 10) or IC_TABLE.shape != (256, 5) or CN_TABLE.dtype != np.float32 \
-        or IC_TABLE.dtype != np.float32:
+if (
+    CN_TABLE.shape != (32768, 10)
+    or IC_TABLE.shape != (256, 5)
+    or CN_TABLE.dtype != np.float32
+    or IC_TABLE.dtype != np.float32
+):
     raise RuntimeError(f"lookup tables in {_DATA} are damaged: {CN_TABLE.shape}, {IC_TABLE.shape}")
 
 # Pixels compared by is_grey_frame: about this many along each axis.

@@ -26,6 +26,7 @@ Deliberate differences from the MEX code: exact sqrt / orientation comparisons i
 SSE reciprocal-sqrt and acos lookup table (those move values by ~1e-4 relative); exactly zero
 gradients contribute exactly zero (the MEX code adds 1e-10).
 """
+
 from __future__ import annotations
 
 import math
@@ -61,8 +62,8 @@ def _row_differences(row, up, dn, ry, C, dx, dy):
     n = row.size
     inner = n - 2 * C
     left = row[:inner]
-    right = row[2 * C:]
-    mid = dx[C:n - C]
+    right = row[2 * C :]
+    mid = dx[C : n - C]
     for j in range(inner):
         mid[j] = (np.float32(right[j]) - np.float32(left[j])) * np.float32(0.5)
     if n > C:
@@ -125,8 +126,12 @@ def _magnitudes_and_bins(gx, gy, mag, bins):
         xp = -ax if lower else ax
         yp = -ay if lower else ay
         a = abs(xp)
-        q = (np.int32(yp >= a * t10) + np.int32(yp >= a * t30) + np.int32(yp >= a * t50)
-             + np.int32(yp >= a * t70))  # 0..4: bin of the angle folded into [0, 90]
+        q = (
+            np.int32(yp >= a * t10)
+            + np.int32(yp >= a * t30)
+            + np.int32(yp >= a * t50)
+            + np.int32(yp >= a * t70)
+        )  # 0..4: bin of the angle folded into [0, 90]
         half = np.int32(9) - q if xp <= 0.0 else q  # 0..9 over [0, 180]; 9 is 180 degrees
         b = half + np.int32(N_INSENSITIVE) if lower else half
         bins[x] = b - np.int32(N_SENSITIVE) if b >= N_SENSITIVE else b
@@ -198,7 +203,7 @@ def _orientation_histograms(img, cell):
             top[k + next_cell] += m0 * w1x
             bottom[k] += m1 * w0x
             bottom[k + next_cell] += m1 * w1x
-    return hist.reshape(hb + 2, N_SENSITIVE, stride)[1:hb + 1, :, 1:wb + 1]
+    return hist.reshape(hb + 2, N_SENSITIVE, stride)[1 : hb + 1, :, 1 : wb + 1]
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -257,7 +262,7 @@ def _fhog_channels(hist, cell, out, window, channel_first):
             for x in range(wb):
                 v = a[x] + b[x]
                 e[x] += v * v
-    norms = _block_corner_norms(energy, 1e-4 / 4.0 / cell ** 4)
+    norms = _block_corner_norms(energy, 1e-4 / 4.0 / cell**4)
 
     clip = np.float32(CLIP)
     half = np.float32(0.5)
@@ -299,8 +304,9 @@ def _fhog_channels(hist, cell, out, window, channel_first):
             plane = planes[N_SENSITIVE + o]
             for x in range(wb):
                 v = a[x] + b[x]
-                plane[x] = half * (min(v * n0[x], clip) + min(v * n1[x], clip)
-                                   + min(v * n2[x], clip) + min(v * n3[x], clip))
+                plane[x] = half * (
+                    min(v * n0[x], clip) + min(v * n1[x], clip) + min(v * n2[x], clip) + min(v * n3[x], clip)
+                )
         for k in range(first_texture, FHOG_CHANNELS):
             plane = planes[k]
             for x in range(wb):
@@ -367,6 +373,8 @@ def fhog_windowed(image: np.ndarray, cell: int, window: np.ndarray, out: np.ndar
 def check_planes(out: np.ndarray, channels: int, hb: int, wb: int, window: np.ndarray) -> None:
     """Channel-first outputs must be exactly what the kernels write into."""
     if out.shape != (channels, hb, wb) or out.dtype != np.float32 or not out.flags.c_contiguous:
-        raise ValueError(f"out must be C-contiguous float32 {(channels, hb, wb)}, got {out.dtype} {out.shape}")
+        raise ValueError(
+            f"out must be C-contiguous float32 {(channels, hb, wb)}, got {out.dtype} {out.shape}"
+        )
     if window.shape != (hb, wb) or window.dtype != np.float32:
         raise ValueError(f"window must be float32 {(hb, wb)}, got {window.dtype} {window.shape}")

@@ -8,6 +8,7 @@ which gives OpenCV's INTER_AREA bytes faster and reads the replicated border str
 frame instead of building the window first (large targets' windows reach far past the frame);
 sample_patches samples several windows around one centre (the scales) from one shared read.
 """
+
 from __future__ import annotations
 
 import math
@@ -60,9 +61,17 @@ def _fused_shrink(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int, oh: int
     """Whether resize_area_windows handles this window: a non-integer INTER_AREA shrink of a
     uint8 window that overlaps the frame (integer factors and enlarging keep OpenCV's paths)."""
     H, W = frame.shape[:2]
-    return (oh * ow < wh * ww and oh <= wh and ow <= ww and frame.dtype == np.uint8
-            and not (is_integer_factor(wh, oh) and is_integer_factor(ww, ow))
-            and r0 < H and c0 < W and r0 + wh > 0 and c0 + ww > 0)
+    return (
+        oh * ow < wh * ww
+        and oh <= wh
+        and ow <= ww
+        and frame.dtype == np.uint8
+        and not (is_integer_factor(wh, oh) and is_integer_factor(ww, ow))
+        and r0 < H
+        and c0 < W
+        and r0 + wh > 0
+        and c0 + ww > 0
+    )
 
 
 def _sample_one(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int, oh: int, ow: int) -> np.ndarray:
@@ -77,16 +86,18 @@ def _sample_one(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int, oh: int, 
     return cv2.resize(window, (ow, oh), interpolation=cv2.INTER_LINEAR)
 
 
-def sample_patch(frame: np.ndarray, center_yx: tuple[float, float], window_hw: tuple[int, int],
-                 out_hw: tuple[int, int]) -> np.ndarray:
+def sample_patch(
+    frame: np.ndarray, center_yx: tuple[float, float], window_hw: tuple[int, int], out_hw: tuple[int, int]
+) -> np.ndarray:
     """The window of `window_hw` pixels centred at `center_yx` (0-based image coordinates), with
     replicated borders, resized to `out_hw`. Works for HxW and HxWx3 uint8; returns a new uint8
     array of shape `out_hw` (+ channels)."""
     return sample_patches(frame, center_yx, [window_hw], out_hw)[0]
 
 
-def sample_patches(frame: np.ndarray, center_yx: tuple[float, float], windows_hw,
-                   out_hw: tuple[int, int]) -> list[np.ndarray]:
+def sample_patches(
+    frame: np.ndarray, center_yx: tuple[float, float], windows_hw, out_hw: tuple[int, int]
+) -> list[np.ndarray]:
     """[sample_patch(frame, center_yx, w, out_hw) for w in windows_hw], the same bytes, faster
     for several windows around one centre (a tracker's scales): the frame region they overlap
     is read and transposed once for all of them."""
@@ -99,7 +110,8 @@ def sample_patches(frame: np.ndarray, center_yx: tuple[float, float], windows_hw
         else:
             patches[i] = _sample_one(frame, r0, c0, wh, ww, oh, ow)
     if fused:
-        outs = resize_area_windows(frame, [f[1] for f in fused], [f[2] for f in fused],
-                                   (int(out_hw[0]), int(out_hw[1])))
+        outs = resize_area_windows(
+            frame, [f[1] for f in fused], [f[2] for f in fused], (int(out_hw[0]), int(out_hw[1]))
+        )
         patches.update((f[0], out) for f, out in zip(fused, outs))
     return [patches[i] for i in range(len(patches))]

@@ -14,6 +14,7 @@ which for large targets reach far past the frame) straight from the frame: only 
 the frame they overlap is transposed, once for all the windows, and rows or columns past the
 edge are read as repeated indices, so no bordered copy of the window is ever built.
 """
+
 from __future__ import annotations
 
 import math
@@ -96,7 +97,7 @@ def _combine_rows_to_uint8(src_rows, rows, start, count, weight, out_rows):
     n = src_rows.shape[1]
     acc = np.empty((1, n), np.float32)
     for d in range(out_rows.shape[0]):
-        _combine_rows(src_rows, rows, start[d:d + 1], count[d:d + 1], weight[d:d + 1], acc)
+        _combine_rows(src_rows, rows, start[d : d + 1], count[d : d + 1], weight[d : d + 1], acc)
         row = acc[0]
         out = out_rows[d]
         for j in range(n):
@@ -142,7 +143,9 @@ def _overlap(frame_hw, origin_yx, window_hw) -> tuple[int, int, int, int]:
     return rs, re, cs, ce
 
 
-def resize_area_windows(frame: np.ndarray, origins_yx, windows_hw, out_hw: tuple[int, int]) -> list[np.ndarray]:
+def resize_area_windows(
+    frame: np.ndarray, origins_yx, windows_hw, out_hw: tuple[int, int]
+) -> list[np.ndarray]:
     """INTER_AREA shrink of each window (`windows_hw[i]` pixels starting at `origins_yx[i]`, with
     replicated borders: rows and columns outside the frame repeat the nearest border) to
     `out_hw`, i.e. cv2.resize(copyMakeBorder-ed window, INTER_AREA) byte for byte, without
@@ -161,8 +164,9 @@ def resize_area_windows(frame: np.ndarray, origins_yx, windows_hw, out_hw: tuple
     RS, RE = min(b[0] for b in boxes), max(b[1] for b in boxes)
     CS, CE = min(b[2] for b in boxes), max(b[3] for b in boxes)
     rh, cw = RE - RS, CE - CS
-    transposed = cv2.transpose(frame[RS:RE, CS:CE],
-                               dst=_scratch_array("transposed", (cw, rh, C) if C > 1 else (cw, rh), np.uint8))
+    transposed = cv2.transpose(
+        frame[RS:RE, CS:CE], dst=_scratch_array("transposed", (cw, rh, C) if C > 1 else (cw, rh), np.uint8)
+    )
     transposed = transposed.reshape(cw, rh * C)
     outs = []
     for (r0, c0), (wh, ww), (rs, re, cs, ce) in zip(origins_yx, windows_hw, boxes):
@@ -170,17 +174,21 @@ def resize_area_windows(frame: np.ndarray, origins_yx, windows_hw, out_hw: tuple
         ys, yn, yw = _taps(wh, oh)
         horiz_t = _scratch_array("horiz_t", (ow, rh * C), np.float32)
         _combine_rows(transposed, (c0, cs, ce, CS), xs, xn, xw, horiz_t)
-        horiz = cv2.transpose(horiz_t.reshape(ow, rh, C) if C > 1 else horiz_t,
-                              dst=_scratch_array("horiz", (rh, ow, C) if C > 1 else (rh, ow), np.float32))
+        horiz = cv2.transpose(
+            horiz_t.reshape(ow, rh, C) if C > 1 else horiz_t,
+            dst=_scratch_array("horiz", (rh, ow, C) if C > 1 else (rh, ow), np.float32),
+        )
         out = np.empty((oh, ow, C) if frame.ndim == 3 else (oh, ow), np.uint8)
-        _combine_rows_to_uint8(horiz.reshape(rh, ow * C), (r0, rs, re, RS),
-                               ys, yn, yw, out.reshape(oh, ow * C))
+        _combine_rows_to_uint8(
+            horiz.reshape(rh, ow * C), (r0, rs, re, RS), ys, yn, yw, out.reshape(oh, ow * C)
+        )
         outs.append(out)
     return outs
 
 
-def resize_area_window(frame: np.ndarray, origin_yx: tuple[int, int], window_hw: tuple[int, int],
-                       out_hw: tuple[int, int]) -> np.ndarray:
+def resize_area_window(
+    frame: np.ndarray, origin_yx: tuple[int, int], window_hw: tuple[int, int], out_hw: tuple[int, int]
+) -> np.ndarray:
     """resize_area_windows for one window."""
     return resize_area_windows(frame, [origin_yx], [window_hw], out_hw)[0]
 
@@ -190,7 +198,6 @@ def resize_area(image: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
     oh, ow = int(out_hw[0]), int(out_hw[1])
     H, W = image.shape[:2]
     shrinking = oh <= H and ow <= W and (oh, ow) != (H, W)
-    if (image.dtype != np.uint8 or not shrinking
-            or (is_integer_factor(H, oh) and is_integer_factor(W, ow))):
+    if image.dtype != np.uint8 or not shrinking or (is_integer_factor(H, oh) and is_integer_factor(W, ow)):
         return cv2.resize(image, (ow, oh), interpolation=cv2.INTER_AREA)
     return resize_area_window(image, (0, 0), (H, W), (oh, ow))

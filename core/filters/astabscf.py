@@ -4,6 +4,7 @@ The hand-crafted block and the deep block learn in exactly the same order; only 
 label, attention keep-rate and the key prefix of their arrays in the tracker state differ, so
 both call this one function.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,9 +15,20 @@ from core.filters.solver import energy
 from core.filters.spatial_weight import reference_bowl, update_weight
 
 
-def train_block(model: np.ndarray, label: np.ndarray, grid: Grid, cfg, arrays: dict, prefix: str, *,
-                first: bool, frame_no: int, mask: np.ndarray | None, target_cells,
-                attention_rate: float) -> tuple[np.ndarray, np.ndarray]:
+def train_block(
+    model: np.ndarray,
+    label: np.ndarray,
+    grid: Grid,
+    cfg,
+    arrays: dict,
+    prefix: str,
+    *,
+    first: bool,
+    frame_no: int,
+    mask: np.ndarray | None,
+    target_cells,
+    attention_rate: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Train the block's detectors on its feature model; returns (g, h).
 
     model: windowed feature-model spectrum (K, M, N//2+1); label: its Gaussian label spectrum;
@@ -48,8 +60,16 @@ def train_block(model: np.ndarray, label: np.ndarray, grid: Grid, cfg, arrays: d
         attention = None
         if cfg.attention:
             attention = ChannelAttention(
-                model, blended, grid, sxx, cfg.lambda_j, label_weight, attention_rate, cfg.eta_j,
-                None if first else arrays[prefix + "h_prev"], cfg.attention_every_iter,
+                model,
+                blended,
+                grid,
+                sxx,
+                cfg.lambda_j,
+                label_weight,
+                attention_rate,
+                cfg.eta_j,
+                None if first else arrays[prefix + "h_prev"],
+                cfg.attention_every_iter,
             )
         return train_filter(model, blended, grid, schedule, ridge, label_weight, attention, sxx)
 
@@ -60,7 +80,9 @@ def train_block(model: np.ndarray, label: np.ndarray, grid: Grid, cfg, arrays: d
             # ASRCF schedule: h with w = w_init, then w, then h again
             w = np.full((grid.crop_h, grid.crop_w), cfg.w_init, dtype=np.float32)
             g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
-            w = update_weight(h, arrays[prefix + "w_ref"], grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode)
+            w = update_weight(
+                h, arrays[prefix + "w_ref"], grid, cfg.lambda_w, cfg.lambda_ref, cfg.w_init, cfg.w_mode
+            )
             g, h = h_run(lam + np.float32(cfg.lambda_w) * w * w)
         else:
             # one alternation per frame: h with last frame's w (the bowl at frame 1), then w
@@ -72,7 +94,9 @@ def train_block(model: np.ndarray, label: np.ndarray, grid: Grid, cfg, arrays: d
         g, h = h_run(lam)
     if cfg.attention:
         arrays[prefix + "h_prev"] = h
-    if g_mask is not None:  # §3.7: the target filter joins the detector with weight kappa
+    if (
+        g_mask is not None and h_mask is not None
+    ):  # §3.7: the target filter joins the detector with weight kappa
         kappa = np.float32(cfg.kappa)
         g = (g + kappa * g_mask).astype(np.complex64)
         h = (h + kappa * h_mask).astype(np.float32)

@@ -132,8 +132,11 @@ def train_filter(
         if h_hat is None:
             g_hat = x * (label / (A + sxx))  # SOLVE with v = 0 (first iteration, from zero)
         else:
+            assert l_hat is not None  # set together with h_hat
             g_hat = solve(x, label, A, h_hat - l_hat / np.float32(mu), sxx)
-        spatial = crop_inverse(np.float32(mu) * g_hat + l_hat if l_hat is not None else np.float32(mu) * g_hat, grid)
+        spatial = crop_inverse(
+            np.float32(mu) * g_hat + l_hat if l_hat is not None else np.float32(mu) * g_hat, grid
+        )
         h_tilde = ((T / (ridge + np.float32(mu) * T)) * spatial).astype(np.float32)
         h_crop = h_tilde
         if attention is not None:
@@ -142,4 +145,5 @@ def train_filter(
         update = np.float32(mu) * (g_hat - h_hat)
         l_hat = update if l_hat is None else l_hat + update
         mu = min(schedule.mu_beta * mu, schedule.mu_max)
+    assert h_crop is not None, "an ADMM schedule has at least one iteration"
     return g_hat.astype(np.complex64), h_crop

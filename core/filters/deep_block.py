@@ -98,7 +98,9 @@ class DeepBlock:
         cfg, g = self.config, self.grid
         spectrum = (self.K, g.M, g.N // 2 + 1)
         crop = (self.K, g.crop_h, g.crop_w)
-        shapes = {PREFIX + "model": (np.dtype(np.complex64), spectrum)}
+        shapes: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+            PREFIX + "model": (np.dtype(np.complex64), spectrum)
+        }
         if cfg.detect_with == "g":
             shapes[PREFIX + "g_det"] = (np.dtype(np.complex64), spectrum)
         else:
@@ -136,13 +138,17 @@ class DeepBlock:
         r_hat = np.einsum("kmn,kmn->mn", filt.conj(), x_hat)
         return resize_dft2(r_hat, self.grid, self.hc_grid)
 
-    def training_sample(self, x_hat: np.ndarray, move_y_px: float, move_x_px: float, scale: float) -> np.ndarray:
+    def training_sample(
+        self, x_hat: np.ndarray, move_y_px: float, move_x_px: float, scale: float
+    ) -> np.ndarray:
         step = self.cell_px * scale
         return shift_spectrum(x_hat, move_y_px / step, move_x_px / step, self.grid)
 
     # ------------------------------------------------------------------ training
 
-    def learn(self, arrays: dict, sample: np.ndarray, first: bool, frame_no: int, mask: np.ndarray | None) -> None:
+    def learn(
+        self, arrays: dict, sample: np.ndarray, first: bool, frame_no: int, mask: np.ndarray | None
+    ) -> None:
         """One training step of the deep block (§3.9), same order as the HC block's."""
         cfg, grid = self.config, self.grid
         if first:
@@ -151,9 +157,19 @@ class DeepBlock:
             eta = np.float32(cfg.deep_learning_rate)
             model = ((1 - eta) * arrays[PREFIX + "model"] + eta * sample).astype(np.complex64)
         arrays[PREFIX + "model"] = model
-        g, h = train_block(model, self.label, grid, cfg, arrays, PREFIX, first=first, frame_no=frame_no,
-                           mask=mask, target_cells=self.target_cells,
-                           attention_rate=cfg.deep_attention_rate)
+        g, h = train_block(
+            model,
+            self.label,
+            grid,
+            cfg,
+            arrays,
+            PREFIX,
+            first=first,
+            frame_no=frame_no,
+            mask=mask,
+            target_cells=self.target_cells,
+            attention_rate=cfg.deep_attention_rate,
+        )
         self._store(arrays, g, h)
 
     def _store(self, arrays: dict, g: np.ndarray, h: np.ndarray) -> None:

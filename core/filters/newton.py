@@ -28,7 +28,9 @@ def signed_index(idx: np.ndarray, n: int) -> np.ndarray:
     return (idx + half) % n - half
 
 
-def refine_peaks(r_hat: np.ndarray, r: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def refine_peaks(
+    r_hat: np.ndarray, r: np.ndarray, iterations: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine the grid maximum of each response of a stack.
 
     r_hat: (S, M, N//2+1) half spectra, r: (S, M, N) the matching real responses.

@@ -32,7 +32,13 @@ def filter_energy(h_crop: np.ndarray, grid: Grid) -> np.ndarray:
 
 
 def update_weight(
-    h_crop: np.ndarray, w_ref: np.ndarray, grid: Grid, lambda_w: float, lambda_ref: float, w_init: float, mode: str
+    h_crop: np.ndarray,
+    w_ref: np.ndarray,
+    grid: Grid,
+    lambda_w: float,
+    lambda_ref: float,
+    w_init: float,
+    mode: str,
 ) -> np.ndarray:
     """Solve the w-subproblem min_w lambda_w/2 sum_k ||w h_k||^2 + lambda_ref/2 ||w - w_ref||^2.
 

@@ -13,6 +13,7 @@ client frame counter), `meta` (config, frame size, owner, created), `state` (tra
 The commit checks the version at the store, so a writer that lost its lease (paused past the
 lease, or crashed and came back) can never overwrite newer state.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -35,8 +36,9 @@ class SessionRecord:
 class SessionStore(Protocol):
     kind: str  # "memory" | "redis"
 
-    async def create(self, sid: str, *, meta: dict, state: bytes, last: dict, seq: int,
-                     ttl_ms: int, max_sessions: int) -> SessionRecord:
+    async def create(
+        self, sid: str, *, meta: dict, state: bytes, last: dict, seq: int, ttl_ms: int, max_sessions: int
+    ) -> SessionRecord:
         """Store a new session at ver 1; ServiceError too_many_sessions when full."""
 
     async def acquire(self, sid: str, lease_ms: int) -> str | None:
@@ -52,8 +54,19 @@ class SessionStore(Protocol):
     async def read(self, sid: str) -> SessionRecord:
         """The live record; ServiceError session_not_found / session_expired otherwise."""
 
-    async def commit(self, sid: str, *, token: str, ver: int, seq: int, state: bytes, last: dict,
-                     ttl_ms: int, meta: dict | None = None, dropped: int = 0) -> int:
+    async def commit(
+        self,
+        sid: str,
+        *,
+        token: str,
+        ver: int,
+        seq: int,
+        state: bytes,
+        last: dict,
+        ttl_ms: int,
+        meta: dict | None = None,
+        dropped: int = 0,
+    ) -> int:
         """Compare-and-set write: lease token still ours and ver unchanged -> ver + 1, sliding TTL
         refreshed, lease released. Otherwise ServiceError session_busy (nothing written)."""
 
@@ -71,10 +84,12 @@ class SessionStore(Protocol):
 
 def expired_error(sid: str, reason: str):
     from service.errors import ServiceError
+
     what = "was deleted" if reason == "deleted" else "expired (idle longer than its TTL)"
     return ServiceError("session_expired", f"session {sid} {what}", session_id=sid, reason=reason)
 
 
 def not_found_error(sid: str):
     from service.errors import ServiceError
+
     return ServiceError("session_not_found", f"no session {sid}", session_id=sid)

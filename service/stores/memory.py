@@ -4,6 +4,7 @@ Same protocol as the Redis store (lease token, CAS on ver, sliding TTL, tombston
 runs without awaiting in between, so on one event loop each is atomic. Expiry is checked lazily on
 access, against the wall clock, like Redis' own key expiry.
 """
+
 from __future__ import annotations
 
 import copy
@@ -59,12 +60,23 @@ class MemoryStore:
 
     async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
         if await self.count() >= max_sessions:
-            raise ServiceError("too_many_sessions", f"{max_sessions} sessions are open",
-                               retry_after_s=max(1.0, ttl_ms / 1000))
+            raise ServiceError(
+                "too_many_sessions",
+                f"{max_sessions} sessions are open",
+                retry_after_s=max(1.0, ttl_ms / 1000),
+            )
         now = _now_ms()
-        rec = SessionRecord(session_id=sid, ver=1, seq=seq, meta=copy.deepcopy(meta),
-                            state=bytes(state), last=copy.deepcopy(last), processed=1, dropped=0,
-                            expires_at_ms=now + ttl_ms)
+        rec = SessionRecord(
+            session_id=sid,
+            ver=1,
+            seq=seq,
+            meta=copy.deepcopy(meta),
+            state=bytes(state),
+            last=copy.deepcopy(last),
+            processed=1,
+            dropped=0,
+            expires_at_ms=now + ttl_ms,
+        )
         self._records[sid] = rec
         self._known[sid] = ("created", now + ttl_ms + self._grace_ms)
         return self._copy(rec)
@@ -100,14 +112,12 @@ class MemoryStore:
         now = _now_ms()
         lease = self._leases.get(sid)
         if lease is None or lease.token != token or lease.until_ms <= now:
-            raise ServiceError("session_busy", "lease lost before commit; result discarded",
-                               session_id=sid)
+            raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         rec = self._live(sid)
         if rec is None:
             raise self._missing(sid)
         if rec.ver != ver:
-            raise ServiceError("session_busy", "session changed during this frame; discarded",
-                               session_id=sid)
+            raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
         rec.ver += 1
         rec.seq = seq
         rec.state = bytes(state)

@@ -19,6 +19,7 @@ the blob only when another replica has committed since (SERVICE.md §3.3, "local
 version"). Connection errors become 503 state_store_unavailable; the client retries with backoff,
 has timeouts and health checks, so it reconnects by itself after a Redis restart.
 """
+
 from __future__ import annotations
 
 import json
@@ -123,9 +124,17 @@ def _now_ms() -> int:
 class RedisStore:
     kind = "redis"
 
-    def __init__(self, url: str, *, prefix: str = "trk", socket_timeout_s: float = 2.0,
-                 connect_timeout_s: float = 1.0, health_check_interval_s: float = 5.0,
-                 tombstone_grace_ms: int = TOMBSTONE_GRACE_MS, state_cache_entries: int = 256):
+    def __init__(
+        self,
+        url: str,
+        *,
+        prefix: str = "trk",
+        socket_timeout_s: float = 2.0,
+        connect_timeout_s: float = 1.0,
+        health_check_interval_s: float = 5.0,
+        tombstone_grace_ms: int = TOMBSTONE_GRACE_MS,
+        state_cache_entries: int = 256,
+    ):
         self.prefix = prefix
         self._grace_ms = tombstone_grace_ms
         # sid -> (ver, state) this replica wrote or read last. `ver` names one immutable state,
@@ -172,14 +181,15 @@ class RedisStore:
         except NoScriptError:
             raise  # handled by the caller: load the script and retry
         except (RedisConnectionError, RedisTimeoutError, OSError) as exc:
-            raise ServiceError("state_store_unavailable", f"Redis unreachable: {exc}",
-                               retry_after_s=1) from None
+            raise ServiceError(
+                "state_store_unavailable", f"Redis unreachable: {exc}", retry_after_s=1
+            ) from None
         except RedisError as exc:
-            raise ServiceError("state_store_unavailable", f"Redis error: {exc}",
-                               retry_after_s=1) from None
+            raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
 
-    async def _set_then_script(self, blob_key: str, state: bytes, ttl_ms: int, script,
-                               keys: list, args: list):
+    async def _set_then_script(
+        self, blob_key: str, state: bytes, ttl_ms: int, script, keys: list, args: list
+    ):
         """SET the blob and run `script` in one round trip. EVALSHA directly: redis-py's
         pipelined scripts check SCRIPT EXISTS first, which costs a second round trip."""
         for attempt in (1, 2):
@@ -221,15 +231,41 @@ class RedisStore:
         blob_key = self._blob_prefix(sid) + blob_id
         now = _now_ms()
         ok = await self._set_then_script(
-            blob_key, bytes(state), ttl_ms, self._create, [s, known, self._index, blob_key],
-            [sid, now, ttl_ms, self._grace_ms, max_sessions, seq, json.dumps(meta),
-             json.dumps(last), blob_id])
+            blob_key,
+            bytes(state),
+            ttl_ms,
+            self._create,
+            [s, known, self._index, blob_key],
+            [
+                sid,
+                now,
+                ttl_ms,
+                self._grace_ms,
+                max_sessions,
+                seq,
+                json.dumps(meta),
+                json.dumps(last),
+                blob_id,
+            ],
+        )
         if not ok:
-            raise ServiceError("too_many_sessions", f"{max_sessions} sessions are open",
-                               retry_after_s=max(1.0, ttl_ms / 1000))
+            raise ServiceError(
+                "too_many_sessions",
+                f"{max_sessions} sessions are open",
+                retry_after_s=max(1.0, ttl_ms / 1000),
+            )
         self._remember(sid, 1, bytes(state))
-        return SessionRecord(session_id=sid, ver=1, seq=seq, meta=meta, state=bytes(state),
-                             last=last, processed=1, dropped=0, expires_at_ms=now + ttl_ms)
+        return SessionRecord(
+            session_id=sid,
+            ver=1,
+            seq=seq,
+            meta=meta,
+            state=bytes(state),
+            last=last,
+            processed=1,
+            dropped=0,
+            expires_at_ms=now + ttl_ms,
+        )
 
     async def acquire(self, sid, lease_ms):
         _s, lock, _known = self._keys(sid)
@@ -244,17 +280,21 @@ class RedisStore:
     async def read(self, sid):
         s, _lock, known = self._keys(sid)
         cached = self._cache.get(sid)
-        reply = await self._call(self._read(
-            keys=[s, known], args=[str(cached[0]) if cached else "", self._blob_prefix(sid)]))
+        reply = await self._call(
+            self._read(keys=[s, known], args=[str(cached[0]) if cached else "", self._blob_prefix(sid)])
+        )
         return self._record(sid, reply, cached)
 
     async def acquire_read(self, sid, lease_ms):
         s, lock, known = self._keys(sid)
         cached = self._cache.get(sid)
         token = secrets.token_hex(16)
-        reply = await self._call(self._acquire_read(
-            keys=[s, known, lock],
-            args=[token, lease_ms, str(cached[0]) if cached else "", self._blob_prefix(sid)]))
+        reply = await self._call(
+            self._acquire_read(
+                keys=[s, known, lock],
+                args=[token, lease_ms, str(cached[0]) if cached else "", self._blob_prefix(sid)],
+            )
+        )
         if reply[0] == 0:
             return None
         return token, self._record(sid, reply, cached)
@@ -279,39 +319,61 @@ class RedisStore:
         else:
             self._remember(sid, ver, state)
         return SessionRecord(
-            session_id=sid, ver=ver, seq=int(seq), meta=json.loads(meta), state=state,
-            last=json.loads(last) if last else None, processed=int(processed or 0),
-            dropped=int(dropped or 0), expires_at_ms=_now_ms() + max(int(pttl), 0))
+            session_id=sid,
+            ver=ver,
+            seq=int(seq),
+            meta=json.loads(meta),
+            state=state,
+            last=json.loads(last) if last else None,
+            processed=int(processed or 0),
+            dropped=int(dropped or 0),
+            expires_at_ms=_now_ms() + max(int(pttl), 0),
+        )
 
     async def commit(self, sid, *, token, ver, seq, state, last, ttl_ms, meta=None, dropped=0):
         s, lock, known = self._keys(sid)
         blob_id = token  # unique per writer, so racing writers never share a blob key
         blob_key = self._blob_prefix(sid) + blob_id
         result = await self._set_then_script(
-            blob_key, bytes(state), ttl_ms, self._commit,
+            blob_key,
+            bytes(state),
+            ttl_ms,
+            self._commit,
             [s, lock, known, self._index, blob_key],
-            [token, ver, seq, json.dumps(last), json.dumps(meta) if meta is not None else "",
-             int(dropped), ttl_ms, self._grace_ms, sid, _now_ms(), blob_id,
-             self._blob_prefix(sid)])
+            [
+                token,
+                ver,
+                seq,
+                json.dumps(last),
+                json.dumps(meta) if meta is not None else "",
+                int(dropped),
+                ttl_ms,
+                self._grace_ms,
+                sid,
+                _now_ms(),
+                blob_id,
+                self._blob_prefix(sid),
+            ],
+        )
         if result < 0:
             await self._call(self.redis.delete(blob_key))  # the losing writer's blob
         if result == -1:
-            raise ServiceError("session_busy", "lease lost before commit; result discarded",
-                               session_id=sid)
+            raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         if result == -2:
             raise await self._missing(sid)
         if result == -3:
-            raise ServiceError("session_busy", "session changed during this frame; discarded",
-                               session_id=sid)
+            raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
         self._remember(sid, int(result), bytes(state))
         return int(result)
 
     async def delete(self, sid):
         s, lock, known = self._keys(sid)
         self._cache.pop(sid, None)
-        removed = await self._call(self._delete(keys=[s, lock, known, self._index],
-                                                args=[sid, self._grace_ms,
-                                                      self._blob_prefix(sid)]))
+        removed = await self._call(
+            self._delete(
+                keys=[s, lock, known, self._index], args=[sid, self._grace_ms, self._blob_prefix(sid)]
+            )
+        )
         if not removed:
             raise await self._missing(sid)
 
