@@ -9,15 +9,20 @@ from core.errors import (
     StateFormatError,
     TrackerError,
 )
-from core.tracker import Tracker, TrackResult
+from core.interface import SingleObjectTracker
+from core.result import Box, TrackResult, TrackState
+from core.tracker import Tracker
 
 __all__ = [
+    "Box",
     "FrameSizeMismatchError",
     "InvalidBoxError",
     "InvalidFrameError",
     "NotInitializedError",
+    "SingleObjectTracker",
     "StateFormatError",
     "TrackResult",
+    "TrackState",
     "Tracker",
     "TrackerConfig",
     "TrackerError",

@@ -1,79 +1,51 @@
-"""The ASTABSCF tracker: BACF baseline (ALGORITHM.md §1) plus the switchable additions of §2-§3.
+"""The ASTABSCF tracker: BACF (ALGORITHM.md §1) plus the switchable additions of §2-§3.
 
-Persistent state is exactly what ``state_bytes()`` writes (a handful of scalars and the arrays
-named in ``_ARRAYS``); everything else (window, label, grid) is derived from those scalars by the
-same code path in ``init`` and ``from_state``, so a restored tracker continues bit-for-bit.
+`Tracker` orchestrates feature blocks (`core.blocks`): the hand-crafted block on the BACF grid,
+and, when the config names a `deep_backbone`, a deep block with its own grid (design A of §4.3).
+Per frame it samples the HC block at every scale and the deep block once at the centre scale,
+fuses the deep response into the HC response of every scale before Newton (§3.7), moves the
+target, runs the state machine and, on confident frames, trains every block on its detection
+sample Fourier-shifted onto the new position.
+
+Persistent state is exactly what `state_bytes()` writes: the scalars (`core.scalars`) and the
+blocks' arrays. Everything else (grids, windows, labels) is derived from the scalars and the
+config by the same code in `init` and `from_state`, so a restored tracker continues bit-for-bit.
 
 Confidence (documented mapping): the peak-to-sidelobe ratio of the final response,
-``psr = (peak - mean(sidelobe)) / std(sidelobe)`` where the sidelobe excludes an 11 x 11-cell
+`psr = (peak - mean(sidelobe)) / std(sidelobe)` where the sidelobe excludes an 11 x 11-cell
 window around the peak, is mapped linearly to [0, 1]:
-``confidence = clip((psr - psr_floor) / (psr_full - psr_floor), 0, 1)``.
+`confidence = clip((psr - psr_floor) / (psr_full - psr_floor), 0, 1)`.
 
 State machine (hysteresis): from tracking, a frame with confidence < min_confidence makes the
 state 'uncertain'; from uncertain/lost, only confidence >= recover_confidence returns to
 'tracking'; more than max_uncertain_frames consecutive non-tracking frames make it 'lost'.
 
-Feature blocks: the hand-crafted (HC) features on the BACF grid, and, when the config names a
-``deep_backbone``, a deep block (ALGORITHM.md §4.3 design A, core/filters/deep_block.py) with its
-own grid, label, filters and state arrays (prefix ``deep_``). Its one CNN forward per frame runs at
-the centre scale; its response spectrum is resized onto the HC grid and fused into the HC response
-of every scale before Newton (§3.7), and its training sample is that detection sample
-Fourier-shifted to the new position.
-
-Learning policy: the model (feature model and filters) is updated only on frames whose confidence
-is >= min_confidence, so the tracker does not learn the occluder or the background while the
-target is lost; it keeps searching around the last confident position.
+Learning policy: the model (feature models and filters) is updated only on frames whose
+confidence is >= min_confidence, so the tracker does not learn the occluder or the background
+while the target is lost; it keeps searching around the last confident position.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
 
 from core import state as state_codec
+from core.blocks.deep import DeepBlock
+from core.blocks.handcrafted import HandCraftedBlock
+from core.boxes import check_box
 from core.config import TrackerConfig
-from core.errors import (
-    FrameSizeMismatchError,
-    InvalidBoxError,
-    InvalidFrameError,
-    NotInitializedError,
-    StateFormatError,
-)
-from core.features import extract_hc_windowed, hc_channel_count
+from core.errors import FrameSizeMismatchError, InvalidFrameError, NotInitializedError, StateFormatError
 from core.features.color import is_grey_frame
-from core.features.patch import sample_patches
-from core.filters.astabscf import train_block
-from core.filters.bacf import AdmmSchedule, Grid, crop_forward, irfft2, rfft2, train_filter
-from core.filters.deep_block import DeepBlock
+from core.filters.bacf import Grid, irfft2
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
+from core.result import Box, TrackResult, TrackState
+from core.scalars import TrackerScalars, initial_scalars
 
 PSR_EXCLUDE = 5  # sidelobe excludes +-5 cells around the peak (an 11 x 11 window)
-STATES = ("initialized", "reinitialized", "tracking", "uncertain", "lost")
-
-
-@dataclass(frozen=True)
-class TrackResult:
-    box: tuple[float, float, float, float]
-    confidence: float
-    psr: float
-    state: str
-    scale: float
-    model_updated: bool
-    age: int
-    frames_since_confident: int
-
-    def to_dict(self) -> dict:
-        out = asdict(self)
-        x, y, w, h = self.box
-        out["box"] = {"x": float(x), "y": float(y), "w": float(w), "h": float(h)}
-        return out
-
-
-# ----------------------------------------------------------------------------- input checks
 
 
 def _check_frame(frame) -> np.ndarray:
@@ -90,100 +62,51 @@ def _check_frame(frame) -> np.ndarray:
     return frame
 
 
-def _check_box(box, frame_hw) -> tuple[float, float, float, float]:
-    try:
-        values = [float(v) for v in box]
-    except (TypeError, ValueError):
-        raise InvalidBoxError(f"box must be four numbers (x, y, w, h), got {box!r}") from None
-    if len(values) != 4:
-        raise InvalidBoxError(f"box must be four numbers (x, y, w, h), got {len(values)}")
-    if not all(math.isfinite(v) for v in values):
-        raise InvalidBoxError(f"box has NaN or infinite values: {values}")
-    x, y, w, h = values
-    if w <= 0 or h <= 0:
-        raise InvalidBoxError(f"box must have positive width and height, got w={w}, h={h}")
-    if w < 1 or h < 1:
-        raise InvalidBoxError(f"box must be at least 1x1 pixel, got w={w}, h={h}")
-    H, W = frame_hw
-    if x >= W or y >= H or x + w <= 0 or y + h <= 0:
-        raise InvalidBoxError(f"box {values} lies outside the {W}x{H} frame")
-    return x, y, w, h
-
-
-# ----------------------------------------------------------------------------- the tracker
-
-_SCALARS = (
-    "frame_h",
-    "frame_w",
-    "grey",
-    "cell",
-    "window_px",
-    "M",
-    "N",
-    "crop_h",
-    "crop_w",
-    "base_h",
-    "base_w",
-    "scale_min",
-    "scale_max",
-    "pos_y",
-    "pos_x",
-    "scale",
-    "init_scale",
-    "age",
-    "frames_since_confident",
-    "non_tracking_run",
-    "state",
-)
-
-
 class Tracker:
+    """One target: `init(frame, box)`, then `update(frame)` per frame (`core.SingleObjectTracker`)."""
+
     def __init__(self, config: TrackerConfig | None = None):
         self.config = config if config is not None else TrackerConfig()
         # open the backbone now, so a missing model fails at construction (ModelFileError)
         self._extractor = _open_backbone(self.config)
+        self.hc: HandCraftedBlock | None = None
         self.deep: DeepBlock | None = None
-        self._initialized = False
-        self._s: dict = {}
-        self._a: dict[str, np.ndarray] = {}
+        self._scalars: TrackerScalars | None = None
+        self._arrays: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ public interface
 
     def init(self, frame, box) -> TrackResult:
-        return self._start(frame, box, "initialized")
+        return self._start(frame, box, TrackState.INITIALIZED)
 
     def reinit(self, frame, box) -> TrackResult:
-        return self._start(frame, box, "reinitialized")
+        return self._start(frame, box, TrackState.REINITIALIZED)
 
     def update(self, frame) -> TrackResult:
-        if not self._initialized:
-            raise NotInitializedError("update() called before init()")
+        s = self._require_scalars("update()")
         frame = _check_frame(frame)
-        s = self._s
-        if frame.shape[:2] != (s["frame_h"], s["frame_w"]):
+        if frame.shape[:2] != (s.frame_h, s.frame_w):
             raise FrameSizeMismatchError(
-                f"frame size changed from {s['frame_w']}x{s['frame_h']} to {frame.shape[1]}x{frame.shape[0]}"
+                f"frame size changed from {s.frame_w}x{s.frame_h} to {frame.shape[1]}x{frame.shape[0]}"
             )
-        return self._track(self._working_image(frame))
+        return self._track(s, self._working_image(frame))
 
     def state_bytes(self) -> bytes:
-        if not self._initialized:
-            raise NotInitializedError("state_bytes() called before init()")
-        header = {"config": self.config.model_dump(mode="json"), "scalars": dict(self._s)}
-        return state_codec.encode(header, self._a)
+        s = self._require_scalars("state_bytes()")
+        header = {"config": self.config.model_dump(mode="json"), "scalars": s.to_header()}
+        return state_codec.encode(header, self._arrays)
 
     @classmethod
     def from_state(cls, blob: bytes) -> Tracker:
         header, arrays = state_codec.decode(blob)
         try:
             config = TrackerConfig(**header["config"])
-            scalars = {name: header["scalars"][name] for name in _SCALARS}
-        except Exception as exc:  # missing keys or a config that no longer validates
+        except Exception as exc:  # a missing key, or a config that no longer validates
             raise StateFormatError(f"state header is incomplete or invalid: {exc}") from None
-        _check_scalars(scalars)
+        scalars = TrackerScalars.from_header(header.get("scalars"))
         tracker = cls(config)
-        tracker._s = scalars
-        tracker._derive()
+        tracker._scalars = scalars
+        tracker._derive_blocks(scalars)
         expected = tracker._array_shapes()
         if set(arrays) != set(expected):
             raise StateFormatError(f"state arrays {sorted(arrays)} do not match {sorted(expected)}")
@@ -193,77 +116,28 @@ class Tracker:
                 raise StateFormatError(
                     f"state array {name!r} is {arr.dtype}{arr.shape}, expected {dtype}{shape}"
                 )
-        tracker._a = {name: arr.copy() for name, arr in arrays.items()}
-        tracker._initialized = True
+        tracker._arrays = {name: arr.copy() for name, arr in arrays.items()}
         return tracker
 
-    # ------------------------------------------------------------------ geometry
+    # ------------------------------------------------------------------ set-up
 
-    def _start(self, frame, box, state: str) -> TrackResult:
+    def _require_scalars(self, what: str) -> TrackerScalars:
+        if self._scalars is None:
+            raise NotInitializedError(f"{what} called before init()")
+        return self._scalars
+
+    def _start(self, frame, box, state: TrackState) -> TrackResult:
         frame = _check_frame(frame)
-        x, y, w, h = _check_box(box, frame.shape[:2])
-        cfg = self.config
+        x, y, w, h = check_box(box, frame.shape[:2])
         grey = frame.ndim == 2 or bool(is_grey_frame(frame))
-        # §1.2: smaller cells for small targets, then cap the grid at filter_max_area cells
-        cell = cfg.cell_size
-        sa = cfg.search_area_scale
-        area_cells = (h / cell * sa) * (w / cell * sa)
-        if area_cells < cfg.cell_selection_thresh * cfg.filter_max_area:
-            cell = min(
-                cfg.cell_size,
-                max(
-                    1,
-                    math.ceil(math.sqrt(h * w * sa * sa / (cfg.cell_selection_thresh * cfg.filter_max_area))),
-                ),
-            )
-            area_cells = (h / cell * sa) * (w / cell * sa)
-        s0 = math.sqrt(area_cells / cfg.filter_max_area) if area_cells > cfg.filter_max_area else 1.0
-        base_h, base_w = h / s0, w / s0
-        M = max(int(round(math.sqrt(base_h * sa * base_w * sa) / cell)), 2)
-        if cfg.fast_fft_grid:
-            M = _nearest_fast_size(M)
-        window_px = M * cell
-        N = M
-        crop_h = min(max(int(base_h // cell), 1), M)
-        crop_w = min(max(int(base_w // cell), 1), N)
-        step = cfg.scale_step
-        if step > 1.0:
-            scale_min = step ** math.ceil(math.log(5.0 / window_px) / math.log(step))
-            scale_max = step ** math.floor(
-                math.log(min(frame.shape[0] / base_h, frame.shape[1] / base_w)) / math.log(step)
-            )
-        else:
-            scale_min = scale_max = 1.0
-        self._s = {
-            "frame_h": int(frame.shape[0]),
-            "frame_w": int(frame.shape[1]),
-            "grey": grey,
-            "cell": int(cell),
-            "window_px": int(window_px),
-            "M": int(M),
-            "N": int(N),
-            "crop_h": crop_h,
-            "crop_w": crop_w,
-            "base_h": float(base_h),
-            "base_w": float(base_w),
-            "scale_min": float(scale_min),
-            "scale_max": float(max(scale_max, scale_min)),
-            "pos_y": float(y + h / 2),
-            "pos_x": float(x + w / 2),
-            "scale": float(s0),
-            "init_scale": float(s0),
-            "age": 0,
-            "frames_since_confident": 0,
-            "non_tracking_run": 0,
-            "state": state,
-        }
-        self._a = {}
-        self._derive()
+        s = initial_scalars(frame.shape[:2], (x, y, w, h), self.config, grey, state)
+        self._scalars = s
+        self._arrays = {}
+        hc, deep = self._derive_blocks(s)
         image = self._working_image(frame)
-        sample = self._features(image, [self._s["scale"]])[0]
-        deep_sample = self._deep_features(image, first=True) if self.deep is not None else None
-        self._learn(image, sample, first=True, deep_sample=deep_sample)
-        self._initialized = True
+        sample = hc.features(image, (s.pos_y, s.pos_x), [s.scale])[0]
+        deep_sample = self._deep_features(s, deep, image, first=True) if deep is not None else None
+        self._learn(s, image, sample, deep_sample, first=True)
         return TrackResult(
             box=(x, y, w, h),
             confidence=1.0,
@@ -275,108 +149,66 @@ class Tracker:
             frames_since_confident=0,
         )
 
-    def _derive(self) -> None:
-        """Everything computable from the scalars and the config (never serialised)."""
-        s, cfg = self._s, self.config
-        self.grid = Grid(s["M"], s["N"], s["crop_h"], s["crop_w"])
-        kinds = list(cfg.features)
-        if s["grey"]:
-            kinds = ["ic" if k == "cn" else k for k in kinds]
-        else:
-            kinds = [k for k in kinds if k != "ic"]
-        self.kinds = tuple(dict.fromkeys(kinds))
-        self.K = hc_channel_count(self.kinds)
-        M, N = self.grid.M, self.grid.N
-        self.window = np.outer(np.hanning(M), np.hanning(N)).astype(np.float32)
-        target_cells = (math.floor(s["base_h"] / s["cell"]), math.floor(s["base_w"] / s["cell"]))
-        self.target_cells = target_cells
-        sigma = math.sqrt(max(target_cells[0], 1) * max(target_cells[1], 1)) * cfg.output_sigma_factor
-        rows = np.roll(np.arange(M) - (M - 1) // 2, -((M - 1) // 2))  # FFT order, peak at index 0
-        cols = np.roll(np.arange(N) - (N - 1) // 2, -((N - 1) // 2))
-        label = np.exp(-(rows[:, None] ** 2 + cols[None, :] ** 2) / (2 * sigma**2)).astype(np.float32)
-        self.label = rfft2(label).astype(np.complex64)
+    def _derive_blocks(self, s: TrackerScalars) -> tuple[HandCraftedBlock, DeepBlock | None]:
+        """The blocks, from the scalars and the config (never serialised)."""
+        cfg = self.config
+        grid = Grid(s.M, s.N, s.crop_h, s.crop_w)
+        base_hw = (s.base_h, s.base_w)
+        self.hc = HandCraftedBlock(
+            cfg, grid, cell=s.cell, window_px=s.window_px, base_hw=base_hw, grey=s.grey
+        )
         half = cfg.num_scales // 2
         self.scale_factors = cfg.scale_step ** np.arange(-half, half + 1, dtype=np.float64)
         if self._extractor is not None:
-            self.deep = DeepBlock(cfg, self._extractor, s["window_px"], (s["base_h"], s["base_w"]), self.grid)
+            self.deep = DeepBlock(cfg, self._extractor, s.window_px, base_hw, grid)
+        return self.hc, self.deep
 
-    def _array_shapes(self) -> dict[str, tuple[np.dtype, tuple]]:
-        cfg, g = self.config, self.grid
-        spectrum = (self.K, g.M, g.N // 2 + 1)
-        crop = (self.K, g.crop_h, g.crop_w)
-        shapes: dict[str, tuple[np.dtype, tuple[int, ...]]] = {"model": (np.dtype(np.complex64), spectrum)}
-        if cfg.detect_with == "g":
-            shapes["g_det"] = (np.dtype(np.complex64), spectrum)
-        else:
-            shapes["h_det"] = (np.dtype(np.float32), crop)
-        if cfg.scale_filter:
-            shapes["g_scale"] = (np.dtype(np.complex64), spectrum)
-        if cfg.attention:
-            shapes["h_prev"] = (np.dtype(np.float32), crop)
-        if cfg.adaptive_weight:
-            shapes["w_ref"] = (np.dtype(np.float32), (g.crop_h, g.crop_w))
+    def _array_shapes(self) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+        assert self.hc is not None
+        shapes = self.hc.array_shapes()
         if self.deep is not None:
             shapes.update(self.deep.array_shapes())
         return shapes
 
-    # ------------------------------------------------------------------ features
-
     def _working_image(self, frame: np.ndarray) -> np.ndarray:
-        if self._s["grey"] and frame.ndim == 3:
+        grey = self._require_scalars("tracking").grey
+        if grey and frame.ndim == 3:
             return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        if not self._s["grey"] and frame.ndim == 2:
+        if not grey and frame.ndim == 2:
             return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
         return frame
 
-    def _features(self, image: np.ndarray, scales) -> np.ndarray:
-        """Windowed feature spectra (S, K, M, N//2+1) complex64 of patches at the given scales."""
-        s = self._s
-        out_hw = (s["window_px"], s["window_px"])
-        center = (s["pos_y"], s["pos_x"])
-        windowed = np.empty((len(scales), self.K, self.grid.M, self.grid.N), dtype=np.float32)
-        sides = [int(round(s["window_px"] * scale)) for scale in scales]
-        # one shared read of the frame region for all scales; features land channel-first, windowed
-        patches = sample_patches(image, center, [(side, side) for side in sides], out_hw)
-        for i, patch in enumerate(patches):
-            extract_hc_windowed(patch, s["cell"], self.kinds, self.window, windowed[i])
-        return rfft2(windowed)  # (S, K, M, N//2+1)
-
-    def _deep_features(self, image: np.ndarray, first: bool = False) -> np.ndarray:
+    def _deep_features(self, s: TrackerScalars, deep: DeepBlock, image: np.ndarray, first: bool = False):
         """The deep block's spectrum at the current position and scale (one CNN forward)."""
-        s = self._s
-        side = int(round(s["window_px"] * s["scale"]))
-        assert self.deep is not None
-        return self.deep.features(image, (s["pos_y"], s["pos_x"]), side, self._a, first)
+        side = int(round(s.window_px * s.scale))
+        return deep.features(image, (s.pos_y, s.pos_x), side, self._arrays, first)
 
     # ------------------------------------------------------------------ detection
 
-    def _detection_filter(self, name_g: str, name_h: str) -> np.ndarray:
-        if name_g in self._a:
-            return self._a[name_g]
-        return crop_forward(self._a[name_h], self.grid)
-
     def _respond(self, filt: np.ndarray, x: np.ndarray, deep_r_hat: np.ndarray | None = None):
+        assert self.hc is not None
         r_hat = np.einsum("kmn,skmn->smn", filt.conj(), x)
         if deep_r_hat is not None:
             # §3.7: r = beta r_HC + (1 - beta) r_DEEP, the deep spectrum already on the HC grid
             weight = np.float32(self.config.deep_weight)
             r_hat = ((1 - weight) * r_hat + weight * deep_r_hat).astype(np.complex64)
-        return r_hat, irfft2(r_hat, self.grid)
+        return r_hat, irfft2(r_hat, self.hc.grid)
 
-    def _track(self, image: np.ndarray) -> TrackResult:
-        s, cfg = self._s, self.config
-        scales = s["scale"] * self.scale_factors
-        x = self._features(image, scales)
-        detector = self._detection_filter("g_det", "h_det")
+    def _track(self, s: TrackerScalars, image: np.ndarray) -> TrackResult:
+        cfg, hc, deep, arrays = self.config, self.hc, self.deep, self._arrays
+        assert hc is not None
+        scales = s.scale * self.scale_factors
+        detect_pos, detect_scale = (s.pos_y, s.pos_x), s.scale
+        x = hc.features(image, detect_pos, scales)
+        detector = hc.detection_filter(arrays)
         deep_x = deep_r_hat = None
-        if self.deep is not None:
+        if deep is not None:
             # one forward at the centre scale; its response joins every HC scale (they differ by
             # 1 %, and the scale choice stays with the HC responses)
-            deep_x = self._deep_features(image)
-            deep_r_hat = self.deep.response_on_hc_grid(self._a, deep_x)
-            detect_pos, detect_scale = (s["pos_y"], s["pos_x"]), s["scale"]
+            deep_x = self._deep_features(s, deep, image)
+            deep_r_hat = deep.response_on_hc_grid(arrays, deep_x)
         if cfg.scale_filter:
-            r_hat, r = self._respond(self._a["g_scale"], x)
+            r_hat, r = self._respond(arrays["g_scale"], x)
             _, _, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             centre = len(scales) // 2
@@ -394,165 +226,90 @@ class Tracker:
         confidence = float(np.clip((psr - cfg.psr_floor) / (cfg.psr_full - cfg.psr_floor), 0.0, 1.0))
 
         # BACF rounds the displacement to whole pixels
-        step_px = s["cell"] * translation_scale
+        step_px = hc.cell_px * translation_scale
         move_y, move_x = round(dy * step_px), round(dx * step_px)
-        s["pos_y"] = float(min(max(s["pos_y"] + move_y, 0.0), s["frame_h"] - 1.0))
-        s["pos_x"] = float(min(max(s["pos_x"] + move_x, 0.0), s["frame_w"] - 1.0))
-        s["scale"] = float(min(max(s["scale"] * self.scale_factors[best], s["scale_min"]), s["scale_max"]))
-        s["age"] += 1
+        s.pos_y = float(min(max(s.pos_y + move_y, 0.0), s.frame_h - 1.0))
+        s.pos_x = float(min(max(s.pos_x + move_x, 0.0), s.frame_w - 1.0))
+        s.scale = float(min(max(s.scale * self.scale_factors[best], s.scale_min), s.scale_max))
+        s.age += 1
 
-        state = self._next_state(confidence)
+        state = self._next_state(s, confidence)
         confident = confidence >= cfg.min_confidence
-        s["frames_since_confident"] = 0 if confident else s["frames_since_confident"] + 1
+        s.frames_since_confident = 0 if confident else s.frames_since_confident + 1
         # ASRCF's update_interval: learn on every k-th frame only (k = 1: every frame, as BACF)
-        updated = confident and cfg.learning_rate > 0 and s["age"] % cfg.update_interval == 0
+        updated = confident and cfg.learning_rate > 0 and s.age % cfg.update_interval == 0
         if updated:
-            if cfg.fourier_shift_training:
-                sample = _shift_spectrum(x[measured], move_y / step_px, move_x / step_px, self.grid)
-            else:
-                sample = self._features(image, [s["scale"]])[0]
             deep_sample = None
-            if self.deep is not None:
-                if cfg.fourier_shift_training:
+            if cfg.fourier_shift_training:
+                sample = hc.training_sample(x[measured], move_y, move_x, translation_scale)
+                if deep is not None:
                     assert deep_x is not None
-                    deep_sample = self.deep.training_sample(
-                        deep_x, s["pos_y"] - detect_pos[0], s["pos_x"] - detect_pos[1], detect_scale
+                    deep_sample = deep.training_sample(
+                        deep_x, s.pos_y - detect_pos[0], s.pos_x - detect_pos[1], detect_scale
                     )
-                else:
-                    deep_sample = self._deep_features(image)
-            self._learn(image, sample, first=False, deep_sample=deep_sample)
+            else:
+                sample = hc.features(image, (s.pos_y, s.pos_x), [s.scale])[0]
+                if deep is not None:
+                    deep_sample = self._deep_features(s, deep, image)
+            self._learn(s, image, sample, deep_sample, first=False)
         return TrackResult(
-            box=self._box(),
+            box=self._box(s),
             confidence=confidence,
             psr=float(psr),
             state=state,
-            scale=float(s["scale"] / s["init_scale"]),
+            scale=float(s.scale / s.init_scale),
             model_updated=updated,
-            age=s["age"],
-            frames_since_confident=s["frames_since_confident"],
+            age=s.age,
+            frames_since_confident=s.frames_since_confident,
         )
 
-    def _box(self) -> tuple[float, float, float, float]:
-        s = self._s
-        h, w = s["base_h"] * s["scale"], s["base_w"] * s["scale"]
-        return (s["pos_x"] - w / 2, s["pos_y"] - h / 2, w, h)
+    @staticmethod
+    def _box(s: TrackerScalars) -> Box:
+        h, w = s.base_h * s.scale, s.base_w * s.scale
+        return (s.pos_x - w / 2, s.pos_y - h / 2, w, h)
 
-    def _next_state(self, confidence: float) -> str:
-        s, cfg = self._s, self.config
-        previous = s["state"]
-        if previous in ("uncertain", "lost"):
+    def _next_state(self, s: TrackerScalars, confidence: float) -> TrackState:
+        cfg = self.config
+        if s.state in (TrackState.UNCERTAIN, TrackState.LOST):
             good = confidence >= cfg.recover_confidence
         else:
             good = confidence >= cfg.min_confidence
         if good:
-            s["non_tracking_run"] = 0
-            state = "tracking"
+            s.non_tracking_run = 0
+            state = TrackState.TRACKING
         else:
-            s["non_tracking_run"] += 1
-            state = "lost" if s["non_tracking_run"] > cfg.max_uncertain_frames else "uncertain"
-        s["state"] = state
+            s.non_tracking_run += 1
+            state = TrackState.LOST if s.non_tracking_run > cfg.max_uncertain_frames else TrackState.UNCERTAIN
+        s.state = state
         return state
 
     # ------------------------------------------------------------------ learning
 
-    def _learn(
-        self, image: np.ndarray, sample: np.ndarray, first: bool, deep_sample: np.ndarray | None = None
-    ) -> None:
-        self._learn_hc(image, sample, first)
+    def _learn(self, s: TrackerScalars, image, sample, deep_sample, *, first: bool) -> None:
+        """Train every block on its sample at the current position (frame_no counts this frame)."""
+        frame_no = s.age + 1
+        blocks: list[tuple[HandCraftedBlock | DeepBlock, np.ndarray]] = []
+        assert self.hc is not None
+        blocks.append((self.hc, sample))
         if self.deep is not None:
             assert deep_sample is not None
-            deep_mask = None
+            blocks.append((self.deep, deep_sample))
+        gray = None
+        for block, block_sample in blocks:
+            mask = None
             if self.config.background_suppression:
-                deep_mask = self._mask(image, self.deep.grid, self.deep.target_cells)
-            self.deep.learn(self._a, deep_sample, first, self._s["age"] + 1, deep_mask)
+                if gray is None:
+                    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+                mask = self._mask(s, gray, block)
+            block.learn(self._arrays, block_sample, first=first, frame_no=frame_no, mask=mask)
 
-    def _learn_hc(self, image: np.ndarray, sample: np.ndarray, first: bool) -> None:
-        cfg, s, grid = self.config, self._s, self.grid
-        if first:
-            model = sample
-        else:
-            eta = np.float32(cfg.learning_rate)
-            model = ((1 - eta) * self._a["model"] + eta * sample).astype(np.complex64)
-        self._a["model"] = model
-        mask = self._mask(image) if cfg.background_suppression else None
-        g, h = train_block(
-            model,
-            self.label,
-            grid,
-            cfg,
-            self._a,
-            "",
-            first=first,
-            frame_no=s["age"] + 1,
-            mask=mask,
-            target_cells=self.target_cells,
-            attention_rate=cfg.attention_rate,
-        )
-        self._store_detector(g, h)
-        if cfg.scale_filter:
-            if cfg.adaptive_weight or cfg.background_suppression or cfg.attention:
-                plain = AdmmSchedule(cfg.admm_iterations, cfg.mu_init, cfg.mu_beta, cfg.mu_max)
-                g, _ = train_filter(model, self.label, grid, plain, np.float32(cfg.admm_lambda))
-            self._a["g_scale"] = g  # plain BACF on the same features picks the scale
-
-    def _store_detector(self, g: np.ndarray, h: np.ndarray) -> None:
-        if self.config.detect_with == "g":
-            self._a["g_det"] = g
-        else:
-            self._a["h_det"] = h
-
-    def _mask(self, image: np.ndarray, grid: Grid | None = None, cells=None) -> np.ndarray:
-        """Saliency mask on a block's crop (default: the HC block, target size in HC cells)."""
-        s = self._s
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        target_px = (s["base_h"] * s["scale"], s["base_w"] * s["scale"])
-        if grid is None:
-            grid = self.grid
-            cells = (target_px[0] / (s["scale"] * s["cell"]), target_px[1] / (s["scale"] * s["cell"]))
+    def _mask(self, s: TrackerScalars, gray: np.ndarray, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
+        """The saliency mask (§3.1) on a block's crop, at the current position and scale."""
+        target_px = (s.base_h * s.scale, s.base_w * s.scale)
+        cells = block.mask_cells(target_px, s.scale)
         return saliency_mask(
-            gray, (s["pos_y"], s["pos_x"]), target_px, cells, grid, self.config.saliency_threshold
+            gray, (s.pos_y, s.pos_x), target_px, cells, block.grid, self.config.saliency_threshold
         )
-
-
-_INT_SCALARS = (
-    "frame_h",
-    "frame_w",
-    "cell",
-    "window_px",
-    "M",
-    "N",
-    "crop_h",
-    "crop_w",
-    "age",
-    "frames_since_confident",
-    "non_tracking_run",
-)
-_FLOAT_SCALARS = ("base_h", "base_w", "scale_min", "scale_max", "pos_y", "pos_x", "scale", "init_scale")
-
-
-def _check_scalars(s: dict) -> None:
-    """Reject state scalars of the wrong type or range before they size any array."""
-    for name in _INT_SCALARS:
-        if not isinstance(s[name], int) or isinstance(s[name], bool) or s[name] < 0:
-            raise StateFormatError(f"state scalar {name!r} must be a non-negative integer")
-    for name in _FLOAT_SCALARS:
-        value = s[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise StateFormatError(f"state scalar {name!r} must be a finite number")
-    if not isinstance(s["grey"], bool) or s["state"] not in STATES:
-        raise StateFormatError("state scalars 'grey'/'state' are invalid")
-    if not (
-        2 <= s["M"] <= 512
-        and 2 <= s["N"] <= 512
-        and 1 <= s["crop_h"] <= s["M"]
-        and 1 <= s["crop_w"] <= s["N"]
-        and s["cell"] >= 1
-        and s["window_px"] == s["M"] * s["cell"]
-        and min(s["frame_h"], s["frame_w"]) >= 1
-    ):
-        raise StateFormatError("state geometry is inconsistent")
-    if min(s["base_h"], s["base_w"], s["scale"], s["init_scale"], s["scale_min"], s["scale_max"]) <= 0:
-        raise StateFormatError("state sizes and scales must be positive")
 
 
 def _open_backbone(config: TrackerConfig):
@@ -573,26 +330,6 @@ def _open_backbone(config: TrackerConfig):
     return extractor
 
 
-def _nearest_fast_size(n: int) -> int:
-    """The grid size closest to n whose prime factors are all <= 7 (ties: the larger one).
-
-    pocketfft is several times slower on sizes with large prime factors (47x47: 2.4 ms for 42
-    channels against 0.36 ms at 48x48), so the grid moves by at most a cell or two.
-    """
-
-    def smooth(m: int) -> bool:
-        for p in (2, 3, 5, 7):
-            while m % p == 0:
-                m //= p
-        return m == 1
-
-    for distance in range(n):
-        for candidate in (n + distance, n - distance):
-            if candidate >= 2 and smooth(candidate):
-                return candidate
-    return n
-
-
 def _psr(response: np.ndarray) -> float:
     """Peak-to-sidelobe ratio of one (M, N) response, sidelobe = outside +-PSR_EXCLUDE cells."""
     M, N = response.shape
@@ -611,11 +348,3 @@ def _psr(response: np.ndarray) -> float:
     if not math.isfinite(std) or std <= 1e-12:
         return 0.0
     return float((response.flat[peak_index] - sidelobe.mean()) / std)
-
-
-def _shift_spectrum(x_hat: np.ndarray, dy_cells: float, dx_cells: float, grid: Grid) -> np.ndarray:
-    """Fourier-shift a (K, M, N//2+1) sample so that content at (dy, dx) moves to the centre (ASRCF)."""
-    ky = np.fft.fftfreq(grid.M) * grid.M
-    kx = np.arange(grid.N // 2 + 1)
-    phase = np.exp(2j * np.pi * (ky[:, None] * dy_cells / grid.M + kx[None, :] * dx_cells / grid.N))
-    return (x_hat * phase.astype(np.complex64)).astype(np.complex64)

@@ -1,11 +1,12 @@
-"""The deep block's helpers (core/filters/deep_block.py): spectral resize, Fourier shift, the
+"""The deep block's helpers (core/blocks/deep.py, core/filters/spectrum.py): spectral resize, Fourier shift, the
 per-block power normalisation and the fixed PCA basis. Pure numpy; no model files needed."""
 
 import numpy as np
 import pytest
 
+from core.blocks.deep import pca_basis, power_normalise
 from core.filters.bacf import Grid, irfft2, rfft2
-from core.filters.deep_block import pca_basis, power_normalise, resize_dft2, shift_spectrum
+from core.filters.spectrum import resize_dft2, shift_spectrum
 
 
 def test_resize_dft2_interpolates_through_the_coarse_samples():

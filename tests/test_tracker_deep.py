@@ -87,7 +87,7 @@ def test_deep_state_roundtrip_continues_bit_for_bit(clip, overrides):
     for frame in frames[6:20]:
         assert tracker.update(frame) == clone.update(frame)
     assert tracker.state_bytes() == clone.state_bytes()
-    assert any(name.startswith("deep_") for name in tracker._a)
+    assert any(name.startswith("deep_") for name in tracker._arrays)
 
 
 def test_full_deep_state_is_under_one_megabyte(clip):
