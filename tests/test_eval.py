@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -112,6 +113,24 @@ def test_invalid_groundtruth_rows_fail_success_and_pass_precision():
     assert scores.auc == pytest.approx(0.5 * 20 / 21)
 
 
+def test_nan_groundtruth_rows_count_like_invalid_rows():
+    # UAV123 marks an absent target with NaN,NaN,NaN,NaN: a failure in success, a success in
+    # precision, exactly as OTB's rows with a value <= 0, and without numpy warnings.
+    gt = np.array([[5, 5, 10, 10], [np.nan] * 4, [5, np.nan, 10, 10], [5, 5, 10, 10]], dtype=float)
+    far_away = np.array([[5, 5, 10, 10], [300, 300, 10, 10], [5, 5, 10, 10], [5, 5, 10, 10]], dtype=float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert list(metrics.valid_groundtruth(gt)) == [True, False, False, True]
+        assert list(overlaps(far_away, gt)) == [1.0, -1.0, -1.0, 1.0]
+        assert list(center_errors(far_away, gt)) == [0.0, -1.0, -1.0, 0.0]
+        scores = evaluate_boxes(far_away, gt)
+    as_invalid = evaluate_boxes(far_away, np.where(np.isnan(gt), 0.0, gt))
+    np.testing.assert_array_equal(scores.success, as_invalid.success)
+    np.testing.assert_array_equal(scores.precision, as_invalid.precision)
+    np.testing.assert_allclose(scores.precision, 1.0)
+    np.testing.assert_allclose(scores.success[:-1], 0.5)
+
+
 def test_non_finite_predictions_never_succeed():
     gt = np.array([[5, 5, 10, 10], [5, 5, 10, 10]], dtype=float)
     pred = np.array([[np.nan, 5, 10, 10], [5, 5, 0, 10]], dtype=float)
@@ -153,6 +172,30 @@ def test_groundtruth_reader_rejects_bad_rows(tmp_path):
     path.write_text("1,2,3,4\n1,2,3\n")
     with pytest.raises(ValueError, match=":2:"):
         otb.read_groundtruth(path)
+
+
+def test_groundtruth_reader_accepts_nan_in_any_case(tmp_path):
+    path = tmp_path / "groundtruth_rect.txt"
+    path.write_text("1,2,3,4\nNaN,NaN,NaN,NaN\nnan nan nan nan\nNAN\tnAn,NaN,nan\n5,6,7,8\n")
+    boxes = otb.read_groundtruth(path)
+    assert boxes.shape == (5, 4)
+    assert np.all(np.isnan(boxes[1:4]))
+    np.testing.assert_array_equal(boxes[[0, 4]], [[1, 2, 3, 4], [5, 6, 7, 8]])
+
+
+def test_sequence_with_nan_rows_loads_but_a_nan_first_row_is_refused(tmp_path):
+    rows = np.array([[3, 2, 5, 6]] * 6, dtype=float)
+    rows[2:4] = np.nan
+    _make_sequence(tmp_path, "Occluded", 6, rows)
+    sequence = otb.load_sequence(tmp_path, "Occluded")
+    assert np.isnan(sequence.groundtruth[2:4]).all() and sequence.init_box == (2.0, 1.0, 5.0, 6.0)
+    # Starting the evaluated range inside the occlusion leaves nothing to initialise from.
+    with pytest.raises(ValueError, match=r"Occluded: the first evaluated frame's ground truth .*NaN"):
+        otb.load_sequence(tmp_path, "Occluded", {"eval_frame_range": [3, 6]})
+    rows[0] = [3, 2, 0, 6]
+    _make_sequence(tmp_path, "Empty", 6, rows)
+    with pytest.raises(ValueError, match="no area"):
+        otb.load_sequence(tmp_path, "Empty")
 
 
 def test_result_file_round_trip(tmp_path):

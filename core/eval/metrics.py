@@ -7,6 +7,7 @@
   AUC = mean of the 21 values; OP = value at 0.5.
 * A ground-truth row is valid only if all four numbers are > 0. Invalid rows get IoU = -1 and
   CLE = -1 and stay in the denominator: a failure in the success plot, a success in precision.
+  A row of NaN (an absent target, as UAV123 writes it) is invalid too: NaN > 0 is false.
 * Curves are averaged over sequences, not frames.
 
 All boxes are (N, 4) arrays ``x, y, w, h`` in one convention (both 1-based, as the files are).
@@ -46,7 +47,7 @@ def _check_pair(predicted, groundtruth) -> tuple[np.ndarray, np.ndarray]:
 
 
 def valid_groundtruth(groundtruth) -> np.ndarray:
-    """Boolean mask of OTB-valid ground-truth rows: all four numbers > 0."""
+    """Boolean mask of OTB-valid ground-truth rows: all four numbers > 0 (so NaN rows are invalid)."""
     gt = _as_boxes(groundtruth, "groundtruth")
     return np.all(gt > 0, axis=1)
 

@@ -2,7 +2,10 @@
 
 A sequence folder looks like ``<root>/<name>/img/0001.jpg ...`` plus ``groundtruth_rect.txt``
 with one ``x, y, w, h`` row per frame, 1-based (the OTB convention: the top-left pixel of the
-image is (1, 1)). Rows may be separated by commas, tabs or spaces, mixed.
+image is (1, 1)). Rows may be separated by commas, tabs or spaces, mixed. Some public sets (UAV123,
+for one) mark a frame whose target is fully occluded or out of view with a row of NaN (written
+``nan``, ``NaN``, any case); such rows are read as NaN and scored as OTB's invalid rows
+(:mod:`core.eval.metrics`), except in the first evaluated frame, which the tracker starts from.
 
 Boxes stay 1-based everywhere in this package (ground truth, result files, metrics): both CLE
 and IoU are translation invariant, so scoring needs no conversion. Only the tracker interface is
@@ -32,6 +35,7 @@ class Sequence:
     groundtruth: np.ndarray  # (N, 4) float64, 1-based x, y, w, h; one row per frame_paths entry
     attributes: list[str] = field(default_factory=list)
     colour: str | None = None
+    dataset: str | None = None  # the manifest's "dataset" (OTB-2015, UAV123@10fps, ...)
 
     def __len__(self) -> int:
         return len(self.frame_paths)
@@ -59,7 +63,8 @@ def to_one_based(boxes: np.ndarray) -> np.ndarray:
 def read_boxes(path: str | Path) -> np.ndarray:
     """Read an (N, 4) box file; commas, tabs and spaces may be mixed, blank lines are skipped.
 
-    Values are returned exactly as written (no convention change): OTB files are 1-based.
+    Values are returned exactly as written (no convention change): OTB files are 1-based. ``nan``
+    in any case (``NaN``, ``NAN``) reads as NaN: that is how some sets mark an absent target.
     """
     rows = []
     for line_number, line in enumerate(Path(path).read_text().splitlines(), start=1):
@@ -191,6 +196,7 @@ def load_sequence(
             raise ValueError("max_frames must be at least 1")
         frame_paths = frame_paths[:max_frames]
         groundtruth = groundtruth[:max_frames]
+    check_first_box(name, groundtruth[0])
 
     return Sequence(
         name=name,
@@ -198,7 +204,28 @@ def load_sequence(
         groundtruth=groundtruth,
         attributes=list(entry.get("attributes") or []),
         colour=entry.get("colour"),
+        dataset=entry.get("dataset"),
     )
+
+
+def check_first_box(name: str, row: np.ndarray) -> None:
+    """The first evaluated row is where the tracker starts: it must be a real box.
+
+    Later rows may be NaN or empty (an absent target, scored as a failure in success and a success
+    in precision), but a one-pass evaluation has nothing to initialise from without this one.
+    """
+    x, y, w, h = (float(v) for v in row)
+    if not all(np.isfinite((x, y, w, h))):
+        raise ValueError(
+            f"{name}: the first evaluated frame's ground truth is {x}, {y}, {w}, {h} (NaN: target "
+            "absent); the tracker cannot start there. Start the evaluated range (eval_frame_range in "
+            "the manifest) at a frame where the target is visible."
+        )
+    if w <= 0 or h <= 0:
+        raise ValueError(
+            f"{name}: the first evaluated frame's ground truth {x}, {y}, {w}, {h} has no area; "
+            "the tracker cannot start there"
+        )
 
 
 def decode_frames(sequence: Sequence) -> list[np.ndarray]:
