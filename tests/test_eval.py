@@ -364,18 +364,21 @@ def test_cli_rejects_unusable_preset_and_unknown_sequence(tmp_path):
 
 
 @needs_shared_data
-def test_our_preset_through_the_harness_adapter():
-    # The adapter is ours; the tracker behind it belongs to the core, so skip (saying why) until
-    # `from core import Tracker, TrackerConfig` works.
-    from core.eval.ours import PresetUnavailableError, check_preset
-    from core.eval.runner import TrackerSpec, run_on_sequence
+def test_our_preset_through_the_harness():
+    # The harness side is ours; the tracker behind it belongs to the core, so skip (saying why)
+    # until `from core import Tracker, TrackerConfig` works.
+    from core.eval.ours import TrackerUnavailableError, check_config
+    from core.eval.runner import run_on_sequence
+    from core.eval.specs import OURS, TrackerSpec
 
     try:
-        check_preset("baseline")
-    except PresetUnavailableError as exc:
+        check_config({"preset": "baseline"})
+    except TrackerUnavailableError as exc:
         pytest.skip(str(exc))
     sequence = otb.load_sequence(SEQUENCES, "Couple", max_frames=12)
-    run = run_on_sequence(TrackerSpec("preset", "baseline"), sequence, otb.decode_frames(sequence))
+    run = run_on_sequence(
+        TrackerSpec(OURS, "baseline", {"preset": "baseline"}), sequence, otb.decode_frames(sequence)
+    )
     assert run.boxes.shape == (12, 4) and np.all(np.isfinite(run.boxes))
     np.testing.assert_allclose(run.boxes[0], sequence.groundtruth[0])  # 1-based in, 1-based out
     assert run.seconds > 0 and sum(run.stats["states"].values()) == 11  # one state per update

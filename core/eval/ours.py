@@ -1,7 +1,7 @@
-"""Our own trackers (``core.Tracker`` presets) behind the harness's tracker interface.
+"""Our tracker (``core.Tracker``) built from a ``TrackerConfig`` JSON object, for the harness.
 
 ``core`` is imported lazily: the harness must run the OpenCV peers even while the tracker core
-is missing or broken, and say clearly why a ``--preset`` cannot run.
+is missing or broken, and say clearly why one of our trackers cannot run.
 """
 
 from __future__ import annotations
@@ -12,42 +12,76 @@ from typing import Any
 import numpy as np
 
 
-class PresetUnavailableError(RuntimeError):
-    """A ``--preset`` tracker cannot be built (core not importable, or an unknown preset)."""
-
-
-def check_preset(preset: str) -> None:
-    """Build one config for ``preset`` now, so a bad preset fails before any frame is decoded."""
-    _, TrackerConfig = _import_core()
-    try:
-        TrackerConfig(preset=preset)
-    except Exception as exc:  # pydantic's ValidationError or the config's own ValueError
-        raise PresetUnavailableError(f"preset {preset!r} rejected by TrackerConfig: {exc}") from exc
+class TrackerUnavailableError(RuntimeError):
+    """Our tracker cannot be built: core not importable, a config it rejects, or a missing model."""
 
 
 def _import_core():
     try:
         from core import Tracker, TrackerConfig
     except Exception as exc:  # ImportError, or any error raised while core initialises
-        raise PresetUnavailableError(
-            "our tracker presets need `from core import Tracker, TrackerConfig`, which failed: "
+        raise TrackerUnavailableError(
+            "our trackers need `from core import Tracker, TrackerConfig`, which failed: "
             f"{type(exc).__name__}: {exc}. Peers (--peer cv-CSRT --peer cv-KCF) still run."
         ) from exc
     return Tracker, TrackerConfig
 
 
-class PresetTracker:
-    """``core.Tracker(TrackerConfig(preset=...))`` with 0-based float boxes in and out."""
+def check_config(config: dict[str, Any]) -> None:
+    """Build the config and one tracker from it now, so a bad field or a missing model fails
+    before any frame is decoded (``core.Tracker`` opens a deep backbone when it is built)."""
+    from pydantic import ValidationError
 
-    def __init__(self, preset: str):
-        self.name = preset
-        self._classes = _import_core()
-        self._tracker: Any = None
+    Tracker, TrackerConfig = _import_core()
+    try:
+        validated = TrackerConfig(**config)
+    except ValidationError as exc:
+        raise TrackerUnavailableError(f"rejected by TrackerConfig: {_problems(exc)}") from exc
+    except Exception as exc:  # the config's own checks outside pydantic
+        raise TrackerUnavailableError(f"rejected by TrackerConfig: {exc}") from exc
+    try:
+        Tracker(validated)
+    except Exception as exc:  # core.deep.ModelFileError and the like
+        raise TrackerUnavailableError(f"{type(exc).__name__}: {exc}") from exc
+
+
+def _problems(exc) -> str:
+    """pydantic's errors on one line, without its links. An unknown preset leaves every field
+    without a default ("Field required"); those follow from the preset error, so they are dropped."""
+    errors = exc.errors()
+    if any(e["type"] != "missing" for e in errors):
+        errors = [e for e in errors if e["type"] != "missing"]
+    parts = []
+    for error in errors:
+        where = ".".join(str(part) for part in error["loc"])
+        if not where:
+            parts.append(error["msg"])
+        elif error["type"] == "missing":
+            parts.append(f"{where}: {error['msg']}")
+        else:
+            parts.append(f"{where}: {error['msg']} (got {error['input']!r})")
+    return "; ".join(parts)
+
+
+def effective_config(config: dict[str, Any]) -> dict[str, Any]:
+    """Every field of the config the tracker really runs with (the preset's defaults filled in)."""
+    _, TrackerConfig = _import_core()
+    return TrackerConfig(**config).model_dump(mode="json")
+
+
+def build_tracker(config: dict[str, Any]) -> ConfiguredTracker:
+    return ConfiguredTracker(config)
+
+
+class ConfiguredTracker:
+    """``core.Tracker(TrackerConfig(**config))`` with 0-based float boxes in and out."""
+
+    def __init__(self, config: dict[str, Any]):
+        Tracker, TrackerConfig = _import_core()
+        self._tracker = Tracker(TrackerConfig(**config))
         self.states: Counter[str] = Counter()
 
     def init(self, frame: np.ndarray, box) -> tuple[float, float, float, float]:
-        Tracker, TrackerConfig = self._classes
-        self._tracker = Tracker(TrackerConfig(preset=self.name))
         self.states = Counter()
         result = self._tracker.init(frame, tuple(float(v) for v in box))
         x, y, w, h = (float(v) for v in result.box)
@@ -55,9 +89,7 @@ class PresetTracker:
 
     def update(self, frame: np.ndarray) -> tuple[float, float, float, float]:
         result = self._tracker.update(frame)
-        state = getattr(result, "state", None)
-        if state is not None:
-            self.states[str(getattr(state, "value", state))] += 1
+        self.states[str(result.state)] += 1
         x, y, w, h = (float(v) for v in result.box)
         return x, y, w, h
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .runner import ALL_SEQUENCES, SequenceRun, TrackerSummary
 
-REPORT_VERSION = 1
+REPORT_VERSION = 2  # 2: trackers' configs, sequences' datasets, jobs and timing_valid
 CSRT = "cv-CSRT"
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
 _PACKAGES = (
@@ -85,8 +85,9 @@ def machine_info(threads: int) -> dict:
     }
 
 
-def _run_record(run: SequenceRun) -> dict:
+def _run_record(run: SequenceRun, dataset: str | None) -> dict:
     return {
+        "dataset": dataset,
         **run.scores.to_dict(with_curves=True),
         "frames": run.frames,
         "seconds": run.seconds,
@@ -101,7 +102,10 @@ def build_report(
     summaries: list[TrackerSummary],
     runs: dict[str, list[SequenceRun]],
     *,
+    trackers: dict[str, dict],
+    datasets: dict[str, str | None],
     threads: int,
+    jobs: int,
     command: list[str],
     sequences_dir: str,
     manifest: str | None,
@@ -109,6 +113,9 @@ def build_report(
     started: datetime,
     load_average_start: list[float] | None,
 ) -> dict:
+    """Everything about the run. ``trackers`` maps each tracker to its kind and effective config
+    (:meth:`TrackerSpec.describe`), ``datasets`` each sequence to its manifest dataset. With
+    ``jobs`` > 1 the trackers shared the cores with each other, so ``timing_valid`` is false."""
     machine = machine_info(threads)
     machine["load_average_start"] = load_average_start
     return {
@@ -119,6 +126,8 @@ def build_report(
         "sequences_dir": sequences_dir,
         "manifest": manifest,
         "max_frames": max_frames,
+        "jobs": jobs,
+        "timing_valid": jobs == 1,
         "protocol": "OTB one-pass evaluation (ALGORITHM.md §5): DP at 20 px, AUC = mean of 21 "
         "success values (IoU > t, t = 0:0.05:1), OP = success at 0.5, curves averaged over sequences; "
         "FPS = frames / wall clock inside init + update (decoding excluded; each tracker first makes "
@@ -126,6 +135,7 @@ def build_report(
         "machine": machine,
         "trackers": {
             summary.name: {
+                **trackers[summary.name],
                 "overall": summary.groups[ALL_SEQUENCES].to_dict(),
                 "fps_median": summary.fps_median,
                 "fps_total": summary.fps_total,
@@ -142,7 +152,9 @@ def build_report(
                     for g, s in summary.groups.items()
                     if g != ALL_SEQUENCES
                 },
-                "sequences": {run.sequence: _run_record(run) for run in runs[summary.name]},
+                "sequences": {
+                    run.sequence: _run_record(run, datasets.get(run.sequence)) for run in runs[summary.name]
+                },
             }
             for summary in summaries
         },
@@ -241,6 +253,7 @@ def summary_markdown(
         "",
         "DP, AUC and OP in percent; FPS is update-only (init + updates, decoding excluded).",
         "",
+        *_timing_warning(report),
         summary_table(summaries),
         "",
         "## Per attribute",
@@ -253,6 +266,18 @@ def summary_markdown(
         "",
     ]
     return "\n".join(parts)
+
+
+def _timing_warning(report: dict) -> list[str]:
+    if report.get("timing_valid", True):
+        return []
+    return [
+        f"**Timings are not comparable:** {report['jobs']} worker processes ran sequences in parallel "
+        "on shared cores (`--jobs`), so each tracker's speed depends on what ran beside it. The "
+        "accuracy numbers are the same as with `--jobs 1`; measure speed with `--jobs 1` or "
+        "`python -m core.eval speed`.",
+        "",
+    ]
 
 
 def _load(values) -> str:

@@ -18,27 +18,9 @@ import numpy as np
 
 from .metrics import Scores, average_scores, evaluate_boxes
 from .otb import Sequence, decode_frames, to_one_based
+from .specs import TrackerSpec
 
 ALL_SEQUENCES = "ALL"  # the pseudo-attribute under which the overall numbers are stored
-
-
-@dataclass(frozen=True)
-class TrackerSpec:
-    """Which tracker to run: one of our presets or an OpenCV peer; ``name`` names its results."""
-
-    kind: str  # "preset" or "peer"
-    name: str
-
-    def build(self):
-        if self.kind == "preset":
-            from .ours import PresetTracker
-
-            return PresetTracker(self.name)
-        if self.kind == "peer":
-            from .peers import OpenCVPeer
-
-            return OpenCVPeer(self.name)
-        raise ValueError(f"unknown tracker kind {self.kind!r}")
 
 
 @dataclass
@@ -125,12 +107,43 @@ def warm_up(spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray]) -> 
         tracker.update(frame)
 
 
+def run_sequence(
+    specs: list[TrackerSpec],
+    sequence: Sequence,
+    frames: list[np.ndarray],
+    warmed: set[str],
+    on_frame: Callable[[], None] | None = None,
+    on_tracker: Callable[[TrackerSpec], None] | None = None,
+) -> list[SequenceRun]:
+    """Every tracker, one after another, on one decoded sequence.
+
+    ``warmed`` holds the trackers this process has already warmed up (see :func:`warm_up`); it is
+    updated here. A crash is a tracker bug, not a tracking failure: it stops the run with a
+    RuntimeError that says which tracker crashed on which sequence.
+    """
+    runs = []
+    for spec in specs:
+        if on_tracker is not None:
+            on_tracker(spec)
+        try:
+            if spec.name not in warmed:
+                warm_up(spec, sequence, frames)
+                warmed.add(spec.name)
+            runs.append(run_on_sequence(spec, sequence, frames, on_frame))
+        except Exception as exc:
+            raise RuntimeError(
+                f"{spec.name} crashed on {sequence.name}: {type(exc).__name__}: {exc}"
+            ) from exc
+    return runs
+
+
 def run_all(
     specs: list[TrackerSpec],
     sequences: Iterable[Sequence],
     progress=None,
 ) -> dict[str, list[SequenceRun]]:
-    """Every tracker on every sequence; ``progress`` is a tqdm-like bar advanced once per frame."""
+    """Every tracker on every sequence, in this process; ``progress`` is a tqdm-like bar
+    advanced once per frame. :func:`core.eval.parallel.run_parallel` is the same over workers."""
     runs: dict[str, list[SequenceRun]] = {spec.name: [] for spec in specs}
     on_frame = (lambda: progress.update(1)) if progress is not None else None
     warmed: set[str] = set()
@@ -138,20 +151,13 @@ def run_all(
         if progress is not None:
             progress.set_description(f"{sequence.name}: decoding")
         frames = decode_frames(sequence)
-        for spec in specs:
+
+        def describe(spec: TrackerSpec, name: str = sequence.name) -> None:
             if progress is not None:
-                progress.set_description(f"{sequence.name} / {spec.name}")
-            try:
-                if spec.name not in warmed:
-                    warm_up(spec, sequence, frames)
-                    warmed.add(spec.name)
-                run = run_on_sequence(spec, sequence, frames, on_frame)
-            except Exception as exc:
-                # A crash is a tracker bug, not a tracking failure: stop, saying where it was.
-                raise RuntimeError(
-                    f"{spec.name} crashed on {sequence.name}: {type(exc).__name__}: {exc}"
-                ) from exc
-            runs[spec.name].append(run)
+                progress.set_description(f"{name} / {spec.name}")
+
+        for run in run_sequence(specs, sequence, frames, warmed, on_frame, describe):
+            runs[run.tracker].append(run)
         del frames
     return runs
 
