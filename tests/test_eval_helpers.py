@@ -56,3 +56,23 @@ def moving_square_sequence(
     groundtruth = np.asarray(rows, dtype=np.float64)
     otb.write_results(root / name / otb.GROUNDTRUTH_FILE, groundtruth)
     return groundtruth
+
+
+_HARNESS_RUNS: dict[str, Path] = {}
+HARNESS_SEQUENCES = ("Couple", "Crossing", "Girl")
+HARNESS_FRAMES = 60
+
+
+def harness_run(tmp_path_factory) -> Path:
+    """One real ``run`` (baseline and cv-KCF on three shared sequences, 60 frames, --jobs 2), made
+    once per test session and shared by the compare and diverge tests. KCF loses these targets
+    early (its AUC on Couple is 5), so the two trackers diverge."""
+    if "run" not in _HARNESS_RUNS:
+        out = tmp_path_factory.mktemp("harness") / "run"
+        args = ["--sequences", str(SEQUENCES), "--preset", "baseline", "--peer", "cv-KCF"]
+        for name in HARNESS_SEQUENCES:
+            args += ["--sequence", name]
+        done = run_cli(*args, "--max-frames", str(HARNESS_FRAMES), "--jobs", "2", "--out", str(out))
+        assert done.returncode == 0, done.stderr
+        _HARNESS_RUNS["run"] = out
+    return _HARNESS_RUNS["run"]
