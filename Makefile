@@ -46,9 +46,12 @@ lint: install
 test: install models redis browser nginx lint
 	$(BIN)/python -m pytest
 
+# The whole ablation and both peers. EVAL_JOBS=2 spreads the sequences over two worker processes:
+# the same accuracy, but timings that are not comparable (report.json says timing_valid: false).
+EVAL_JOBS ?= 1
 eval: install models
 	$(BIN)/python -m core.eval --sequences ../shared/data/sequences --preset baseline --preset deep --preset sr --preset bs --preset full --preset full-deep \
-		--peer cv-CSRT --peer cv-KCF --out results/eval
+		--peer cv-CSRT --peer cv-KCF --jobs $(EVAL_JOBS) --out results/eval
 
 clean:
 	rm -rf $(VENV) $(MODELS) results build *.egg-info
