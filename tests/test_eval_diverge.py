@@ -82,7 +82,12 @@ def test_find_divergences_in_both_directions(tmp_path):
     # From frame 13 both have lost it, so "one" never loses a target "two" keeps.
     boxes["two"][12:] = groundtruth[12:]
     events = find_divergences(sequence, boxes).events
-    assert [(e.lost_by, e.frame) for e in events] == [("two", 5), ("one", 13)]
+    assert [(e.lost_by, e.frame, e.lost_since) for e in events] == [("two", 5, 4), ("one", 13, 12)]
+    # Both lose it at frame 5; "two" finds it again at frame 9: the event is there, lost since 5.
+    boxes = {"one": _stub_boxes(groundtruth, 4), "two": _stub_boxes(groundtruth, 4)}
+    boxes["two"][8:] = groundtruth[8:]
+    events = find_divergences(sequence, boxes).events
+    assert [(e.lost_by, e.frame, e.lost_since + 1) for e in events] == [("one", 9, 5)]
 
 
 def test_view_region_holds_every_box_with_a_margin():
@@ -122,7 +127,7 @@ def test_diverge_on_a_real_run(tmp_path_factory, tmp_path):
         str(tmp_path / "d.json"),
     )
     assert done.returncode == 0, done.stderr
-    assert "| sequence | frame | image | lost by | kept by |" in done.stdout
+    assert "| sequence | frame | image | lost by | lost since | kept by |" in done.stdout
     found = json.loads((tmp_path / "d.json").read_text())
     assert found["sequences"] == sorted(HARNESS_SEQUENCES, key=str.lower)
     assert found["events"], "KCF keeps none of these targets for 60 frames: expected divergences"
@@ -135,6 +140,8 @@ def test_diverge_on_a_real_run(tmp_path_factory, tmp_path):
         assert lost[index] < 0.1 <= kept[index] and np.all(lost[index : index + 5] < 0.1)
         earlier = [i for i in range(index) if lost[i] < 0.1 <= kept[i] and np.all(lost[i : i + 5] < 0.1)]
         assert earlier == [] and event["frame"] == index + 1
+        since = event["lost_since"]
+        assert np.all(lost[since : index + 1] < 0.1) and (since == 0 or lost[since - 1] >= 0.1)
         assert event["iou_lost"][event["window"].index(index)] == lost[index]
         assert f"| {event['sequence']} | {event['frame']} |" in done.stdout
         png = images / f"{event['sequence']}_frame{event['frame']:05d}_{event['lost_by']}-lost.png"

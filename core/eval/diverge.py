@@ -55,6 +55,7 @@ class Divergence:
     image: str  # the frame's file name
     lost_by: str
     kept_by: str
+    lost_since: int  # 0-based row where the loser's IoU went (and stayed) below LOST_IOU
     window: list[int]  # rows shown around the event (valid frames only)
     iou_lost: list[float]  # the loser's IoU on those rows
     iou_kept: list[float]
@@ -63,6 +64,17 @@ class Divergence:
     def frame(self) -> int:
         """1-based frame number within the evaluated sequence (= line of the result file)."""
         return self.index + 1
+
+
+def lost_since(loser_iou: np.ndarray, valid: np.ndarray, index: int, threshold: float = LOST_IOU) -> int:
+    """Start of the loser's run of valid frames below ``threshold`` that holds ``index``. It is
+    earlier than the event when both had lost the target and the event is where the other one
+    found it again."""
+    frames = np.flatnonzero(valid)
+    position = int(np.searchsorted(frames, index))
+    while position > 0 and loser_iou[frames[position - 1]] < threshold:
+        position -= 1
+    return int(frames[position])
 
 
 def _window(valid: np.ndarray, index: int, context: int) -> list[int]:
@@ -100,6 +112,7 @@ def find_divergences(
                 image=sequence.frame_paths[index].name,
                 lost_by=loser,
                 kept_by=keeper,
+                lost_since=lost_since(ious[loser], valid, index),
                 window=window,
                 iou_lost=[float(ious[loser][i]) for i in window],
                 iou_kept=[float(ious[keeper][i]) for i in window],
@@ -122,18 +135,21 @@ def to_markdown(a: str, b: str, results: list[SequenceDivergences], skipped: dic
         "",
         f"First frame where one tracker has lost the target (IoU < {LOST_IOU} there and on the next "
         f"{MIN_LOST_FRAMES - 1} valid frames) while the other keeps it (IoU >= {LOST_IOU}). Frame = "
-        f"line of the result file (1-based); IoUs on the valid frames around it, the event in brackets.",
+        "line of the result file (1-based); IoUs on the valid frames around it, the event in brackets. "
+        "Lost since: where the loser's IoU went below the threshold; when it is earlier than the frame, "
+        "both had lost the target and the other one found it again there.",
         "",
-        "| sequence | frame | image | lost by | kept by | IoU of the one that lost | IoU of the one that kept |",
-        "|---|---|---|---|---|---|---|",
+        "| sequence | frame | image | lost by | lost since | kept by | IoU of the one that lost "
+        "| IoU of the one that kept |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for e in events:
         lines.append(
-            f"| {e.sequence} | {e.frame} | {e.image} | {e.lost_by} | {e.kept_by} "
+            f"| {e.sequence} | {e.frame} | {e.image} | {e.lost_by} | {e.lost_since + 1} | {e.kept_by} "
             f"| {_ious(e, e.iou_lost)} | {_ious(e, e.iou_kept)} |"
         )
     if not events:
-        lines.append("| (none) | | | | | | |")
+        lines.append("| (none) | | | | | | | |")
     lost_a = sum(1 for e in events if e.lost_by == a)
     quiet = [r.sequence for r in results if not r.events]
     lines += [
@@ -204,7 +220,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"{len(written)} image strip(s) in {args.images}")
     if args.json:
         events = [
-            {**asdict(e), "frame": e.frame, "window_frames": [i + 1 for i in e.window]}
+            {
+                **asdict(e),
+                "frame": e.frame,
+                "lost_since_frame": e.lost_since + 1,
+                "window_frames": [i + 1 for i in e.window],
+            }
             for r in results
             for e in r.events
         ]
