@@ -258,16 +258,40 @@ def test_integer_box_rounds_half_up():
     assert integer_box((0.2, 0.49, 0.3, 2.5)) == (0, 0, 1, 3)
 
 
-def test_failed_opencv_update_keeps_the_last_box():
+def test_opencv_peer_is_a_single_object_tracker_and_a_failed_update_keeps_the_last_box():
+    from core.interface import SingleObjectTracker
+    from core.result import TrackResult, TrackState
+
     rng = np.random.default_rng(0)
     textured = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
     peer = OpenCVPeer("cv-CSRT")
+    assert isinstance(peer, SingleObjectTracker)
     start = peer.init(textured, (40.4, 30.6, 30.0, 20.0))
+    assert isinstance(start, TrackResult)
+    assert (start.box, start.state, start.confidence, start.scale, start.age) == (
+        (40.4, 30.6, 30.0, 20.0),
+        TrackState.INITIALIZED,
+        1.0,
+        1.0,
+        0,
+    )
     tracked = peer.update(textured)  # same frame: a real update succeeds
-    assert peer.failures == 0 and all(isinstance(v, float) for v in tracked)
-    assert abs(tracked[0] - start[0]) <= 2 and abs(tracked[1] - start[1]) <= 2
+    assert peer.failures == 0 and all(isinstance(v, float) for v in tracked.box)
+    assert abs(tracked.box[0] - start.box[0]) <= 2 and abs(tracked.box[1] - start.box[1]) <= 2
+    assert (tracked.state, tracked.confidence, tracked.psr, tracked.model_updated) == (
+        TrackState.TRACKING,
+        1.0,
+        0.0,
+        True,
+    )
+    assert tracked.age == 1 and tracked.frames_since_confident == 0
+    w, h = tracked.box[2:]
+    assert tracked.scale == pytest.approx(math.sqrt(w * h / (30.0 * 20.0)))
     # CSRT reports failure on a blank frame; the harness must keep the previous box, not (0,0,0,0).
-    assert peer.update(np.zeros_like(textured)) == tracked
+    failed = peer.update(np.zeros_like(textured))
+    assert failed.box == tracked.box and failed.scale == tracked.scale
+    assert (failed.state, failed.confidence, failed.model_updated) == (TrackState.LOST, 0.0, False)
+    assert failed.age == 2 and failed.frames_since_confident == 1
     assert peer.failures == 1
 
 
@@ -367,14 +391,19 @@ def test_cli_rejects_unusable_preset_and_unknown_sequence(tmp_path):
 def test_our_preset_through_the_harness():
     # The harness side is ours; the tracker behind it belongs to the core, so skip (saying why)
     # until `from core import Tracker, TrackerConfig` works.
-    from core.eval.ours import TrackerUnavailableError, check_config
+    from core import Tracker
+    from core.eval.ours import TrackerUnavailableError, build_tracker, check_config
     from core.eval.runner import run_on_sequence
     from core.eval.specs import OURS, TrackerSpec
+    from core.interface import SingleObjectTracker
 
     try:
         check_config({"preset": "baseline"})
     except TrackerUnavailableError as exc:
         pytest.skip(str(exc))
+    # The harness drives core.Tracker itself, through the protocol.
+    tracker = build_tracker({"preset": "baseline"})
+    assert type(tracker) is Tracker and isinstance(tracker, SingleObjectTracker)
     sequence = otb.load_sequence(SEQUENCES, "Couple", max_frames=12)
     run = run_on_sequence(
         TrackerSpec(OURS, "baseline", {"preset": "baseline"}), sequence, otb.decode_frames(sequence)
@@ -382,5 +411,6 @@ def test_our_preset_through_the_harness():
     assert run.boxes.shape == (12, 4) and np.all(np.isfinite(run.boxes))
     np.testing.assert_allclose(run.boxes[0], sequence.groundtruth[0])  # 1-based in, 1-based out
     assert run.seconds > 0 and sum(run.stats["states"].values()) == 11  # one state per update
+    assert set(run.stats["states"]) <= {"tracking", "uncertain", "lost"}
     # Twelve easy frames of Couple: a working tracker stays on the target.
     assert run.scores.dp > 0.5

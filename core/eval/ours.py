@@ -6,10 +6,10 @@ is missing or broken, and say clearly why one of our trackers cannot run.
 
 from __future__ import annotations
 
-from collections import Counter
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:
+    from core import Tracker
 
 
 class TrackerUnavailableError(RuntimeError):
@@ -69,29 +69,7 @@ def effective_config(config: dict[str, Any]) -> dict[str, Any]:
     return TrackerConfig(**config).model_dump(mode="json")
 
 
-def build_tracker(config: dict[str, Any]) -> ConfiguredTracker:
-    return ConfiguredTracker(config)
-
-
-class ConfiguredTracker:
-    """``core.Tracker(TrackerConfig(**config))`` with 0-based float boxes in and out."""
-
-    def __init__(self, config: dict[str, Any]):
-        Tracker, TrackerConfig = _import_core()
-        self._tracker = Tracker(TrackerConfig(**config))
-        self.states: Counter[str] = Counter()
-
-    def init(self, frame: np.ndarray, box) -> tuple[float, float, float, float]:
-        self.states = Counter()
-        result = self._tracker.init(frame, tuple(float(v) for v in box))
-        x, y, w, h = (float(v) for v in result.box)
-        return x, y, w, h
-
-    def update(self, frame: np.ndarray) -> tuple[float, float, float, float]:
-        result = self._tracker.update(frame)
-        self.states[str(result.state)] += 1
-        x, y, w, h = (float(v) for v in result.box)
-        return x, y, w, h
-
-    def stats(self) -> dict:
-        return {"states": dict(self.states)}
+def build_tracker(config: dict[str, Any]) -> Tracker:
+    """``core.Tracker(TrackerConfig(**config))``: it implements ``SingleObjectTracker`` itself."""
+    tracker_class, config_class = _import_core()
+    return tracker_class(config_class(**config))

@@ -1,9 +1,10 @@
 """OpenCV trackers (opencv-contrib) as evaluation peers, run the way PEERS.md measured them.
 
-OpenCV takes integer boxes, so the 0-based float ground truth is rounded at initialisation. A
-failed update (``ok`` false, or an OpenCV exception on a degenerate box) keeps the last box
-instead of reporting (0, 0, 0, 0), which the OTB toolkit would otherwise punish as a miss.
-Default parameters throughout.
+They implement :class:`core.interface.SingleObjectTracker` like our own tracker, so the harness
+drives both the same way. OpenCV takes integer boxes, so the 0-based float ground truth is rounded
+at initialisation. A failed update (``ok`` false, or an OpenCV exception on a degenerate box) keeps
+the last box instead of reporting (0, 0, 0, 0), which the OTB toolkit would otherwise punish as a
+miss. Default parameters throughout.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+from core.result import Box, TrackResult, TrackState
 
 
 def _csrt_factory():
@@ -37,7 +40,7 @@ PEER_FACTORIES: dict[str, Callable[[], object]] = {
 }
 
 
-def _float_box(box) -> tuple[float, float, float, float]:
+def _float_box(box) -> Box:
     x, y, w, h = (float(v) for v in box)
     return x, y, w, h
 
@@ -54,9 +57,13 @@ def integer_box(box) -> tuple[int, int, int, int]:
 
 
 class OpenCVPeer:
-    """An OpenCV tracker behind the harness's ``init(frame, box) -> box`` / ``update(frame) -> box``.
+    """An OpenCV tracker as a :class:`~core.interface.SingleObjectTracker` (0-based boxes).
 
-    Boxes are 0-based x, y, w, h. ``failures`` counts updates that kept the last box.
+    OpenCV says only whether an update worked, so the result carries that and nothing more:
+    confidence 1 and state ``tracking`` for a good update, confidence 0 and state ``lost`` for a
+    failed one (which keeps the last box); PSR 0; scale = the box's size relative to the initial
+    box (square root of the area ratio, as our tracker's scale is a factor on both sides).
+    ``failures`` counts the failed updates.
     """
 
     def __init__(self, name: str):
@@ -65,28 +72,46 @@ class OpenCVPeer:
         self.name = name
         self._factory = PEER_FACTORIES[name]
         self._tracker: Any = None
-        self._last_box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self._last_box: Box = (0.0, 0.0, 0.0, 0.0)
+        self._initial_area = 1.0
+        self._age = 0
+        self._since_ok = 0
         self.failures = 0
 
-    def init(self, frame: np.ndarray, box) -> tuple[float, float, float, float]:
+    def init(self, frame: np.ndarray, box: Box) -> TrackResult:
         self._tracker = self._factory()
         self._tracker.init(frame, integer_box(box))
         self._last_box = _float_box(box)
-        self.failures = 0
-        return self._last_box
+        self._initial_area = max(self._last_box[2] * self._last_box[3], 1e-12)
+        self._age = self._since_ok = self.failures = 0
+        return self._result(TrackState.INITIALIZED, ok=True)
 
-    def update(self, frame: np.ndarray) -> tuple[float, float, float, float]:
+    def update(self, frame: np.ndarray) -> TrackResult:
         import cv2
 
         try:
             ok, rect = self._tracker.update(frame)
         except cv2.error:
             ok, rect = False, None
-        if ok and rect is not None and rect[2] > 0 and rect[3] > 0:
+        ok = bool(ok and rect is not None and rect[2] > 0 and rect[3] > 0)
+        self._age += 1
+        if ok:
             self._last_box = _float_box(rect)
+            self._since_ok = 0
         else:
             self.failures += 1
-        return self._last_box
+            self._since_ok += 1
+        return self._result(TrackState.TRACKING if ok else TrackState.LOST, ok)
 
-    def stats(self) -> dict:
-        return {"failed_updates": self.failures}
+    def _result(self, state: TrackState, ok: bool) -> TrackResult:
+        _, _, w, h = self._last_box
+        return TrackResult(
+            box=self._last_box,
+            confidence=1.0 if ok else 0.0,
+            psr=0.0,
+            state=state,
+            scale=math.sqrt(w * h / self._initial_area),
+            model_updated=ok,
+            age=self._age,
+            frames_since_confident=self._since_ok,
+        )

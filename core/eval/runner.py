@@ -10,11 +10,15 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from core.interface import SingleObjectTracker
+from core.result import Box
 
 from .metrics import Scores, average_scores, evaluate_boxes
 from .otb import Sequence, decode_frames, to_one_based
@@ -33,7 +37,7 @@ class SequenceRun:
     seconds: float  # wall clock spent inside init + update
     scores: Scores
     cpu_seconds: float = 0.0  # process CPU time over the same calls
-    stats: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)  # {"states": updates per TrackState value}
 
     @property
     def frames(self) -> int:
@@ -48,8 +52,14 @@ class SequenceRun:
         return self.frames / self.cpu_seconds if self.cpu_seconds > 0 else float("inf")
 
 
-def track_sequence(tracker, frames: list[np.ndarray], init_box, on_frame: Callable[[], None] | None = None):
-    """Run one pass; returns (0-based boxes (N, 4), wall seconds, CPU seconds in the tracker calls).
+def track_sequence(
+    tracker: SingleObjectTracker,
+    frames: list[np.ndarray],
+    init_box: Box,
+    on_frame: Callable[[], None] | None = None,
+) -> tuple[np.ndarray, float, float, Counter[str]]:
+    """Run one pass; returns (0-based boxes (N, 4), wall seconds, CPU seconds in the tracker calls,
+    how many updates ended in each state).
 
     Row 0 is the initial box itself, as the OTB toolkit records it. Only the tracker calls are
     timed; converting boxes and advancing the progress bar are not. Wall clock is the protocol's
@@ -58,6 +68,7 @@ def track_sequence(tracker, frames: list[np.ndarray], init_box, on_frame: Callab
     idle machine).
     """
     boxes = np.empty((len(frames), 4), dtype=np.float64)
+    states: Counter[str] = Counter()
     wall, cpu = time.perf_counter, time.process_time
     wall_start, cpu_start = wall(), cpu()
     tracker.init(frames[0], init_box)
@@ -67,20 +78,20 @@ def track_sequence(tracker, frames: list[np.ndarray], init_box, on_frame: Callab
         on_frame()
     for index in range(1, len(frames)):
         wall_start, cpu_start = wall(), cpu()
-        box = tracker.update(frames[index])
+        result = tracker.update(frames[index])
         seconds += wall() - wall_start
         cpu_seconds += cpu() - cpu_start
-        boxes[index] = box
+        boxes[index] = result.box
+        states[result.state.value] += 1
         if on_frame:
             on_frame()
-    return boxes, seconds, cpu_seconds
+    return boxes, seconds, cpu_seconds, states
 
 
 def run_on_sequence(
     spec: TrackerSpec, sequence: Sequence, frames: list[np.ndarray], on_frame=None
 ) -> SequenceRun:
-    tracker = spec.build()
-    boxes0, seconds, cpu_seconds = track_sequence(tracker, frames, sequence.init_box, on_frame)
+    boxes0, seconds, cpu_seconds, states = track_sequence(spec.build(), frames, sequence.init_box, on_frame)
     boxes = to_one_based(boxes0)
     return SequenceRun(
         tracker=spec.name,
@@ -89,7 +100,7 @@ def run_on_sequence(
         seconds=seconds,
         cpu_seconds=cpu_seconds,
         scores=evaluate_boxes(boxes, sequence.groundtruth),
-        stats=tracker.stats() if hasattr(tracker, "stats") else {},
+        stats={"states": dict(states)},
     )
 
 

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from core.interface import SingleObjectTracker
+
     from .peers import OpenCVPeer
 
 OURS = "ours"
@@ -33,8 +35,8 @@ class TrackerSpec:
     name: str  # names its results: <out>/<name>/<sequence>.txt and report.json's trackers[name]
     config: dict[str, Any] = field(default_factory=dict)
 
-    def build(self) -> Any:
-        """A fresh tracker with ``init(frame, box)`` and ``update(frame)``."""
+    def build(self) -> SingleObjectTracker:
+        """A fresh tracker: ``core.Tracker`` for ours, an :class:`OpenCVPeer` for a peer."""
         if self.kind == OURS:
             from .ours import build_tracker
 
