@@ -15,8 +15,6 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from core.interface import SingleObjectTracker
 
-    from .peers import OpenCVPeer
-
 OURS = "ours"
 PEER = "peer"
 # A tracker name becomes a folder (<out>/<name>/) and a DIR:TRACKER selector, so it stays plain.
@@ -42,7 +40,9 @@ class TrackerSpec:
 
             return build_tracker(self.config)
         if self.kind == PEER:
-            return _peer(self.name)
+            from .peers import OpenCVPeer
+
+            return OpenCVPeer(self.name)
         raise ValueError(f"unknown tracker kind {self.kind!r}")
 
     def to_json(self) -> dict[str, Any]:
@@ -61,12 +61,6 @@ class TrackerSpec:
         import cv2
 
         return {"kind": PEER, "config": {"opencv": cv2.__version__, "parameters": "OpenCV defaults"}}
-
-
-def _peer(name: str) -> OpenCVPeer:
-    from .peers import OpenCVPeer
-
-    return OpenCVPeer(name)
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
