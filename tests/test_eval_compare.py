@@ -7,7 +7,7 @@ import random
 
 import numpy as np
 import pytest
-from test_eval_helpers import SEQUENCES, harness_run, needs_shared_data, run_cli
+from eval_support import SEQUENCES, harness_run, needs_shared_data, run_cli
 
 from core.eval import otb
 from core.eval.compare import ADOPT, NEUTRAL, REJECT, compare_runs, decide

@@ -6,7 +6,7 @@ import json
 
 import cv2
 import numpy as np
-from test_eval_helpers import (
+from eval_support import (
     HARNESS_SEQUENCES,
     SEQUENCES,
     harness_run,

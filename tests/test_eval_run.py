@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 import pytest
-from test_eval_helpers import SEQUENCES, moving_square_sequence, needs_shared_data, run_cli
+from eval_support import SEQUENCES, moving_square_sequence, needs_shared_data, run_cli
 
 from core.eval import otb
 from core.eval.cli import build_parser, parse_args
