@@ -151,6 +151,10 @@ class TrackerConfig(BaseModel):
     deep_threads: int = Field(default=1, ge=1, le=16)  # onnxruntime intra-op threads
     deep_learning_rate: float = Field(default=0.008, ge=0, le=1)  # η_DEEP (seed value)
     deep_weight: float = Field(default=0.5, ge=0, le=1)  # 1 - β: weight of the deep response
+    # adaptive fusion: the weight tilts per frame by (PSR_deep / PSR_HC) ** power (0 = fixed)
+    deep_fusion_power: float = Field(default=0.0, ge=0, le=8)
+    deep_weight_min: float = Field(default=0.1, ge=0, le=1)
+    deep_weight_max: float = Field(default=0.9, ge=0, le=1)
     deep_sigma_factor: float = Field(default=0.125, gt=0, le=1)  # label σ / target size (measured)
     deep_attention_rate: float = Field(default=0.2, gt=0, le=1)  # ρ_DEEP (A3DCF)
 
@@ -160,6 +164,21 @@ class TrackerConfig(BaseModel):
     min_confidence: float = Field(default=0.15, ge=0, le=1)
     recover_confidence: float = Field(default=0.3, ge=0, le=1)
     max_uncertain_frames: int = Field(default=10, ge=1)
+
+    # robustness: quality q = PSR / the target's running PSR reference (an average over the
+    # frames it learned on); learning and the state need q, and while the target is not tracked the
+    # tracker searches candidate windows around its last confident position (re-detection)
+    quality_rate: float = Field(default=0.1, gt=0, le=1)  # update rate of the PSR reference
+    quality_ref_min: float = Field(default=0.0, ge=0, le=2)  # only frames with q >= this update it
+    learn_min_quality: float = Field(default=0.0, ge=0, le=2)  # learn only when q >= this
+    learn_quality_ramp: float = Field(default=0.0, ge=0, le=2)  # >0: the rate ramps up over this q
+    track_min_quality: float = Field(default=0.0, ge=0, le=2)  # state tracking needs q >= this
+    learn_only_tracking: bool = False  # no learning in states uncertain and lost
+    redetect: bool = False
+    redetect_after: int = Field(default=1, ge=0, le=100)  # non-tracking frames before searching
+    redetect_offset: float = Field(default=0.5, gt=0, le=2)  # candidate offset / search window side
+    redetect_refine: int = Field(default=3, ge=1, le=9)  # coarse candidates searched again, centred
+    redetect_min_quality: float = Field(default=0.6, ge=0, le=2)  # accept a candidate with q >= this
 
     @model_validator(mode="before")
     @classmethod

@@ -42,6 +42,9 @@ class TrackerScalars:
     frames_since_confident: int
     non_tracking_run: int  # consecutive frames not in state tracking (the state machine)
     state: TrackState
+    psr_ref: float  # running PSR of the frames the model learned on (0: none yet)
+    anchor_y: float  # centre at the last frame in state tracking (re-detection searches around it)
+    anchor_x: float
 
     def to_header(self) -> dict:
         out = asdict(self)
@@ -152,6 +155,9 @@ def initial_scalars(frame_hw, box, config: TrackerConfig, grey: bool, state: Tra
         frames_since_confident=0,
         non_tracking_run=0,
         state=state,
+        psr_ref=0.0,
+        anchor_y=float(y + h / 2),
+        anchor_x=float(x + w / 2),
     )
 
 

@@ -4,7 +4,7 @@ Layout::
 
     u32 little-endian header length L
     L bytes of UTF-8 JSON header:
-        {"format": "astabscf-state", "v": 1,
+        {"format": "astabscf-state", "v": 2,
          "arrays": {name: [dtype, shape, offset, nbytes]}, ...any other JSON fields...}
     raw little-endian array buffers, at the offsets given (relative to the end of the header)
 
@@ -23,7 +23,9 @@ import numpy as np
 from core.errors import StateFormatError
 
 FORMAT_NAME = "astabscf-state"
-FORMAT_VERSION = 1
+# v2: the tracker's scalars gained the PSR reference and the re-detection anchor (psr_ref,
+# anchor_y, anchor_x); a v1 blob cannot be continued, and says so.
+FORMAT_VERSION = 2
 # Only plain numeric dtypes may travel; object/structured dtypes could smuggle anything.
 ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<c8", "<c16", "<i4", "<i8", "<u4", "|u1", "|b1"})
 MAX_HEADER_BYTES = 1 << 20
@@ -71,7 +73,10 @@ def decode(blob: bytes) -> tuple[dict, dict[str, np.ndarray]]:
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise StateFormatError("not an astabscf-state blob")
     if header.get("v") != FORMAT_VERSION:
-        raise StateFormatError(f"unsupported state version {header.get('v')!r} (expected {FORMAT_VERSION})")
+        raise StateFormatError(
+            f"unsupported state version {header.get('v')!r}: this release reads version {FORMAT_VERSION} "
+            "(a state written by another release cannot be continued; start the session again)"
+        )
     table = header.get("arrays")
     if not isinstance(table, dict):
         raise StateFormatError("state header has no array table")

@@ -28,6 +28,7 @@ while the target is lost; it keeps searching around the last confident position.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -46,6 +47,25 @@ from core.result import Box, TrackResult, TrackState
 from core.scalars import TrackerScalars, initial_scalars
 
 PSR_EXCLUDE = 5  # sidelobe excludes +-5 cells around the peak (an 11 x 11 window)
+_NO_SCALE_CHANGE = np.ones(1)  # re-detection candidates keep the scale
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Where the filter puts the target in the windows centred at `center`."""
+
+    center: tuple[float, float]  # the search windows' centre (y, x) in pixels
+    scale: float  # the tracker's scale the windows were sampled around
+    dy: float  # peak displacement from the centre, in cells of the measured scale
+    dx: float
+    scale_factor: float  # the scale change the detection chose
+    measured: int  # index of the scale the translation was read from
+    translation_scale: float  # that scale
+    psr: float
+    x: np.ndarray  # HC feature spectra of every scale (S, K, M, N//2+1)
+    deep_x: np.ndarray | None  # the deep block's spectrum at the centre scale
+    response: np.ndarray  # the (fused) response the translation was read from, (M, N)
+    deep_weight: float  # the deep block's share of that response (0 without one)
 
 
 def _check_frame(frame) -> np.ndarray:
@@ -73,6 +93,10 @@ class Tracker:
         self.deep: DeepBlock | None = None
         self._scalars: TrackerScalars | None = None
         self._arrays: dict[str, np.ndarray] = {}
+        # set record_diagnostics to keep, after every update, what the tracker saw and decided
+        # (`diagnostics`: scalars and maps; core.eval's inspect command renders them)
+        self.record_diagnostics = False
+        self.diagnostics: dict | None = None
 
     # ------------------------------------------------------------------ public interface
 
@@ -178,80 +202,196 @@ class Tracker:
             return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
         return frame
 
-    def _deep_features(self, s: TrackerScalars, deep: DeepBlock, image: np.ndarray, first: bool = False):
-        """The deep block's spectrum at the current position and scale (one CNN forward)."""
+    def _deep_features(
+        self, s: TrackerScalars, deep: DeepBlock, image: np.ndarray, first: bool = False, center=None
+    ):
+        """The deep block's spectrum at `center` (default: the target) and the current scale (one CNN forward)."""
         side = int(round(s.window_px * s.scale))
-        return deep.features(image, (s.pos_y, s.pos_x), side, self._arrays, first)
+        center = (s.pos_y, s.pos_x) if center is None else center
+        return deep.features(image, center, side, self._arrays, first)
 
     # ------------------------------------------------------------------ detection
 
-    def _respond(self, filt: np.ndarray, x: np.ndarray, deep_r_hat: np.ndarray | None = None):
+    def _respond(self, filt: np.ndarray, x: np.ndarray, deep_r_hat: np.ndarray | None = None, weight=0.0):
         assert self.hc is not None
         r_hat = np.einsum("kmn,skmn->smn", filt.conj(), x)
         if deep_r_hat is not None:
             # §3.7: r = beta r_HC + (1 - beta) r_DEEP, the deep spectrum already on the HC grid
-            weight = np.float32(self.config.deep_weight)
-            r_hat = ((1 - weight) * r_hat + weight * deep_r_hat).astype(np.complex64)
+            w = np.float32(weight)
+            r_hat = ((1 - w) * r_hat + w * deep_r_hat).astype(np.complex64)
         return r_hat, irfft2(r_hat, self.hc.grid)
 
-    def _track(self, s: TrackerScalars, image: np.ndarray) -> TrackResult:
+    def _deep_weight(self, detector: np.ndarray, x_centre: np.ndarray, deep_r_hat: np.ndarray) -> float:
+        """1 - β of §3.7: the configured weight, tilted per frame towards the block whose own
+        response is sharper (PSR ** deep_fusion_power; power 0 keeps the weight fixed)."""
+        cfg = self.config
+        power = cfg.deep_fusion_power
+        if power <= 0:
+            return cfg.deep_weight
+        assert self.hc is not None
+        grid = self.hc.grid
+        hc_psr = _psr(irfft2(np.einsum("kmn,kmn->mn", detector.conj(), x_centre), grid))
+        deep_psr = _psr(irfft2(deep_r_hat, grid))
+        a = cfg.deep_weight * max(deep_psr, 1e-3) ** power
+        b = (1 - cfg.deep_weight) * max(hc_psr, 1e-3) ** power
+        return float(np.clip(a / (a + b), cfg.deep_weight_min, cfg.deep_weight_max))
+
+    def _detect(
+        self, s: TrackerScalars, image: np.ndarray, center: tuple[float, float], factors, with_deep=True
+    ) -> Detection:
+        """Search the windows centred at `center` at the scales s.scale * factors (HC) and at
+        s.scale (deep, unless with_deep is False)."""
         cfg, hc, deep, arrays = self.config, self.hc, self.deep, self._arrays
         assert hc is not None
-        scales = s.scale * self.scale_factors
-        detect_pos, detect_scale = (s.pos_y, s.pos_x), s.scale
-        x = hc.features(image, detect_pos, scales)
+        scales = s.scale * factors
+        x = hc.features(image, center, scales)
         detector = hc.detection_filter(arrays)
         deep_x = deep_r_hat = None
-        if deep is not None:
+        weight = 0.0
+        if deep is not None and with_deep:
             # one forward at the centre scale; its response joins every HC scale (they differ by
             # 1 %, and the scale choice stays with the HC responses)
-            deep_x = self._deep_features(s, deep, image)
+            deep_x = self._deep_features(s, deep, image, center=center)
             deep_r_hat = deep.response_on_hc_grid(arrays, deep_x)
-        if cfg.scale_filter:
+            weight = self._deep_weight(detector, x[len(scales) // 2], deep_r_hat)
+        if cfg.scale_filter and len(scales) > 1:
             r_hat, r = self._respond(arrays["g_scale"], x)
             _, _, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             centre = len(scales) // 2
-            r_hat, r = self._respond(detector, x[centre : centre + 1], deep_r_hat)
+            r_hat, r = self._respond(detector, x[centre : centre + 1], deep_r_hat, weight)
             dys, dxs, _ = refine_peaks(r_hat, r, cfg.newton_iterations)
             dy, dx, response = float(dys[0]), float(dxs[0]), r[0]
-            translation_scale, measured = scales[centre], centre
+            measured = centre
         else:
-            r_hat, r = self._respond(detector, x, deep_r_hat)
+            r_hat, r = self._respond(detector, x, deep_r_hat, weight)
             dys, dxs, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             dy, dx, response = float(dys[best]), float(dxs[best]), r[best]
-            translation_scale, measured = scales[best], best
-        psr = _psr(response)
+            measured = best
+        return Detection(
+            center=center,
+            scale=s.scale,
+            dy=dy,
+            dx=dx,
+            scale_factor=float(factors[best]),
+            measured=measured,
+            translation_scale=float(scales[measured]),
+            psr=_psr(response),
+            x=x,
+            deep_x=deep_x,
+            response=response,
+            deep_weight=weight,
+        )
+
+    def _redetect(self, s: TrackerScalars, image: np.ndarray, current: Detection) -> Detection | None:
+        """The best candidate around the last confident position, if it beats `current`.
+
+        Coarse pass: the anchor and the 8 windows offset from it by `redetect_offset` of the
+        search window side, at the current scale, hand-crafted block only (BACF's window sees
+        about +-1.5 target sizes, so the ring reaches about three times as far). The cosine window
+        damps a target seen off-centre, so the `redetect_refine` candidates with the highest
+        peaks are searched again centred on their peak, with every block; the best of those is
+        accepted if its PSR reaches `redetect_min_quality` of the reference and the recovery
+        confidence, and beats the normal detection."""
+        cfg = self.config
+        step = cfg.redetect_offset * s.window_px * s.scale
+        coarse = []
+        for oy in (-1, 0, 1):
+            for ox in (-1, 0, 1):
+                center = self._clamped(s, s.anchor_y + oy * step, s.anchor_x + ox * step)
+                coarse.append(self._detect(s, image, center, _NO_SCALE_CHANGE, with_deep=False))
+        coarse.sort(key=lambda d: float(d.response.max()), reverse=True)
+        best: Detection | None = None
+        for candidate in coarse[: cfg.redetect_refine]:
+            cell_px = self._cell_px(candidate)
+            peak = self._clamped(
+                s, candidate.center[0] + candidate.dy * cell_px, candidate.center[1] + candidate.dx * cell_px
+            )
+            refined = self._detect(s, image, peak, _NO_SCALE_CHANGE)
+            if best is None or refined.psr > best.psr:
+                best = refined
+        assert best is not None
+        recover_psr = cfg.psr_floor + cfg.recover_confidence * (cfg.psr_full - cfg.psr_floor)
+        if best.psr > current.psr and best.psr >= max(cfg.redetect_min_quality * s.psr_ref, recover_psr):
+            return best
+        return None
+
+    def _cell_px(self, det: Detection) -> float:
+        assert self.hc is not None
+        return self.hc.cell_px * det.translation_scale
+
+    @staticmethod
+    def _clamped(s: TrackerScalars, y: float, x: float) -> tuple[float, float]:
+        return (min(max(y, 0.0), s.frame_h - 1.0), min(max(x, 0.0), s.frame_w - 1.0))
+
+    def _track(self, s: TrackerScalars, image: np.ndarray) -> TrackResult:
+        cfg, hc, deep = self.config, self.hc, self.deep
+        assert hc is not None
+        det = self._detect(s, image, (s.pos_y, s.pos_x), self.scale_factors)
+        redetected = False
+        if (
+            cfg.redetect
+            and s.psr_ref > 0
+            and s.state in (TrackState.UNCERTAIN, TrackState.LOST)
+            and s.non_tracking_run >= cfg.redetect_after
+        ):
+            found = self._redetect(s, image, det)
+            if found is not None:
+                det, redetected = found, True
+        psr = det.psr
         confidence = float(np.clip((psr - cfg.psr_floor) / (cfg.psr_full - cfg.psr_floor), 0.0, 1.0))
+        quality = psr / s.psr_ref if s.psr_ref > 0 else 1.0
 
         # BACF rounds the displacement to whole pixels
-        step_px = hc.cell_px * translation_scale
-        move_y, move_x = round(dy * step_px), round(dx * step_px)
-        s.pos_y = float(min(max(s.pos_y + move_y, 0.0), s.frame_h - 1.0))
-        s.pos_x = float(min(max(s.pos_x + move_x, 0.0), s.frame_w - 1.0))
-        s.scale = float(min(max(s.scale * self.scale_factors[best], s.scale_min), s.scale_max))
+        step_px = hc.cell_px * det.translation_scale
+        move_y, move_x = round(det.dy * step_px), round(det.dx * step_px)
+        s.pos_y = float(min(max(det.center[0] + move_y, 0.0), s.frame_h - 1.0))
+        s.pos_x = float(min(max(det.center[1] + move_x, 0.0), s.frame_w - 1.0))
+        s.scale = float(min(max(s.scale * det.scale_factor, s.scale_min), s.scale_max))
         s.age += 1
 
-        state = self._next_state(s, confidence)
+        state = self._next_state(s, confidence, quality)
+        if state == TrackState.TRACKING:
+            s.anchor_y, s.anchor_x = s.pos_y, s.pos_x
         confident = confidence >= cfg.min_confidence
         s.frames_since_confident = 0 if confident else s.frames_since_confident + 1
         # ASRCF's update_interval: learn on every k-th frame only (k = 1: every frame, as BACF)
-        updated = confident and cfg.learning_rate > 0 and s.age % cfg.update_interval == 0
+        rate_scale = 1.0
+        if cfg.learn_quality_ramp > 0:  # the rate rises from 0 at learn_min_quality to 1 a ramp above
+            rate_scale = min(max((quality - cfg.learn_min_quality) / cfg.learn_quality_ramp, 0.0), 1.0)
+        updated = (
+            confident
+            and quality >= cfg.learn_min_quality
+            and rate_scale > 0
+            and (state == TrackState.TRACKING or not cfg.learn_only_tracking)
+            and not redetected
+            and cfg.learning_rate > 0
+            and s.age % cfg.update_interval == 0
+        )
         if updated:
+            if s.psr_ref <= 0:
+                s.psr_ref = psr
+            elif quality >= cfg.quality_ref_min:  # marginal frames must not drag the reference down
+                s.psr_ref = (1 - cfg.quality_rate) * s.psr_ref + cfg.quality_rate * psr
             deep_sample = None
             if cfg.fourier_shift_training:
-                sample = hc.training_sample(x[measured], move_y, move_x, translation_scale)
+                sample = hc.training_sample(det.x[det.measured], move_y, move_x, det.translation_scale)
                 if deep is not None:
-                    assert deep_x is not None
+                    assert det.deep_x is not None
                     deep_sample = deep.training_sample(
-                        deep_x, s.pos_y - detect_pos[0], s.pos_x - detect_pos[1], detect_scale
+                        det.deep_x,
+                        s.pos_y - det.center[0],
+                        s.pos_x - det.center[1],
+                        det.scale,
                     )
             else:
                 sample = hc.features(image, (s.pos_y, s.pos_x), [s.scale])[0]
                 if deep is not None:
                     deep_sample = self._deep_features(s, deep, image)
-            self._learn(s, image, sample, deep_sample, first=False)
+            self._learn(s, image, sample, deep_sample, first=False, rate_scale=rate_scale)
+        if self.record_diagnostics:
+            self.diagnostics = self._diagnose(det, quality, confidence, state, updated, redetected)
         return TrackResult(
             box=self._box(s),
             confidence=confidence,
@@ -263,17 +403,47 @@ class Tracker:
             frames_since_confident=s.frames_since_confident,
         )
 
+    def _diagnose(self, det: Detection, quality, confidence, state, updated, redetected) -> dict:
+        """What this frame's detection and learning looked like (maps centred on the window)."""
+        s = self._require_scalars("diagnostics")
+        out: dict = {
+            "psr": det.psr,
+            "quality": quality,
+            "psr_ref": s.psr_ref,
+            "confidence": confidence,
+            "state": str(state),
+            "learned": updated,
+            "redetected": redetected,
+            "deep_share": det.deep_weight,
+            "search_center": det.center,
+            "response": np.fft.fftshift(det.response).astype(np.float32),
+        }
+        for block in (self.hc, self.deep):
+            if block is None:
+                continue
+            name = block.prefix or "hc_"
+            w = self._arrays.get(block.name("w_ref"))
+            if w is not None:
+                out[name + "weight"] = w.copy()
+            h = self._arrays.get(block.name("h_prev"))
+            if h is not None:
+                out[name + "attention_share"] = (h != 0).mean(axis=0).astype(np.float32)
+            if block.last_mask is not None:
+                out[name + "mask"] = block.last_mask.copy()
+        return out
+
     @staticmethod
     def _box(s: TrackerScalars) -> Box:
         h, w = s.base_h * s.scale, s.base_w * s.scale
         return (s.pos_x - w / 2, s.pos_y - h / 2, w, h)
 
-    def _next_state(self, s: TrackerScalars, confidence: float) -> TrackState:
+    def _next_state(self, s: TrackerScalars, confidence: float, quality: float) -> TrackState:
         cfg = self.config
         if s.state in (TrackState.UNCERTAIN, TrackState.LOST):
             good = confidence >= cfg.recover_confidence
         else:
             good = confidence >= cfg.min_confidence
+        good = good and quality >= cfg.track_min_quality
         if good:
             s.non_tracking_run = 0
             state = TrackState.TRACKING
@@ -285,7 +455,9 @@ class Tracker:
 
     # ------------------------------------------------------------------ learning
 
-    def _learn(self, s: TrackerScalars, image, sample, deep_sample, *, first: bool) -> None:
+    def _learn(
+        self, s: TrackerScalars, image, sample, deep_sample, *, first: bool, rate_scale: float = 1.0
+    ) -> None:
         """Train every block on its sample at the current position (frame_no counts this frame)."""
         frame_no = s.age + 1
         blocks: list[tuple[HandCraftedBlock | DeepBlock, np.ndarray]] = []
@@ -301,7 +473,10 @@ class Tracker:
                 if gray is None:
                     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
                 mask = self._mask(s, gray, block)
-            block.learn(self._arrays, block_sample, first=first, frame_no=frame_no, mask=mask)
+            block.learn(
+                self._arrays, block_sample, first=first, frame_no=frame_no, mask=mask, rate_scale=rate_scale
+            )
+            block.last_mask = mask
 
     def _mask(self, s: TrackerScalars, gray: np.ndarray, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
         """The saliency mask (§3.1) on a block's crop, at the current position and scale."""

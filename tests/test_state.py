@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from core.errors import StateFormatError
-from core.state import decode, encode
+from core.state import FORMAT_VERSION, decode, encode
 
 
 def _arrays():
@@ -28,7 +28,7 @@ def test_roundtrip_is_exact():
     blob = encode(header, arrays)
     out_header, out_arrays = decode(blob)
     assert out_header["scalars"] == header["scalars"] and out_header["config"] == header["config"]
-    assert out_header["format"] == "astabscf-state" and out_header["v"] == 1
+    assert out_header["format"] == "astabscf-state" and out_header["v"] == FORMAT_VERSION == 2
     for name, arr in arrays.items():
         assert out_arrays[name].dtype == arr.dtype and out_arrays[name].shape == arr.shape
         assert np.array_equal(out_arrays[name], arr)
@@ -46,7 +46,8 @@ def _reencode_header(blob, mutate):
 @pytest.mark.parametrize(
     "mutate",
     [
-        lambda h: h.update(v=2),
+        lambda h: h.update(v=1),  # an older release's state
+        lambda h: h.update(v=FORMAT_VERSION + 1),
         lambda h: h.update(format="other"),
         lambda h: h.pop("arrays"),
         lambda h: h["arrays"].update(weights=["<f4", [5, 3], 0, 40]),  # size mismatch
@@ -74,3 +75,11 @@ def test_truncated_payload_is_rejected():
     blob = encode({}, _arrays())
     with pytest.raises(StateFormatError):
         decode(blob[:-8])
+
+
+def test_an_older_version_is_refused_with_a_reason():
+    blob = _reencode_header(encode({}, _arrays()), lambda h: h.update(v=1))
+    with pytest.raises(
+        StateFormatError, match=r"version 1: this release reads version 2.*start the session again"
+    ):
+        decode(blob)

@@ -65,6 +65,7 @@ class FeatureBlock:
         self.prefix = prefix
         self.window = np.outer(np.hanning(grid.M), np.hanning(grid.N)).astype(np.float32)
         self.label = gaussian_label(grid, sigma)
+        self.last_mask: np.ndarray | None = None  # the saliency mask of the last training (diagnostics)
 
     @staticmethod
     def label_sigma(target_cells: tuple[float, float], factor: float) -> float:
@@ -114,18 +115,26 @@ class FeatureBlock:
     # ------------------------------------------------------------------ training
 
     def learn(
-        self, arrays: dict, sample: np.ndarray, *, first: bool, frame_no: int, mask: np.ndarray | None
+        self,
+        arrays: dict,
+        sample: np.ndarray,
+        *,
+        first: bool,
+        frame_no: int,
+        mask: np.ndarray | None,
+        rate_scale: float = 1.0,
     ) -> tuple[np.ndarray, np.ndarray]:
         """One training step (§3.9): update the feature model, train, keep the detector.
 
         frame_no counts frames since (re)init, this one included (1 = the init frame); mask is
-        the saliency mask on this block's crop (None: no background suppression). Returns the
+        the saliency mask on this block's crop (None: no background suppression); rate_scale
+        scales the learning rate (the tracker lowers it on frames of poorer quality). Returns the
         updated feature model and the trained (unconstrained) filter spectrum g.
         """
         if first:
             model = sample
         else:
-            eta = np.float32(self.learning_rate)
+            eta = np.float32(self.learning_rate * rate_scale if rate_scale != 1.0 else self.learning_rate)
             model = ((1 - eta) * arrays[self.name("model")] + eta * sample).astype(np.complex64)
         arrays[self.name("model")] = model
         g, h = train_block(

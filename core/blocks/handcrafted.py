@@ -68,8 +68,10 @@ class HandCraftedBlock(FeatureBlock):
         """The target's size in cells of this block, for the saliency mask."""
         return (target_px[0] / (scale * self.cell), target_px[1] / (scale * self.cell))
 
-    def learn(self, arrays: dict, sample: np.ndarray, *, first: bool, frame_no: int, mask):
-        model, g = super().learn(arrays, sample, first=first, frame_no=frame_no, mask=mask)
+    def learn(self, arrays: dict, sample: np.ndarray, *, first: bool, frame_no: int, mask, rate_scale=1.0):
+        model, g = super().learn(
+            arrays, sample, first=first, frame_no=frame_no, mask=mask, rate_scale=rate_scale
+        )
         cfg = self.config
         if cfg.scale_filter:
             # plain BACF on the same features picks the scale; without any ASTABSCF extra the

@@ -1,4 +1,4 @@
-"""``python -m core.eval [run|compare|diverge|speed] ...``: see :mod:`core.eval.cli` for the commands.
+"""``python -m core.eval [run|compare|diverge|speed|inspect] ...``: see :mod:`core.eval.cli` for the commands.
 
     python -m core.eval --sequences DIR --preset full [--preset baseline ...]
                         [--variant NAME=JSON ...] [--peer cv-CSRT --peer cv-KCF] --out DIR
@@ -46,7 +46,7 @@ def pin_threads(threads: int, argv: list[str]) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
-    if args.command in ("run", "speed"):
+    if args.command in ("run", "speed", "inspect"):
         pin_threads(args.threads, argv)
         import cv2
 
@@ -64,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         from . import diverge
 
         return diverge.main(args)
+    if args.command == "inspect":
+        from . import inspect
+
+        return inspect.main(args)
     from . import speed
 
     return speed.main(args, argv)

@@ -4,6 +4,8 @@
     python -m core.eval compare A B [--json FILE]                          paired statistics
     python -m core.eval diverge A B [--images DIR]                         where one loses the target
     python -m core.eval speed --sequences DIR --preset P ... --peer cv-CSRT  interleaved timing
+    python -m core.eval inspect --sequences DIR --sequence S --preset P --frames A:B [--out DIR]
+                                                                            the tracker's internals
 
 A bare invocation (``python -m core.eval --sequences ...``) is the ``run`` command, as it always
 was. A and B name earlier ``run`` outputs: ``DIR`` (a folder holding one tracker) or
@@ -14,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 
-COMMANDS = ("run", "compare", "diverge", "speed")
+COMMANDS = ("run", "compare", "diverge", "speed", "inspect")
 _HELP_FLAGS = ("-h", "--help")
 
 
@@ -115,6 +117,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_tracker_options(speed, default_peers=["cv-CSRT"])
     speed.add_argument("--json", default=None, metavar="FILE", help="also write the timings as JSON")
+
+    inspect = commands.add_parser(
+        "inspect",
+        help="one tracker's per-frame internals: PSR, quality, state, learning, maps",
+        description="Run one of our trackers with diagnostics on one sequence and print, for the "
+        "chosen frames, IoU, PSR, quality, confidence, state, learning and re-detection; with --out "
+        "one PNG per frame with the search region, the response map and each block's spatial "
+        "weight, saliency mask and attention support.",
+    )
+    inspect.add_argument("--sequences", required=True, help="OTB-layout folder")
+    inspect.add_argument("--sequence", required=True, help="the sequence to inspect")
+    inspect.add_argument("--preset", action="append", default=[], help="one of our presets")
+    inspect.add_argument(
+        "--variant", action="append", default=[], metavar="NAME=JSON", help="or a config variant"
+    )
+    inspect.add_argument("--frames", default=None, metavar="A:B", help="0-based, inclusive (default: all)")
+    inspect.add_argument("--out", default=None, metavar="DIR", help="write one PNG per frame here")
+    inspect.add_argument(
+        "--manifest", default=None, help="manifest.json (default: inside or next to --sequences)"
+    )
+    inspect.add_argument(
+        "--threads", type=int, default=1, help="BLAS/OpenMP/numba/OpenCV threads (default 1)"
+    )
     return parser
 
 

@@ -1,0 +1,132 @@
+"""Robustness switches of the tracker: learning gated by response quality, no learning while the
+target is not tracked, re-detection around the last confident position, and the diagnostics that
+show what the tracker decided. Each test also runs the switch off, so a switch that silently
+became a no-op fails here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from synthetic import Scene, iou
+
+from core import Tracker, TrackerConfig
+
+GATED = {
+    "learn_min_quality": 0.6,
+    "track_min_quality": 0.6,
+    "learn_only_tracking": True,
+    "quality_ref_min": 0.75,
+}
+
+
+def _occlusion_clip():
+    """The object drifts right; frames 12-17 a grey occluder covers it; then it is visible again."""
+    scene = Scene(seed=1)
+    frames, boxes = [], []
+    for t in range(30):
+        center = (80 + 2.0 * t, 90.0)
+        occluder = (int(center[0]) - 45, 40, 90, 100) if 12 <= t < 18 else None
+        frame, box = scene.frame(center, occluder)
+        frames.append(frame)
+        boxes.append(box)
+    return frames, boxes
+
+
+def _run(config: dict, frames, first_box, diagnostics=False):
+    tracker = Tracker(TrackerConfig(**config))
+    tracker.record_diagnostics = diagnostics
+    results = [tracker.init(frames[0], first_box)]
+    seen = [None]
+    for frame in frames[1:]:
+        results.append(tracker.update(frame))
+        seen.append(tracker.diagnostics)
+    return results, seen
+
+
+def test_gated_learning_skips_the_occluded_frames_and_keeps_the_target():
+    frames, boxes = _occlusion_clip()
+    gated, diagnostics = _run({"preset": "full", **GATED}, frames, boxes[0], diagnostics=True)
+    occluded = range(13, 18)
+    assert not any(gated[i].model_updated for i in occluded), "the gate let the occluder into the model"
+    assert any(gated[i].state != "tracking" for i in occluded)
+    assert all(diagnostics[i]["quality"] < 0.6 for i in occluded if not gated[i].model_updated)
+    assert iou(gated[-1].box, boxes[-1]) > 0.5
+    assert gated[-1].state == "tracking" and gated[-1].model_updated
+
+    ungated, _ = _run({"preset": "full"}, frames, boxes[0])
+    assert any(ungated[i].model_updated for i in occluded), "without the gate the model learns the occluder"
+
+
+def test_no_learning_outside_state_tracking():
+    frames, boxes = _occlusion_clip()
+    config = {"preset": "full", "track_min_quality": 0.6}  # occluded frames are not 'tracking'
+    free, _ = _run(config, frames, boxes[0])
+    assert any(r.model_updated and r.state != "tracking" for r in free[1:]), (
+        "the clip must have frames that learn while not tracking, or this test proves nothing"
+    )
+    strict, _ = _run({**config, "learn_only_tracking": True}, frames, boxes[0])
+    assert all(r.state == "tracking" for r in strict[1:] if r.model_updated)
+
+
+def _jump_clip():
+    """The object sits still, vanishes for 3 frames and comes back far away: about 1.2 search
+    windows off, beyond what one window can see."""
+    scene = Scene(size=(360, 480), obj=(30, 26), seed=2)
+    frames, boxes = [], []
+    for t in range(40):
+        if t < 10:
+            center = (150.0, 120.0)
+        elif t < 13:
+            center = None
+        else:
+            center = (150.0 + 105.0, 120.0 + 70.0)
+        frame, box = scene.frame(center)
+        frames.append(frame)
+        boxes.append(box)
+    return frames, boxes
+
+
+def test_redetection_finds_a_target_that_reappears_far_away():
+    frames, boxes = _jump_clip()
+    config = {"preset": "full", **GATED, "redetect_min_quality": 0.8}
+    searched, diagnostics = _run({**config, "redetect": True}, frames, boxes[0], diagnostics=True)
+    assert any(d and d["redetected"] for d in diagnostics), "re-detection never moved the target"
+    assert iou(searched[-1].box, boxes[-1]) > 0.5 and searched[-1].state == "tracking"
+    stuck, _ = _run(config, frames, boxes[0])
+    assert iou(stuck[-1].box, boxes[-1]) < 0.1, "without re-detection the target is out of reach"
+
+
+def test_a_vanished_target_is_reported_lost_and_no_candidate_is_accepted():
+    scene = Scene(seed=3)
+    frames, boxes = [], []
+    for t in range(25):
+        frame, box = scene.frame((100.0, 90.0) if t < 5 else None)
+        frames.append(frame)
+        boxes.append(box)
+    results, diagnostics = _run(
+        {"preset": "full", **GATED, "redetect": True, "redetect_min_quality": 0.8, "max_uncertain_frames": 5},
+        frames,
+        boxes[0],
+        True,
+    )
+    assert [r.state for r in results[-5:]] == ["lost"] * 5
+    assert not any(d["redetected"] for d in diagnostics[5:]), "a jump onto background"
+    assert not any(r.model_updated for r in results[6:])
+
+
+def test_diagnostics_are_recorded_only_when_asked():
+    frames, boxes = _occlusion_clip()
+    tracker = Tracker(TrackerConfig(preset="full"))
+    tracker.init(frames[0], boxes[0])
+    tracker.update(frames[1])
+    assert tracker.diagnostics is None
+    tracker.record_diagnostics = True
+    result = tracker.update(frames[2])
+    d = tracker.diagnostics
+    assert d is not None and d["psr"] == pytest.approx(result.psr) and d["state"] == result.state
+    assert d["learned"] == result.model_updated and d["response"].ndim == 2
+    grid = tracker.hc.grid
+    assert d["response"].shape == (grid.M, grid.N)
+    assert d["hc_weight"].shape == (grid.crop_h, grid.crop_w)
+    assert d["hc_mask"].shape == (grid.crop_h, grid.crop_w)
+    assert np.all((d["hc_attention_share"] >= 0) & (d["hc_attention_share"] <= 1))
