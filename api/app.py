@@ -48,6 +48,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             max_pixels=settings.max_pixels,
             max_tasks_per_child=settings.max_tasks_per_child or None,
             step_timeout_s=settings.step_timeout_s,
+            queue_max=settings.admission_queue,
+            queue_wait_s=settings.admission_wait_s,
+            on_admission=metrics.observe_admission,
         )
         await pool.start()
         manager = SessionManager(store, pool, settings.session_limits())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import secrets
 
 import orjson
@@ -46,8 +45,8 @@ def problem_body(err: ServiceError, instance: str) -> dict:
 
 def problem_response(err: ServiceError, instance: str, headers: dict | None = None) -> Response:
     headers = dict(headers or {})
-    if err.retry_after_s is not None:
-        headers["Retry-After"] = str(max(1, math.ceil(err.retry_after_s)))
+    if err.retry_after_header is not None:
+        headers["Retry-After"] = str(err.retry_after_header)
     if err.code == "unsupported_media_type":
         headers["Accept"] = "image/jpeg"
     if err.code == "unauthenticated":

@@ -40,6 +40,8 @@ async def readyz(ctx: AppContext = Depends(get_ctx)):
 async def metrics(ctx: AppContext = Depends(get_ctx)):
     m = ctx.metrics
     m.inflight.set(ctx.pool.inflight)
+    m.queued.set(ctx.pool.admission.queued)
+    m.drain_rate.set(ctx.pool.admission.drain_rate() or 0.0)
     m.pool_size.set(ctx.pool.size)
     m.pool_restarts.set(ctx.pool.restarts)
     m.pool_affinity_hits.set(ctx.pool.affinity_hits)

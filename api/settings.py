@@ -23,6 +23,10 @@ class Settings(BaseSettings):
     max_inflight: int = Field(0, ge=0, description="frames submitted at once; 0 = 2 x pool_size")
     max_tasks_per_child: int = Field(0, ge=0, description="recycle workers after N frames; 0 = never")
     step_timeout_s: float = Field(30.0, gt=0)
+    # admission queue for REST, creates and lossless work when every slot is busy (FIFO);
+    # realtime WebSocket frames never wait. 0 entries = refuse at once, as realtime frames are.
+    admission_queue: int = Field(64, ge=0, description="requests waiting for a worker slot at most")
+    admission_wait_s: float = Field(2.0, ge=0, description="longest wait for a slot before 503")
 
     # sessions
     max_sessions: int = Field(64, ge=1)

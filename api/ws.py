@@ -107,6 +107,15 @@ def error_message(code: str, detail: str, seq: int | None = None) -> dict:
     return {"type": "error", "code": code, "detail": detail, "seq": seq}
 
 
+def service_error_message(err: ServiceError, seq: int | None = None) -> dict:
+    """The error message for a ServiceError: with `retry_after_s` (whole seconds, as REST's
+    Retry-After) when the error says when to try again (503, 429, 409 session_busy)."""
+    msg = error_message(err.code, err.detail, seq)
+    if err.retry_after_header is not None:
+        msg["retry_after_s"] = err.retry_after_header
+    return msg
+
+
 class StreamConnection:
     def __init__(self, ctx: AppContext, ws: WebSocket, sid: str, mode: str, owner: str | None):
         self.ctx, self.ws, self.sid, self.mode, self.owner = ctx, ws, sid, mode, owner
@@ -232,7 +241,7 @@ class StreamConnection:
                     m.frames_dropped.labels(err.code).inc()
                     self.emit_if_room({"type": "dropped", "seq": item.seq, "reason": err.code})
                     continue
-                await self.emit(error_message(err.code, err.detail, item.seq))
+                await self.emit(service_error_message(err, item.seq))
                 continue
             if not replayed:
                 m.observe_result(result, "ws")
@@ -460,7 +469,7 @@ async def session_stream(ws: WebSocket, session_id: str):
     try:
         rec = await ctx.manager.record(session_id, owner=owner)
     except ServiceError as err:
-        await ws.send_text(_json(error_message(err.code, err.detail)))
+        await ws.send_text(_json(service_error_message(err)))
         return await safe_close(ws, FATAL_CLOSE_CODES.get(err.code, CLOSE_TRY_AGAIN), err.code)
     conn = StreamConnection(ctx, ws, session_id, mode, owner)
     await conn.emit(_hello(ctx, session_id, mode, rec.seq, rec.meta["frame_size"]))
@@ -495,7 +504,7 @@ async def inband_stream(ws: WebSocket):
         rec, result = await ctx.manager.create(jpeg, header.get("box"), header.get("config"), owner=owner)
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
-        await ws.send_text(_json(error_message(err.code, err.detail, 0)))
+        await ws.send_text(_json(service_error_message(err, 0)))
         retry_later = err.status in (429, 503)
         return await safe_close(ws, CLOSE_TRY_AGAIN if retry_later else CLOSE_POLICY, err.code)
     ctx.metrics.sessions_created.inc()

@@ -7,6 +7,8 @@ place so both transports agree.
 
 from __future__ import annotations
 
+import math
+
 # code -> (HTTP status, title)
 PROBLEM_CODES: dict[str, tuple[int, str]] = {
     "bad_request": (400, "Bad request"),
@@ -51,3 +53,11 @@ class ServiceError(Exception):
     @property
     def title(self) -> str:
         return PROBLEM_CODES[self.code][1]
+
+    @property
+    def retry_after_header(self) -> int | None:
+        """Retry-After in whole seconds as sent (REST header, WebSocket `retry_after_s`): the
+        estimate rounded up, at least 1."""
+        if self.retry_after_s is None:
+            return None
+        return max(1, math.ceil(self.retry_after_s))

@@ -5,11 +5,12 @@ event loop writes the request and awaits the reply directly, with no executor th
 the way (those hops cost 1-1.5 ms each way after a step on this machine, see
 docs/BENCHMARKS.md), and nothing is pickled: headers are JSON, blobs are raw bytes.
 
-Admission control: at most `max_inflight` frames are admitted at once (running + waiting for an
-idle worker). A caller that cannot wait (REST, realtime WebSocket) gets 503 `overloaded` at once;
-a lossless stream waits for a slot (it has stopped reading its socket meanwhile, so the wait is
-bounded by the number of connections, not by frames). A worker that dies or runs past
-`step_timeout_s` is killed and replaced; the frame it had answers 503 and nothing is committed.
+Admission control (`service.admission`): at most `max_inflight` frames hold a slot at once
+(running + waiting for an idle worker). A realtime WebSocket frame that finds none free is refused
+at once (503 `overloaded`, reported as dropped); REST calls, creates and lossless work wait in one
+FIFO queue bounded in entries (`queue_max`) and time (`queue_wait_s`), then 503 with a Retry-After
+from the measured drain rate. A worker that dies or runs past `step_timeout_s` is killed and
+replaced; the frame it had answers 503 and nothing is committed.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import struct
 import time
 from collections import OrderedDict
 
+from service.admission import Admission, Observer
 from service.errors import ServiceError
 from service.framing import decode_message
 from service.worker import pack, worker_main
@@ -100,13 +102,18 @@ class WorkerPool:
         max_pixels: int,
         max_tasks_per_child: int | None = None,
         step_timeout_s: float = 30.0,
+        queue_max: int = 64,
+        queue_wait_s: float = 2.0,
+        on_admission: Observer | None = None,
     ):
         self.size = size
         self.max_inflight = max_inflight or 2 * size
         self.max_pixels = max_pixels
         self.max_tasks_per_child = max_tasks_per_child
         self.step_timeout_s = step_timeout_s
-        self._slots = asyncio.Semaphore(self.max_inflight)
+        self.admission = Admission(
+            self.max_inflight, queue_max=queue_max, wait_s=queue_wait_s, observe=on_admission
+        )
         self._idle: list[_Worker] = []
         self._idle_changed = asyncio.Event()
         self._workers: set[_Worker] = set()
@@ -159,6 +166,7 @@ class WorkerPool:
 
     async def close(self) -> None:
         self._closed = True
+        self.admission.close()
         for task in list(self._replacing):
             task.cancel()
         for worker in list(self._workers):
@@ -226,47 +234,43 @@ class WorkerPool:
         fallback=None,
     ):
         """One request to one worker; returns (reply header, payload, worker).
-        wait=False: 503 overloaded when every slot is taken. `prefer`: the worker to use if idle;
-        `fallback() -> (header, payload)`: the self-contained request (state blob included) to
-        send when another worker is taken instead, or when the preferred one answers
-        `cache_miss`."""
-        if self._closed:
-            raise ServiceError("overloaded", "the worker pool is shut down", retry_after_s=1)
-        if not wait and self._slots.locked():
-            raise ServiceError(
-                "overloaded", f"all {self.max_inflight} worker slots are busy", retry_after_s=1
+        wait=False: 503 overloaded when every slot is taken; wait=True: wait in the admission
+        queue (bounded), 503 when it is full or the wait runs out. `prefer`: the worker to use
+        if idle; `fallback() -> (header, payload)`: the self-contained request (state blob
+        included) to send when another worker is taken instead, or when the preferred one
+        answers `cache_miss`."""
+        await self.admission.enter(wait=wait)  # 503 overloaded when refused (or shut down)
+        self.inflight += 1
+        try:
+            worker = await self._idle_worker(prefer)
+            if prefer is not None and worker is not prefer and fallback is not None:
+                header, payload = fallback()
+            # The exchange runs in its own task: a caller that goes away (a WebSocket
+            # closed mid-frame) must not leave a reply unread on the worker's socket.
+            exchange = asyncio.get_running_loop().create_task(
+                self._exchange(worker, header, payload, fallback)
             )
-        async with self._slots:
-            self.inflight += 1
+            exchange.add_done_callback(_retrieve)
             try:
-                worker = await self._idle_worker(prefer)
-                if prefer is not None and worker is not prefer and fallback is not None:
-                    header, payload = fallback()
-                # The exchange runs in its own task: a caller that goes away (a WebSocket
-                # closed mid-frame) must not leave a reply unread on the worker's socket.
-                exchange = asyncio.get_running_loop().create_task(
-                    self._exchange(worker, header, payload, fallback)
-                )
-                exchange.add_done_callback(_retrieve)
-                try:
-                    reply = await asyncio.wait_for(asyncio.shield(exchange), self.step_timeout_s)
-                except WorkerDied:
-                    self._replace(worker, "died during a frame")
-                    raise ServiceError(
-                        "overloaded", "a worker process died; it is being replaced", retry_after_s=1
-                    ) from None
-                except TimeoutError:
-                    self._replace(worker, "step timeout")
-                    raise ServiceError(
-                        "overloaded", f"frame took longer than {self.step_timeout_s} s", retry_after_s=1
-                    ) from None
-                except asyncio.CancelledError:
-                    exchange.add_done_callback(lambda task: self._finished(worker, task))
-                    raise
-                self._finished(worker, exchange)
-                return (*reply, worker)
-            finally:
-                self.inflight -= 1
+                reply = await asyncio.wait_for(asyncio.shield(exchange), self.step_timeout_s)
+            except WorkerDied:
+                self._replace(worker, "died during a frame")
+                raise ServiceError(
+                    "overloaded", "a worker process died; it is being replaced", retry_after_s=1
+                ) from None
+            except TimeoutError:
+                self._replace(worker, "step timeout")
+                raise ServiceError(
+                    "overloaded", f"frame took longer than {self.step_timeout_s} s", retry_after_s=1
+                ) from None
+            except asyncio.CancelledError:
+                exchange.add_done_callback(lambda task: self._finished(worker, task))
+                raise
+            self._finished(worker, exchange)
+            return (*reply, worker)
+        finally:
+            self.inflight -= 1
+            self.admission.leave()
 
     @staticmethod
     async def _exchange(worker: _Worker, header: dict, payload: bytes, fallback):

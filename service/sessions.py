@@ -85,6 +85,7 @@ class SessionManager:
         self.store = store
         self.pool = pool
         self.limits = limits
+        self._creating = 0  # creates of this replica past the session-limit check, not yet stored
 
     # ------------------------------------------------------------------ helpers
 
@@ -192,15 +193,27 @@ class SessionManager:
         box = parse_box(box)
         check_box_in_frame(box, info)
         effective = validate_config(config)
-        if await self.store.count() >= self.limits.max_sessions:  # fail before computing
+        # The session limit (429) is decided here, before any tracker work, counting the creates
+        # already on their way, so a burst larger than the room is refused at once instead of
+        # spending an init on each and being refused at commit. Busy workers are not a reason to
+        # refuse a create: it waits in the pool's admission queue like any REST call (503 only
+        # when that wait runs out). The store's create checks the limit again, atomically.
+        if await self.store.count() + self._creating >= self.limits.max_sessions:
             raise ServiceError(
                 "too_many_sessions",
                 f"{self.limits.max_sessions} sessions are open",
                 retry_after_s=max(1.0, self.limits.session_ttl_s),
             )
         sid = "s_" + secrets.token_hex(12)
+        self._creating += 1
+        try:
+            return await self._create(sid, jpeg, box, effective, owner=owner, seq=seq, t_start=t_start)
+        finally:
+            self._creating -= 1
+
+    async def _create(self, sid, jpeg, box, effective, *, owner, seq, t_start):
         state, out = await self._compute(
-            None, jpeg, {"op": "init", "box": list(box), "config": effective}, wait=False, session=(sid, 0)
+            None, jpeg, {"op": "init", "box": list(box), "config": effective}, wait=True, session=(sid, 0)
         )
         now_ms = int(time.time() * 1000)
         meta = {
@@ -233,12 +246,14 @@ class SessionManager:
         jpeg: bytes,
         *,
         owner: str | None,
-        wait_for_pool: bool = False,
+        wait_for_pool: bool = True,
         dropped: int = 0,
         t_start: float | None = None,
     ) -> tuple[dict, bool]:
         """Track one frame; returns (result, replayed) where replayed means `seq` was the last
-        applied one and the stored result came back (every field but latency_ms identical)."""
+        applied one and the stored result came back (every field but latency_ms identical).
+        wait_for_pool=False (realtime streams): 503 at once when no worker slot is free,
+        instead of waiting in the admission queue."""
         return await self._apply(
             sid, seq, jpeg, owner=owner, box=None, wait=wait_for_pool, dropped=dropped, t_start=t_start
         )
@@ -251,7 +266,7 @@ class SessionManager:
         box,
         *,
         owner: str | None,
-        wait_for_pool: bool = False,
+        wait_for_pool: bool = True,
         t_start: float | None = None,
     ) -> tuple[dict, bool]:
         return await self._apply(

@@ -1,9 +1,11 @@
-"""Process-level faults on one replica: overload (REST 503 + Retry-After, WebSocket drops), a
-worker process crash (pool rebuilt, service goes on), and graceful shutdown on SIGTERM
-(in-flight frames finish, streams closed with 1001/1012, clean exit). SERVICE.md §3.6.
+"""Process-level faults on one replica: overload (REST 503 + Retry-After once the admission wait
+runs out, WebSocket drops), a worker process crash (pool rebuilt, service goes on), and graceful
+shutdown on SIGTERM (in-flight frames finish, streams closed with 1001/1012, clean exit).
+SERVICE.md §3.6.
 
-The replica has one worker, one in-flight slot and a test-only step delay
-(TRACKER_STEP_DELAY_MS), so "the pool is busy" is a fact the test controls, not a race.
+The replica has one worker, one in-flight slot, a test-only step delay (TRACKER_STEP_DELAY_MS)
+longer than its admission wait, so "the pool is busy for longer than a request may wait" is a fact
+the test controls, not a race. (Bursts the queue absorbs: test_reliability_burst.py.)
 """
 
 from __future__ import annotations
@@ -25,11 +27,13 @@ from service.framing import encode_message
 pytestmark = pytest.mark.slow
 
 DELAY_MS = 1000
+WAIT_S = 0.4
 ENV = {
     "TRACKER_REDIS_URL": "",
     "TRACKER_POOL_SIZE": 1,
     "TRACKER_MAX_INFLIGHT": 1,
     "TRACKER_STEP_DELAY_MS": DELAY_MS,
+    "TRACKER_ADMISSION_WAIT_S": WAIT_S,
 }
 
 
@@ -55,20 +59,23 @@ def test_overload_rest_503_with_retry_after(svc, jpeg_sequence):
     seq = jpeg_sequence
     busy, other = (create_sid(svc.url, seq.frames[0], seq.first_box) for _ in range(2))
     running = _in_background(frame, svc.url, busy, 1, seq.frames[1])
-    time.sleep(0.3)  # the one slot is taken
-    r = frame(svc.url, other, 1, seq.frames[1])
-    body = assert_problem(r, 503, "overloaded")
-    assert int(r.headers["retry-after"]) >= 1 and body["detail"]
-    assert_problem(
-        httpx.post(
-            f"{svc.url}/v1/sessions",
-            timeout=30,
-            files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
-            data={"box": ",".join(map(str, seq.first_box))},
-        ),
-        503,
-        "overloaded",
+    time.sleep(0.3)  # the one slot is taken for another ~0.7 s
+    create_while_busy = _in_background(
+        httpx.post,
+        f"{svc.url}/v1/sessions",
+        timeout=30,
+        files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
+        data={"box": ",".join(map(str, seq.first_box))},
     )
+    t0 = time.monotonic()
+    r = frame(svc.url, other, 1, seq.frames[1])
+    waited = time.monotonic() - t0
+    body = assert_problem(r, 503, "overloaded")
+    assert int(r.headers["retry-after"]) >= 1 and f"{WAIT_S:g} s" in body["detail"]
+    assert WAIT_S <= waited < WAIT_S + 0.5, waited  # it waited in the queue, then gave up
+    r = create_while_busy.result(timeout=30)
+    assert_problem(r, 503, "overloaded")
+    assert int(r.headers["retry-after"]) >= 1
     assert info(svc.url, other).json()["version"] == 1  # refused: nothing changed
     assert running.result(timeout=30).status_code == 200
     # once the slot is free, the refused frame goes through as sent
@@ -76,7 +83,7 @@ def test_overload_rest_503_with_retry_after(svc, jpeg_sequence):
     assert svc.metrics()['tracker_errors_total{code="overloaded"}'] >= 2
 
 
-def test_overload_drops_realtime_ws_frames_and_lossless_waits(svc, jpeg_sequence):
+def test_overload_drops_realtime_ws_frames_and_lossless_waits_bounded(svc, jpeg_sequence):
     seq = jpeg_sequence
     busy, streamed = (create_sid(svc.url, seq.frames[0], seq.first_box) for _ in range(2))
     with connect(f"{svc.ws_url}/v1/sessions/{streamed}/stream") as ws:
@@ -91,15 +98,21 @@ def test_overload_drops_realtime_ws_frames_and_lossless_waits(svc, jpeg_sequence
         msg = _recv_json(ws)
         assert msg["type"] == "result" and msg["seq"] == 2
         assert msg["dropped_since_last"] == 1  # the overloaded frame is accounted for
-    # lossless mode waits for the slot instead of dropping
+    # lossless mode waits for the slot instead of dropping, as long as the admission wait
+    # allows; then the frame is an `overloaded` error with retry_after_s, and resending the
+    # same seq tracks it
     with connect(f"{svc.ws_url}/v1/sessions/{streamed}/stream?mode=lossless") as ws:
         assert _recv_json(ws)["type"] == "hello"
         running = _in_background(frame, svc.url, busy, 2, seq.frames[2])
         time.sleep(0.3)
         ws.send(encode_message({"type": "frame", "seq": 3}, seq.frames[3]))
         msg = _recv_json(ws)
-        assert msg["type"] == "result" and msg["seq"] == 3, msg
+        assert msg["type"] == "error" and msg["code"] == "overloaded" and msg["seq"] == 3, msg
+        assert msg["retry_after_s"] >= 1
         assert running.result(timeout=30).status_code == 200
+        ws.send(encode_message({"type": "frame", "seq": 3}, seq.frames[3]))
+        msg = _recv_json(ws)
+        assert msg["type"] == "result" and msg["seq"] == 3, msg
     assert svc.metrics()['tracker_frames_dropped_total{reason="overloaded"}'] >= 1
 
 
