@@ -24,10 +24,13 @@ from .errors import (
     UnsupportedMediaTypeError,
 )
 from .models import FrameResult
+from .retry import DEFAULT_RETRY, NO_RETRY, RetryNotice, RetryPolicy
 from .stream import AsyncTrackerStream, DroppedFrame, FrameError, TrackerStream
 from .sync_client import TrackerClient
 
 __all__ = [
+    "DEFAULT_RETRY",
+    "NO_RETRY",
     "AsyncTrackerClient",
     "AsyncTrackerStream",
     "AuthError",
@@ -39,6 +42,8 @@ __all__ = [
     "PayloadTooLargeError",
     "ProtocolError",
     "RateLimitedError",
+    "RetryNotice",
+    "RetryPolicy",
     "SessionGoneError",
     "SessionNotFoundError",
     "TrackerAPIError",

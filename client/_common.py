@@ -71,7 +71,7 @@ def check_response(response: httpx.Response) -> Any:
             body = response.json()
         except ValueError:
             body = {"detail": response.text[:500]}
-        raise error_from_problem(response.status_code, body)
+        raise error_from_problem(response.status_code, body, response.headers.get("retry-after"))
     if response.status_code == 204 or not response.content:
         return None
     try:

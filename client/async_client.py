@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import httpx
+from tenacity import AsyncRetrying
 
 from .errors import TrackerAPIError, TransportError
 from .images import ImageLike, to_jpeg
@@ -17,8 +19,20 @@ class AsyncTrackerClient(RestClientBase):
     http_client_class = httpx.AsyncClient
 
     async def _send(self, request: Request) -> Any:
+        """`request`, retried as `self.retry` says (client.retry)."""
+        started = time.monotonic()
+        async for attempt in AsyncRetrying(
+            **self.retry.tenacity_options(request.call, idempotent=request.idempotent)
+        ):
+            with attempt:
+                return await self._send_once(request, self.retry.attempt_timeout(started, self.timeout))
+        raise AssertionError("tenacity neither returned nor raised")  # unreachable: reraise=True
+
+    async def _send_once(self, request: Request, timeout: float | None = None) -> Any:
         try:
-            response = await self._http.request(request.method, request.path, **request.options)
+            response = await self._http.request(
+                request.method, request.path, timeout=timeout or self.timeout, **request.options
+            )
         except httpx.HTTPError as exc:
             raise self._transport_error(request, exc) from exc
         return self._check(response)
@@ -71,7 +85,7 @@ class AsyncTrackerClient(RestClientBase):
 
     async def healthy(self) -> bool:
         try:
-            await self._send(Request("GET", "/healthz", {}))
+            await self._send_once(Request("GET", "/healthz", {}))  # a probe: one try
         except (TransportError, TrackerAPIError):
             return False
         return True

@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 from .frames import Frame, FrameSource
 from .images import encode_array
+from .retry import NO_RETRY, RetryNotice, RetryPolicy
 
 DEFAULT_SERVER = os.environ.get("ASTABSCF_SERVER", "http://127.0.0.1:8000")
 
@@ -68,12 +69,12 @@ def _jpeg(frame: Frame) -> bytes:
 class RestBackend:
     """One session on a service over REST (one request per frame; re-created on 404/410)."""
 
-    def __init__(self, server: str, api_key: str | None, config: dict[str, Any]):
+    def __init__(self, server: str, api_key: str | None, config: dict[str, Any], retry: RetryPolicy):
         from .sync_client import TrackerClient
 
         self.name = f"rest {server}"
         self.config = config
-        self.client = TrackerClient(server, api_key)
+        self.client = TrackerClient(server, api_key, retry=retry)
 
     def init(self, frame: Frame, box) -> dict[str, Any]:
         r = self.client.create_session(_jpeg(frame), tuple(box), self.config or None)
@@ -94,12 +95,12 @@ class RestBackend:
 class StreamBackend:
     """One lossless WebSocket stream: every frame is tracked, in order."""
 
-    def __init__(self, server: str, api_key: str | None, config: dict[str, Any]):
+    def __init__(self, server: str, api_key: str | None, config: dict[str, Any], retry: RetryPolicy):
         from .stream import TrackerStream
 
         self.name = f"websocket {server}"
         self.config = config
-        self.stream = TrackerStream(server, api_key, mode="lossless")
+        self.stream = TrackerStream(server, api_key, mode="lossless", retry=retry)
 
     def init(self, frame: Frame, box) -> dict[str, Any]:
         r = self.stream.start(_jpeg(frame), tuple(box), self.config or None)
@@ -158,6 +159,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--out", type=Path, default=None, help="write the boxes to this .csv or .json file")
     parser.add_argument("--video-out", type=Path, default=None, help="write a video with the boxes drawn")
+    parser.add_argument(
+        "--retry-deadline",
+        type=float,
+        default=30.0,
+        help="with a server: keep retrying a call the server refused for now (503/429) or could "
+        "not be reached for this many seconds in all (default 30)",
+    )
+    parser.add_argument(
+        "--no-retry", action="store_true", help="with a server: fail on the first refusal, no retries"
+    )
     parser.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
@@ -175,14 +186,26 @@ def tracker_config(args: argparse.Namespace) -> dict[str, Any]:
     return config
 
 
+def show_retry(notice: RetryNotice) -> None:
+    """Tell the person at the terminal that a call is being retried (above the progress bar)."""
+    from tqdm import tqdm
+
+    tqdm.write(f"astabscf-track: {notice}", file=sys.stderr)
+
+
+def retry_policy(args: argparse.Namespace) -> RetryPolicy:
+    if args.no_retry:
+        return NO_RETRY
+    return RetryPolicy(deadline_s=args.retry_deadline, on_retry=show_retry)
+
+
 def make_backend(args: argparse.Namespace) -> Backend:
     config = tracker_config(args)
     if args.local:
         return LocalBackend(config)
     server = args.server or DEFAULT_SERVER
-    if args.ws:
-        return StreamBackend(server, args.api_key, config)
-    return RestBackend(server, args.api_key, config)
+    backend = StreamBackend if args.ws else RestBackend
+    return backend(server, args.api_key, config, retry_policy(args))
 
 
 def write_boxes(path: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:

@@ -6,6 +6,8 @@ the exception class (or on `.code`), never on message text.
 
 from __future__ import annotations
 
+import time
+from email.utils import parsedate_to_datetime
 from typing import Any
 
 
@@ -14,7 +16,14 @@ class TrackerClientError(Exception):
 
 
 class TransportError(TrackerClientError):
-    """The server could not be reached, or the connection broke."""
+    """The server could not be reached, or the connection broke.
+
+    `request_sent` is False when the connection could not even be opened (refused, connect
+    timeout): then the server cannot have acted on the request, and any call may be retried."""
+
+    def __init__(self, message: str, *, request_sent: bool = True):
+        super().__init__(message)
+        self.request_sent = request_sent
 
 
 class ProtocolError(TrackerClientError):
@@ -24,11 +33,19 @@ class ProtocolError(TrackerClientError):
 class TrackerAPIError(TrackerClientError):
     """The service answered with an error; `code` is its stable problem code."""
 
-    def __init__(self, status: int, code: str, detail: str = "", problem: dict[str, Any] | None = None):
+    def __init__(
+        self,
+        status: int,
+        code: str,
+        detail: str = "",
+        problem: dict[str, Any] | None = None,
+        retry_after_s: float | None = None,
+    ):
         self.status = status
         self.code = code
         self.detail = detail
         self.problem = problem or {}
+        self.retry_after_s = retry_after_s  # the server's Retry-After, seconds (429, 503, 409 busy)
         super().__init__(f"{status} {code}: {detail}" if detail else f"{status} {code}")
 
 
@@ -86,21 +103,38 @@ _BY_STATUS: dict[int, type[TrackerAPIError]] = {
 SESSION_LOST_CODES = frozenset({"session_not_found", "session_expired", "session_deleted"})
 
 
-def error_from_problem(status: int, body: Any) -> TrackerAPIError:
-    """Build the typed error for an HTTP status and its (decoded JSON, if any) body."""
+def parse_retry_after(value: Any) -> float | None:
+    """Seconds from a Retry-After value: a number of seconds, or an HTTP date (RFC 9110)."""
+    if value is None or isinstance(value, bool):
+        return None
+    try:
+        return max(0.0, float(value))
+    except (TypeError, ValueError):
+        pass
+    try:
+        return max(0.0, parsedate_to_datetime(str(value)).timestamp() - time.time())
+    except (TypeError, ValueError, IndexError):
+        return None
+
+
+def error_from_problem(status: int, body: Any, retry_after: str | None = None) -> TrackerAPIError:
+    """Build the typed error for an HTTP status, its (decoded JSON, if any) body and its
+    Retry-After header."""
     problem = body if isinstance(body, dict) else {}
     code = str(problem.get("code") or f"http_{status}")
     detail = str(problem.get("detail") or problem.get("title") or "")
     cls = _BY_STATUS.get(status, TrackerAPIError)
-    return cls(status, code, detail, problem)
+    return cls(status, code, detail, problem, parse_retry_after(retry_after))
 
 
 def error_from_ws_message(message: dict[str, Any]) -> TrackerAPIError:
-    """A WebSocket `{"type": "error", "code", "detail", "seq"}` message as a typed error."""
+    """A WebSocket `{"type": "error", "code", "detail", "seq", "retry_after_s"?}` message as a
+    typed error."""
     code = str(message.get("code") or "error")
     status = _STATUS_BY_CODE.get(code, 0)
     cls = _BY_STATUS.get(status, TrackerAPIError)
-    return cls(status, code, str(message.get("detail") or ""), message)
+    detail = str(message.get("detail") or "")
+    return cls(status, code, detail, message, parse_retry_after(message.get("retry_after_s")))
 
 
 _STATUS_BY_CODE = {

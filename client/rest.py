@@ -15,12 +15,21 @@ from ._common import SessionBook, auth_headers, check_response, read_created, se
 from .errors import SESSION_LOST_CODES, TrackerAPIError, TransportError
 from .images import ImageLike
 from .models import Box, FrameResult
+from .retry import DEFAULT_RETRY, RetryPolicy
+
+# httpx errors raised before any byte of the request left: the server cannot have acted on it.
+_NOT_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
 
 
 class Request(NamedTuple):
     method: str
     path: str
     options: dict[str, Any]  # httpx request keyword arguments (params, content, files, ...)
+    idempotent: bool = True  # sending it twice does what sending it once does (client.retry)
+
+    @property
+    def call(self) -> str:
+        return f"{self.method} {self.path}"
 
 
 class RestClientBase:
@@ -29,16 +38,28 @@ class RestClientBase:
     If the server answers 404/410 for the session (it expired, or the store lost it), `track`
     re-creates the session from the last box on the current frame and returns that result with
     `recreated=True`; turn this off with `auto_recreate=False`.
+
+    Calls the server refused for now (503, 429) or could not receive are retried with backoff
+    and jitter, honouring Retry-After, within a total deadline (`retry`, see client.retry;
+    `retry=NO_RETRY` turns it off).
     """
 
     http_client_class: type[httpx.Client] | type[httpx.AsyncClient]
 
     def __init__(
-        self, base_url: str, api_key: str | None = None, *, timeout: float = 30.0, auto_recreate: bool = True
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        *,
+        timeout: float = 30.0,
+        auto_recreate: bool = True,
+        retry: RetryPolicy = DEFAULT_RETRY,
     ):
         self.base_url = base_url.rstrip("/")
         self.api_key = api_key
         self.auto_recreate = auto_recreate
+        self.timeout = timeout
+        self.retry = retry
         self.session = SessionBook()
         self._http = self.http_client_class(
             base_url=self.base_url, headers=auth_headers(api_key), timeout=timeout
@@ -52,7 +73,8 @@ class RestClientBase:
     @staticmethod
     def _create_request(image: ImageLike, box: Box, config: dict[str, Any] | None) -> Request:
         files, data = session_form(image, box, config)
-        return Request("POST", "/v1/sessions", {"files": files, "data": data})
+        # not idempotent: after a broken connection the session may exist already
+        return Request("POST", "/v1/sessions", {"files": files, "data": data}, idempotent=False)
 
     def _frame_request(self, jpeg: bytes) -> Request:
         session_id = self.session.require_session()
@@ -76,12 +98,14 @@ class RestClientBase:
         )
 
     def _session_request(self, method: str) -> Request:
-        return Request(method, f"/v1/sessions/{self.session.require_session()}", {})
+        # A DELETE repeated after a lost answer would get 410 for the delete that worked.
+        path = f"/v1/sessions/{self.session.require_session()}"
+        return Request(method, path, {}, idempotent=method == "GET")
 
     # -- how to read the answer -----------------------------------------------------------
     @staticmethod
     def _transport_error(request: Request, exc: httpx.HTTPError) -> TransportError:
-        return TransportError(f"{request.method} {request.path}: {exc}")
+        return TransportError(f"{request.call}: {exc}", request_sent=not isinstance(exc, _NOT_SENT))
 
     @staticmethod
     def _check(response: httpx.Response) -> Any:

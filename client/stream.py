@@ -8,6 +8,11 @@ text JSON. `TrackerStream` is the blocking twin: it drives the same code on a pr
 If the server closes the stream because the session is gone (4404 / 4410, or an error message
 with `session_not_found` / `session_expired`), `track` opens a new stream with an `init` from the
 current frame and the last box, and marks that result `recreated=True`.
+
+`start` and `track` retry what the server refused for now (an `init` or a lossless frame answered
+`overloaded` / `too_many_sessions`, a stream that could not be opened) as the REST clients do
+(client.retry): the same `seq` is sent again, so nothing is tracked twice. A stream that broke is
+not retried: it raises, and the caller opens a new one.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from tenacity import AsyncRetrying
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
 
@@ -36,6 +42,7 @@ from .errors import (
 from .framing import encode_frame_message
 from .images import ImageLike, to_jpeg
 from .models import Box, FrameResult
+from .retry import DEFAULT_RETRY, RetryPolicy
 
 # Close codes of docs/api.md that say the session itself is gone.
 CLOSE_SESSION_NOT_FOUND = 4404
@@ -80,6 +87,7 @@ class AsyncTrackerStream:
         open_timeout: float = 10.0,
         receive_timeout: float = 60.0,
         auto_recreate: bool = True,
+        retry: RetryPolicy = DEFAULT_RETRY,
     ):
         if mode not in ("realtime", "lossless"):
             raise ValueError("mode must be 'realtime' or 'lossless'")
@@ -89,6 +97,7 @@ class AsyncTrackerStream:
         self.open_timeout = open_timeout
         self.receive_timeout = receive_timeout
         self.auto_recreate = auto_recreate
+        self.retry = retry
         self.session = SessionBook()
         self.stats = StreamStats()
         self.hello: dict[str, Any] | None = None
@@ -118,13 +127,21 @@ class AsyncTrackerStream:
                 body = json.loads(response.body or b"{}")
             except ValueError:
                 body = {}
-            raise error_from_problem(response.status_code, body) from exc
+            raise error_from_problem(response.status_code, body, response.headers.get("retry-after")) from exc
         except (TimeoutError, OSError, WebSocketException) as exc:
-            raise TransportError(f"cannot open {url}: {exc}") from exc
+            raise TransportError(f"cannot open {url}: {exc}", request_sent=False) from exc
 
     async def start(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
         """Open /v1/stream and create the session in-band; returns the init frame's result."""
-        return await self._start(to_jpeg(image), box, config, recreated=False)
+        jpeg = to_jpeg(image)
+        return await self._retrying("stream init", lambda: self._start(jpeg, box, config, recreated=False))
+
+    async def _retrying(self, call: str, attempt):
+        """`await attempt()`, retried as `self.retry` says; a broken stream is never retried."""
+        async for trying in AsyncRetrying(**self.retry.tenacity_options(call, idempotent=False)):
+            with trying:
+                return await attempt()
+        raise AssertionError("tenacity neither returned nor raised")  # unreachable: reraise=True
 
     async def _start(self, jpeg: bytes, box: Box, config, recreated: bool) -> FrameResult:
         await self._connect("/v1/stream")
@@ -166,12 +183,15 @@ class AsyncTrackerStream:
     async def send_frame(self, frame: ImageLike, ts_ms: float | None = None) -> int:
         """Send one frame without waiting; returns its seq. Read answers with receive()."""
         seq = self.session.next_seq()
+        await self._send_frame_as(seq, to_jpeg(frame), ts_ms)
+        return seq
+
+    async def _send_frame_as(self, seq: int, jpeg: bytes, ts_ms: float | None = None) -> None:
         header: dict[str, Any] = {"type": "frame", "seq": seq}
         if ts_ms is not None:
             header["ts_ms"] = ts_ms
-        await self._send(encode_frame_message(header, to_jpeg(frame)))
-        self.session.last_seq = seq
-        return seq
+        await self._send(encode_frame_message(header, jpeg))
+        self.session.last_seq = max(self.session.last_seq, seq)
 
     async def send_reinit(self, frame: ImageLike, box: Box) -> int:
         seq = self.session.next_seq()
@@ -243,16 +263,23 @@ class AsyncTrackerStream:
                 raise TrackerAPIError(0, "dropped", f"frame {seq} was dropped by the server")
 
     async def track(self, frame: ImageLike) -> FrameResult:
-        """Send one frame and wait for its result (request/response use of the stream)."""
+        """Send one frame and wait for its result (request/response use of the stream). In
+        lossless mode a frame the server could not admit in time is sent again, same `seq`."""
         jpeg = to_jpeg(frame)
-        try:
-            seq = await self.send_frame(jpeg)
+        seq = self.session.next_seq()
+
+        async def once() -> FrameResult:
+            await self._send_frame_as(seq, jpeg)
             return await self._wait_for_result(seq)
+
+        try:
+            return await self._retrying(f"frame {seq}", once)
         except (SessionNotFoundError, SessionGoneError) as exc:
             if not (self.auto_recreate and self.session.last_box and exc.code in SESSION_LOST_CODES):
                 raise
             self.session.recreations += 1
-            return await self._start(jpeg, self.session.last_box, self.session.config, recreated=True)
+            box, config = self.session.last_box, self.session.config
+            return await self._retrying("stream init", lambda: self._start(jpeg, box, config, recreated=True))
 
     async def close(self) -> None:
         if self._ws is not None:
