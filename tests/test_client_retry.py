@@ -14,11 +14,10 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 from conftest import free_port
-from test_reliability_helpers import FAST_CONFIG, Replica, create_sid, frame
+from test_reliability_helpers import FAST_CONFIG, Replica, create_sid, frame, in_background, one_slot_env
 
 from client import (
     NO_RETRY,
@@ -35,14 +34,7 @@ pytestmark = pytest.mark.slow
 
 DELAY_MS = 600
 WAIT_S = 0.3
-ENV = {
-    "TRACKER_REDIS_URL": "",
-    "TRACKER_POOL_SIZE": 1,
-    "TRACKER_MAX_INFLIGHT": 1,
-    "TRACKER_STEP_DELAY_MS": DELAY_MS,
-    "TRACKER_ADMISSION_WAIT_S": WAIT_S,
-    "TRACKER_MAX_SESSIONS": 8,
-}
+ENV = one_slot_env(DELAY_MS, WAIT_S, TRACKER_MAX_SESSIONS=8)
 
 
 @pytest.fixture(scope="module")
@@ -57,19 +49,12 @@ class Notices(list):
         self.append(notice)
 
 
-def _in_background(fn, *args, **kw):
-    pool = ThreadPoolExecutor(1)
-    future = pool.submit(fn, *args, **kw)
-    pool.shutdown(wait=False)
-    return future
-
-
 def test_503_from_the_queue_is_retried_after_retry_after(svc, jpeg_sequence):
     seq = jpeg_sequence
     busy = create_sid(svc.url, seq.frames[0], seq.first_box)
     notices = Notices()
     with TrackerClient(svc.url, retry=RetryPolicy(on_retry=notices)) as client:
-        running = _in_background(frame, svc.url, busy, 1, seq.frames[1])
+        running = in_background(frame, svc.url, busy, 1, seq.frames[1])
         time.sleep(0.2)  # the slot is taken for another ~0.4 s, longer than WAIT_S
         t0 = time.monotonic()
         first = client.create_session(seq.frames[0], seq.first_box, FAST_CONFIG)
@@ -88,7 +73,7 @@ def test_without_retries_the_503_reaches_the_caller(svc, jpeg_sequence):
     seq = jpeg_sequence
     busy = create_sid(svc.url, seq.frames[0], seq.first_box)
     with TrackerClient(svc.url, retry=NO_RETRY) as client:
-        running = _in_background(frame, svc.url, busy, 1, seq.frames[1])
+        running = in_background(frame, svc.url, busy, 1, seq.frames[1])
         time.sleep(0.2)
         with pytest.raises(UnavailableError) as err:
             client.create_session(seq.frames[0], seq.first_box, FAST_CONFIG)
@@ -152,8 +137,8 @@ def test_a_connection_broken_after_sending_is_retried_for_frames_not_for_creates
         framer = TrackerClient(replica.url, retry=RetryPolicy(deadline_s=2.0, on_retry=frame_notices))
         creator = TrackerClient(replica.url, retry=RetryPolicy(deadline_s=2.0, on_retry=create_notices))
         framer.create_session(seq.frames[0], seq.first_box, FAST_CONFIG)
-        pushed = _in_background(framer.track, seq.frames[1])
-        created = _in_background(creator.create_session, seq.frames[0], seq.first_box, FAST_CONFIG)
+        pushed = in_background(framer.track, seq.frames[1])
+        created = in_background(creator.create_session, seq.frames[0], seq.first_box, FAST_CONFIG)
         time.sleep(0.6)  # both requests are with the server now
         replica.kill9()
         with pytest.raises(TransportError) as create_err:
@@ -176,7 +161,7 @@ def test_lossless_stream_sends_a_refused_frame_again(svc, jpeg_sequence):
     notices = Notices()
     with TrackerStream(svc.url, mode="lossless", retry=RetryPolicy(on_retry=notices)) as stream:
         stream.start(seq.frames[0], seq.first_box, FAST_CONFIG)
-        running = _in_background(frame, svc.url, busy, 1, seq.frames[1])
+        running = in_background(frame, svc.url, busy, 1, seq.frames[1])
         time.sleep(0.2)
         result = stream.track(seq.frames[1])
         assert running.result(timeout=30).status_code == 200

@@ -23,7 +23,7 @@ import time
 import httpx
 import pytest
 from conftest import load_jpeg_sequence
-from test_reliability_helpers import Replica, create_sid, frame, parse_metrics
+from test_reliability_helpers import Replica, create_sid, frame, one_slot_env, parse_metrics
 
 from client import AsyncTrackerClient, RetryNotice, RetryPolicy
 
@@ -52,17 +52,10 @@ OVERLOAD_RATE = 12.0  # requests per second: 3x capacity
 
 @pytest.fixture(scope="module")
 def small_replica():
-    replica = Replica(
-        {
-            "TRACKER_REDIS_URL": "",
-            "TRACKER_POOL_SIZE": 1,
-            "TRACKER_MAX_INFLIGHT": 1,
-            "TRACKER_STEP_DELAY_MS": STEP_DELAY_MS,
-            "TRACKER_ADMISSION_WAIT_S": OVERLOAD_WAIT_S,
-            "TRACKER_ADMISSION_QUEUE": OVERLOAD_QUEUE,
-            "TRACKER_MAX_SESSIONS": 128,
-        }
+    env = one_slot_env(
+        STEP_DELAY_MS, OVERLOAD_WAIT_S, TRACKER_ADMISSION_QUEUE=OVERLOAD_QUEUE, TRACKER_MAX_SESSIONS=128
     )
+    replica = Replica(env)
     yield replica
     replica.stop()
 

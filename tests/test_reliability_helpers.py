@@ -159,6 +159,29 @@ class RedisServer:
             self.proc.wait(timeout=10)
 
 
+def one_slot_env(step_delay_ms: int, admission_wait_s: float, **extra) -> dict:
+    """Settings of a replica whose pool is busy when the test says so: one worker, one slot, a
+    test-only step delay, the admission wait the test needs, the memory store; plus `extra`."""
+    return {
+        "TRACKER_REDIS_URL": "",
+        "TRACKER_POOL_SIZE": 1,
+        "TRACKER_MAX_INFLIGHT": 1,
+        "TRACKER_STEP_DELAY_MS": step_delay_ms,
+        "TRACKER_ADMISSION_WAIT_S": admission_wait_s,
+        **extra,
+    }
+
+
+def in_background(fn, *args, **kw):
+    """Run `fn(*args, **kw)` in a thread; returns its Future."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(1)
+    future = pool.submit(fn, *args, **kw)
+    pool.shutdown(wait=False)
+    return future
+
+
 # ---------------------------------------------------------------- REST helpers
 
 

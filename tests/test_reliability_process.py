@@ -14,11 +14,18 @@ import json
 import os
 import signal
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-from test_reliability_helpers import Replica, assert_problem, create_sid, frame, info
+from test_reliability_helpers import (
+    Replica,
+    assert_problem,
+    create_sid,
+    frame,
+    in_background,
+    info,
+    one_slot_env,
+)
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -28,13 +35,7 @@ pytestmark = pytest.mark.slow
 
 DELAY_MS = 1000
 WAIT_S = 0.4
-ENV = {
-    "TRACKER_REDIS_URL": "",
-    "TRACKER_POOL_SIZE": 1,
-    "TRACKER_MAX_INFLIGHT": 1,
-    "TRACKER_STEP_DELAY_MS": DELAY_MS,
-    "TRACKER_ADMISSION_WAIT_S": WAIT_S,
-}
+ENV = one_slot_env(DELAY_MS, WAIT_S)
 
 
 @pytest.fixture(scope="module")
@@ -44,13 +45,6 @@ def svc():
     replica.stop()
 
 
-def _in_background(fn, *args, **kw):
-    pool = ThreadPoolExecutor(1)
-    future = pool.submit(fn, *args, **kw)
-    pool.shutdown(wait=False)
-    return future
-
-
 def _recv_json(ws, timeout=30):
     return json.loads(ws.recv(timeout=timeout))
 
@@ -58,9 +52,9 @@ def _recv_json(ws, timeout=30):
 def test_overload_rest_503_with_retry_after(svc, jpeg_sequence):
     seq = jpeg_sequence
     busy, other = (create_sid(svc.url, seq.frames[0], seq.first_box) for _ in range(2))
-    running = _in_background(frame, svc.url, busy, 1, seq.frames[1])
+    running = in_background(frame, svc.url, busy, 1, seq.frames[1])
     time.sleep(0.3)  # the one slot is taken for another ~0.7 s
-    create_while_busy = _in_background(
+    create_while_busy = in_background(
         httpx.post,
         f"{svc.url}/v1/sessions",
         timeout=30,
@@ -88,7 +82,7 @@ def test_overload_drops_realtime_ws_frames_and_lossless_waits_bounded(svc, jpeg_
     busy, streamed = (create_sid(svc.url, seq.frames[0], seq.first_box) for _ in range(2))
     with connect(f"{svc.ws_url}/v1/sessions/{streamed}/stream") as ws:
         assert _recv_json(ws)["type"] == "hello"
-        running = _in_background(frame, svc.url, busy, 1, seq.frames[1])
+        running = in_background(frame, svc.url, busy, 1, seq.frames[1])
         time.sleep(0.3)
         ws.send(encode_message({"type": "frame", "seq": 1}, seq.frames[1]))
         msg = _recv_json(ws)
@@ -103,7 +97,7 @@ def test_overload_drops_realtime_ws_frames_and_lossless_waits_bounded(svc, jpeg_
     # same seq tracks it
     with connect(f"{svc.ws_url}/v1/sessions/{streamed}/stream?mode=lossless") as ws:
         assert _recv_json(ws)["type"] == "hello"
-        running = _in_background(frame, svc.url, busy, 2, seq.frames[2])
+        running = in_background(frame, svc.url, busy, 2, seq.frames[2])
         time.sleep(0.3)
         ws.send(encode_message({"type": "frame", "seq": 3}, seq.frames[3]))
         msg = _recv_json(ws)
@@ -123,7 +117,7 @@ def test_worker_crash_rebuilds_the_pool(svc, jpeg_sequence):
     sid = create_sid(svc.url, seq.frames[0], seq.first_box)
     [old_worker] = svc.worker_pids()
     restarts = svc.metrics()["tracker_pool_restarts"]
-    running = _in_background(frame, svc.url, sid, 1, seq.frames[1])
+    running = in_background(frame, svc.url, sid, 1, seq.frames[1])
     time.sleep(0.4)
     os.kill(old_worker, signal.SIGKILL)
     r = running.result(timeout=30)
@@ -177,7 +171,7 @@ def test_graceful_shutdown_on_sigterm(jpeg_sequence):
         ws_sid = create_sid(replica.url, seq.frames[0], seq.first_box)
         with connect(f"{replica.ws_url}/v1/sessions/{ws_sid}/stream?mode=lossless") as ws:
             assert _recv_json(ws)["type"] == "hello"
-            in_flight = _in_background(frame, replica.url, rest_sid, 1, seq.frames[1])
+            in_flight = in_background(frame, replica.url, rest_sid, 1, seq.frames[1])
             time.sleep(0.4)
             replica.proc.send_signal(signal.SIGTERM)
             r = in_flight.result(timeout=30)
