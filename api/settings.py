@@ -78,4 +78,6 @@ class Settings(BaseSettings):
             "max_batch_frames": self.max_batch_frames,
             "max_sessions": self.max_sessions,
             "session_ttl_s": self.session_ttl_s,
+            "admission_queue": self.admission_queue,
+            "admission_wait_s": self.admission_wait_s,
         }

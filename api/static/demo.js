@@ -6,6 +6,13 @@ const MAX_SEND_WIDTH = 640;   // frames wider than this are scaled down before e
 const JPEG_QUALITY = 0.85;
 const MAX_IN_FLIGHT = 2;      // one being tracked, one waiting: keeps the server busy, latency low
 const MIN_BOX_SIDE = 8;       // video pixels; smaller drags are treated as clicks
+// A start the server refuses for now (503 overloaded, 429 too_many_sessions, no connection) is
+// tried again: never sooner than its retry_after_s, plus full jitter over an exponential ceiling
+// (as the Python client does), until RETRY_DEADLINE_MS after Start was pressed.
+const RETRYABLE_CODES = new Set(["overloaded", "too_many_sessions", "state_store_unavailable"]);
+const RETRY_BASE_MS = 250;
+const RETRY_MAX_MS = 4000;
+const RETRY_DEADLINE_MS = 30000;
 
 const $ = (id) => document.getElementById(id);
 const video = $("video");
@@ -31,6 +38,9 @@ const demo = {
   dropped: 0,
   errors: [],
   resultTimes: [],        // performance.now() of recent results, for the FPS readout
+  retries: 0,             // tries of the current start that the server refused for now
+  retryStartedAt: 0,      // performance.now() when Start was pressed
+  retryTimer: null,
 };
 window.trackerDemo = demo;
 
@@ -63,6 +73,7 @@ function showFrame(bitmap) {
 }
 
 function resetTracking() {
+  cancelRetry();
   closeSocket();
   demo.box = null;
   demo.seq = 0;
@@ -253,10 +264,17 @@ function closeSocket() {
   }
 }
 
-$("start-button").addEventListener("click", async () => {
+$("start-button").addEventListener("click", () => {
   if (!demo.box) return;
   setPhase("starting");
-  hint("Opening the stream…");
+  demo.retries = 0;
+  demo.retryStartedAt = performance.now();
+  openStream();
+});
+
+function openStream() {
+  demo.retryTimer = null;
+  hint(demo.retries ? `Opening the stream (attempt ${demo.retries + 1})…` : "Opening the stream…");
   const key = $("api-key").value.trim();
   // Browsers cannot set headers on a WebSocket: the key travels as a subprotocol.
   const ws = key ? new WebSocket(streamUrl(), ["tracker.v1", `bearer.${key}`])
@@ -277,17 +295,43 @@ $("start-button").addEventListener("click", async () => {
   });
   ws.addEventListener("message", (event) => onMessage(ws, event));
   ws.addEventListener("close", (event) => {
-    if (demo.ws !== ws && demo.phase !== "starting" && demo.phase !== "tracking") return;
+    if (demo.ws !== ws) return;  // closed by the page itself (stop, end, a retry scheduled)
     demo.ws = null;
-    if (demo.phase === "tracking" || demo.phase === "starting") {
+    // 1013 try again later; 1006 no connection at all (refused, or the server went away)
+    if (demo.phase === "starting" && (event.code === 1013 || event.code === 1006)) {
+      retryStart(`stream closed ${event.code}`, 0);
+    } else if (demo.phase === "tracking" || demo.phase === "starting") {
       const why = event.reason ? `: ${event.reason}` : "";
       hint(`The stream closed (${event.code}${why}).`, event.code !== 1000);
       setPhase(event.code === 1000 ? "stopped" : "error");
     }
   });
-});
+}
+
+// The server refused the start for now: open the stream again later, or give up at the deadline.
+function retryStart(why, retryAfterS) {
+  releaseFrame(0);
+  const attempt = demo.retries + 1;
+  const ceiling = Math.min(RETRY_MAX_MS, RETRY_BASE_MS * 2 ** (attempt - 1));
+  const delay = (retryAfterS || 0) * 1000 + Math.random() * ceiling;
+  if (performance.now() + delay - demo.retryStartedAt > RETRY_DEADLINE_MS) {
+    hint(`The server is still busy (${why}); gave up after ${attempt} tries.`, true);
+    setPhase("error");
+    return;
+  }
+  demo.retries = attempt;
+  hint(`Server busy (${why}): retrying in ${(delay / 1000).toFixed(1)} s (attempt ${attempt + 1})…`);
+  demo.retryTimer = setTimeout(openStream, delay);
+  updateStats();
+}
+
+function cancelRetry() {
+  if (demo.retryTimer !== null) clearTimeout(demo.retryTimer);
+  demo.retryTimer = null;
+}
 
 $("stop-button").addEventListener("click", () => {
+  cancelRetry();
   closeSocket();
   if (demo.source === "file") video.pause();
   setPhase("stopped");
@@ -333,6 +377,11 @@ function onMessage(ws, event) {
       releaseFrame(message.seq);
       break;
     case "error":
+      if (demo.phase === "starting" && RETRYABLE_CODES.has(message.code)) {
+        closeSocket();  // the init was refused for now: the server closes 1013 after this
+        retryStart(message.code, message.retry_after_s);
+        break;
+      }
       demo.errors.push(message);
       releaseFrame(message.seq);
       hint(`Server: ${message.code}${message.detail ? ` (${message.detail})` : ""}`, true);
@@ -421,6 +470,7 @@ function updateStats() {
     ? `${Number(r.serverMs).toFixed(0)} ms` : "–";
   $("stat-frames").textContent = `${demo.results.length} / ${demo.dropped}`;
   $("stat-session").textContent = demo.sessionId || "–";
+  $("stat-retries").textContent = String(demo.retries);
 }
 
 setPhase("empty");
