@@ -2,12 +2,21 @@
 
     python tools/soak.py                       # 8 sessions, 120 s, half WebSocket, half REST
     python tools/soak.py --duration 30 --sessions 4 --fps 2 --json soak.json
+    python tools/soak.py --sessions 48 --burst-every 30   # a fleet reconnecting every 30 s
 
 It starts its own `python -m api` on a free loopback port (memory store, or --redis-url), so it
 knows every process: the API process and each worker. After a warm-up it samples the resident
 memory of each, streams for --duration seconds, samples again, and reports errors, dropped
-frames, p50/p99 client-side latency (send -> result) and RSS growth per process. The exit status
-is 1 when there were errors or any process grew by 10 % or more, else 0.
+frames, p50/p99 client-side latency (send -> result) and RSS growth per process.
+
+Bursty phase (`--burst-every S`, default 30; 0 = off): every S seconds of the measured period
+every session reconnects at once, the way a fleet of cameras does after a network blip or a
+replica restart: it drops its connection and its session, creates a new one with the project's
+client (default retry settings) and streams on. Reported per burst: how long until every session
+had its first result again, and how many create calls the client retried.
+
+The exit status is 1 when there were errors, a session did not come back after a burst, or any
+process grew by 10 % or more, else 0.
 
 This is a tool, not a unit test: it prints numbers, and a person (or CI job) reads them.
 """
@@ -32,6 +41,7 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "sequences"
 RSS_GROWTH_LIMIT = 0.10
+BURST_SETTLE_S = 10.0
 
 
 # ---------------------------------------------------------------- the service under test
@@ -153,28 +163,55 @@ class SessionStats:
         self.errors[code] = self.errors.get(code, 0) + 1
 
 
-async def create_session(client: httpx.AsyncClient, frames, box, preset) -> str:
-    """Create a session, retrying on 503 after Retry-After as a well-behaved client does (all
-    sessions start at once, so the pool's admission control refuses some creates at first)."""
-    for _ in range(30):
-        r = await client.post(
-            "/v1/sessions",
-            data={"box": ",".join(map(str, box)), "config": json.dumps({"preset": preset})},
-            files={"image": ("f.jpg", frames[0], "image/jpeg")},
-        )
-        if r.status_code != 503:
-            break
-        await asyncio.sleep(float(r.headers.get("retry-after", "1")))
-    r.raise_for_status()
-    return r.json()["session_id"]
+class Bursts:
+    """The bursty phase: `fire()` makes every session reconnect at once (a new generation);
+    each session reports when its first result after that came back."""
+
+    def __init__(self):
+        self.generation = 0
+        self.fired_at: dict[int, float] = {}
+        self.back_after_s: dict[int, list[float]] = {}
+        self.create_retries: dict[int, int] = {0: 0}
+
+    def fire(self) -> None:
+        self.generation += 1
+        self.fired_at[self.generation] = time.perf_counter()
+        self.back_after_s[self.generation] = []
+        self.create_retries[self.generation] = 0
+
+    def session_back(self, generation: int) -> None:
+        if generation in self.fired_at:
+            self.back_after_s[generation].append(time.perf_counter() - self.fired_at[generation])
+
+
+async def create_session(client: httpx.AsyncClient, frames, box, preset, bursts: Bursts, gen: int) -> str:
+    """Create a session with the project's client at its default retry settings (all sessions
+    start at once, at the beginning and in every burst); its retries are counted."""
+    sys.path.insert(0, str(REPO))
+    from client import AsyncTrackerClient, RetryPolicy
+
+    def count(_notice) -> None:
+        bursts.create_retries[gen] = bursts.create_retries.get(gen, 0) + 1
+
+    async with AsyncTrackerClient(str(client.base_url), retry=RetryPolicy(on_retry=count)) as creator:
+        await creator.create_session(frames[0], box, {"preset": preset})
+        return str(creator.session_id)
 
 
 async def rest_session(
-    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats
+    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats, bursts
 ) -> None:
-    sid = await create_session(client, frames, box, args.preset)
-    period, seq = 1.0 / args.fps, 0
     while not stop.is_set():
+        gen = bursts.generation
+        sid = await create_session(client, frames, box, args.preset, bursts, gen)
+        await rest_frames(client, sid, frames, args, stop, measure, stats, bursts, gen)
+        await client.delete(f"/v1/sessions/{sid}")
+
+
+async def rest_frames(client, sid, frames, args, stop, measure, stats: SessionStats, bursts, gen) -> None:
+    """Frames at --fps until the soak stops or a burst makes this session reconnect."""
+    period, seq, back = 1.0 / args.fps, 0, False
+    while not stop.is_set() and bursts.generation == gen:
         t_next = time.perf_counter() + period
         seq += 1
         jpeg = frames[seq % len(frames)]
@@ -189,6 +226,9 @@ async def rest_session(
             code = None if r.status_code == 200 else r.json().get("code", str(r.status_code))
         except httpx.HTTPError as exc:
             code = type(exc).__name__
+        if code is None and not back:
+            back = True
+            bursts.session_back(gen)
         if measure.is_set():
             stats.sent += 1
             if code is None:
@@ -202,14 +242,22 @@ async def rest_session(
 
 
 async def ws_session(
-    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats
+    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats, bursts
 ) -> None:
+    while not stop.is_set():
+        gen = bursts.generation
+        sid = await create_session(client, frames, box, args.preset, bursts, gen)
+        await ws_frames(client, sid, frames, args, stop, measure, stats, bursts, gen)
+        await client.delete(f"/v1/sessions/{sid}")
+
+
+async def ws_frames(client, sid, frames, args, stop, measure, stats: SessionStats, bursts, gen) -> None:
+    """One realtime stream at --fps until the soak stops or a burst makes this session reconnect."""
     from websockets.asyncio.client import connect
 
     sys.path.insert(0, str(REPO))
     from service.framing import encode_message
 
-    sid = await create_session(client, frames, box, args.preset)
     url = client.base_url.copy_with(scheme="ws", path=f"/v1/sessions/{sid}/stream")
     sent_at: dict[int, tuple[float, bool]] = {}  # seq -> (send time, sent while measuring)
     async with connect(str(url), compression=None, max_size=None) as ws:
@@ -220,6 +268,9 @@ async def ws_session(
             async for raw in ws:
                 msg = json.loads(raw)
                 t_sent, measured = sent_at.pop(msg.get("seq"), (None, False))
+                if msg["type"] == "result" and not back:
+                    back.append(True)
+                    bursts.session_back(gen)
                 if not measured:
                     continue  # answers to warm-up frames (or to unknown seqs) are not counted
                 if msg["type"] == "result":
@@ -230,10 +281,11 @@ async def ws_session(
                 elif msg["type"] == "error":
                     stats.error(msg.get("code", "unknown"))
 
+        back: list[bool] = []  # the first result of this connection has come
         read_task = asyncio.create_task(reader())
         period, seq = 1.0 / args.fps, 0
         try:
-            while not stop.is_set():
+            while not stop.is_set() and bursts.generation == gen:
                 t_next = time.perf_counter() + period
                 seq += 1
                 sent_at[seq] = (time.perf_counter(), measure.is_set())
@@ -243,7 +295,7 @@ async def ws_session(
                 if measure.is_set():
                     stats.sent += 1
                 await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
-            await asyncio.sleep(2.0)  # let the last results arrive
+            await asyncio.sleep(2.0 if stop.is_set() else 0.2)  # let the last results arrive
         finally:
             read_task.cancel()
 
@@ -269,19 +321,27 @@ async def soak(args, service: Service) -> dict:
     frames, box = load_sequence(args.sequence)
     stop, measure = asyncio.Event(), asyncio.Event()
     stats, tasks = [], []
+    bursts = Bursts()
     async with httpx.AsyncClient(base_url=service.url, timeout=60) as client:
         for i in range(args.sessions):
             transport = args.transport if args.transport != "mixed" else ("ws", "rest")[i % 2]
             s = SessionStats(transport)
             stats.append(s)
             run = ws_session if transport == "ws" else rest_session
-            tasks.append(asyncio.create_task(guarded(run(client, frames, box, args, stop, measure, s), s)))
+            session = run(client, frames, box, args, stop, measure, s, bursts)
+            tasks.append(asyncio.create_task(guarded(session, s)))
         await asyncio.sleep(args.warmup)
         rss_start = service.rss_kib()
         measure.set()
         t0 = time.monotonic()
+        next_burst = args.burst_every or float("inf")
         while time.monotonic() - t0 < args.duration:
-            await asyncio.sleep(min(5.0, args.duration))
+            await asyncio.sleep(min(1.0, args.duration))
+            elapsed = time.monotonic() - t0
+            # a burst leaves at least BURST_SETTLE_S of the run for the sessions to come back
+            if elapsed >= next_burst and elapsed <= args.duration - BURST_SETTLE_S:
+                bursts.fire()
+                next_burst += args.burst_every
             if service.proc.poll() is not None:
                 break
         rss_end = service.rss_kib()
@@ -316,6 +376,15 @@ async def soak(args, service: Service) -> dict:
         "rss_kib_start": rss_start,
         "rss_kib_end": rss_end,
         "rss_growth_pct": {k: round(100 * v, 2) for k, v in growth.items()},
+        "bursts": [
+            {
+                "sessions_back": len(bursts.back_after_s[g]),
+                "all_back_s": round(max(bursts.back_after_s[g]), 2) if bursts.back_after_s[g] else None,
+                "p50_back_s": round(percentile(bursts.back_after_s[g], 0.5), 2),
+                "create_retries": bursts.create_retries[g],
+            }
+            for g in sorted(bursts.fired_at)
+        ],
         "server_pool_restarts": _metric(metrics, "tracker_pool_restarts"),
         "server_errors_internal": _metric(metrics, 'tracker_errors_total{code="internal"}'),
         "service_alive": service.proc.poll() is None,
@@ -345,13 +414,18 @@ def report(r: dict) -> str:
             f"{name:<9} {start:>13} {r['rss_kib_end'].get(name, 0):>13}   "
             f"{r['rss_growth_pct'].get(name, float('nan')):+.2f} %"
         )
+    for i, b in enumerate(r["bursts"], 1):
+        lines.append(
+            f"burst {i}: {b['sessions_back']}/{r['sessions']} sessions back, all within {b['all_back_s']} s "
+            f"(p50 {b['p50_back_s']} s), create retries {b['create_retries']}"
+        )
     lines.append(
         f"pool restarts {r['server_pool_restarts']:.0f}, internal errors "
         f"{r['server_errors_internal']:.0f}, service alive: {r['service_alive']}"
     )
     lines.append(
-        f"verdict: {'PASS' if passed(r) else 'FAIL'} (needs: no errors, service alive, "
-        f"every process grew < {100 * RSS_GROWTH_LIMIT:.0f} %)"
+        f"verdict: {'PASS' if passed(r) else 'FAIL'} (needs: no errors, service alive, every "
+        f"session back after each burst, every process grew < {100 * RSS_GROWTH_LIMIT:.0f} %)"
     )
     return "\n".join(lines)
 
@@ -361,6 +435,7 @@ def passed(r: dict) -> bool:
         not r["errors"]
         and r["service_alive"]
         and r["server_errors_internal"] == 0
+        and all(b["sessions_back"] == r["sessions"] for b in r["bursts"])
         and all(g < 100 * RSS_GROWTH_LIMIT for g in r["rss_growth_pct"].values())
     )
 
@@ -375,6 +450,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="full")
     parser.add_argument("--sequence", default="Crossing")
     parser.add_argument("--pool-size", type=int, default=2)
+    parser.add_argument(
+        "--burst-every",
+        type=float,
+        default=30.0,
+        help="every this many measured seconds all sessions reconnect at once (0 = never)",
+    )
     parser.add_argument("--redis-url", default="", help="default: the embedded memory store")
     parser.add_argument("--json", type=Path, help="also write the report as JSON here")
     args = parser.parse_args(argv)
