@@ -12,12 +12,19 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
 from conftest import free_port
-from test_reliability_helpers import FAST_CONFIG, Replica, create_sid, frame, in_background, one_slot_env
+from test_reliability_helpers import (
+    FAST_CONFIG,
+    KeepAlive,
+    Replica,
+    create_sid,
+    frame,
+    in_background,
+    one_slot_env,
+)
 
 from client import (
     NO_RETRY,
@@ -179,16 +186,6 @@ def test_cli_shows_that_it_retries(jpeg_sequence, tmp_path):
     replica = Replica({"TRACKER_REDIS_URL": "", "TRACKER_MAX_SESSIONS": 1, "TRACKER_SESSION_TTL_S": 3})
     try:
         holder = create_sid(replica.url, seq.frames[0], seq.first_box)
-        stop = threading.Event()
-
-        def keep_alive():
-            n = 0
-            while not stop.wait(0.5):
-                n += 1
-                frame(replica.url, holder, n, seq.frames[n % len(seq.frames)])
-
-        alive = threading.Thread(target=keep_alive, daemon=True)
-        alive.start()
         folder = tmp_path / "frames"
         folder.mkdir()
         for i, jpeg in enumerate(seq.frames[:3]):
@@ -196,12 +193,9 @@ def test_cli_shows_that_it_retries(jpeg_sequence, tmp_path):
         box = ",".join(f"{v:.2f}" for v in seq.first_box)
         cmd = [sys.executable, "-m", "client.cli", str(folder), "--box", box, "--server", replica.url]
         cmd += ["--preset", "baseline", "--no-progress", "--retry-deadline", "60"]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
+        with KeepAlive(replica.url, holder, seq.frames):
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             first_line = proc.stderr.readline()  # blocks until the CLI reports its first retry
-        finally:
-            stop.set()
-            alive.join(timeout=30)
         out, rest = proc.communicate(timeout=120)
     finally:
         replica.stop()

@@ -284,25 +284,14 @@ def test_demo_page_retries_a_start_the_server_refuses_for_now(browser, service_f
     """Room for one session, held by another client that keeps it alive: the page's in-band
     init is refused (429 too_many_sessions, then close 1013); the page says it retries, counts
     the tries, and starts tracking once the other session has expired."""
-    import threading
-
-    from test_reliability_helpers import create_sid, frame
+    from test_reliability_helpers import KeepAlive, create_sid
 
     service = service_factory(
         {"TRACKER_REDIS_URL": "", "TRACKER_MAX_SESSIONS": 1, "TRACKER_SESSION_TTL_S": 2}
     )
     seq = jpeg_sequence
-    holder = create_sid(service.url, seq.frames[0], seq.first_box)
-    stop = threading.Event()
-
-    def keep_alive():
-        n = 0
-        while not stop.wait(0.4):
-            n += 1
-            frame(service.url, holder, n, seq.frames[n % len(seq.frames)])
-
-    alive = threading.Thread(target=keep_alive, daemon=True)
-    alive.start()
+    holder = KeepAlive(service.url, create_sid(service.url, seq.frames[0], seq.first_box), seq.frames)
+    holder.__enter__()
     problems: list[str] = []
     page = open_page(browser, service.url, problems)
     try:
@@ -316,8 +305,7 @@ def test_demo_page_retries_a_start_the_server_refuses_for_now(browser, service_f
         page.wait_for_function("window.trackerDemo.retries >= 1", timeout=20_000)
         retrying = page.text_content("#hint")
         assert page.evaluate("window.trackerDemo.phase") == "starting"
-        stop.set()  # the other session expires 2 s after its last frame
-        alive.join(timeout=10)
+        holder.stop()  # the other session expires 2 s after its last frame
         page.wait_for_function("window.trackerDemo.results.length >= 3", timeout=60_000)
         demo = page.evaluate(
             "({phase: window.trackerDemo.phase, retries: window.trackerDemo.retries,"
@@ -325,7 +313,7 @@ def test_demo_page_retries_a_start_the_server_refuses_for_now(browser, service_f
         )
         page.click("#stop-button")
     finally:
-        stop.set()
+        holder.stop()
         page.close()
     assert not problems, problems
     assert retrying.startswith("Server busy (too_many_sessions): retrying in"), retrying

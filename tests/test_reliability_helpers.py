@@ -172,6 +172,35 @@ def one_slot_env(step_delay_ms: int, admission_wait_s: float, **extra) -> dict:
     }
 
 
+class KeepAlive:
+    """Another client keeping a session alive from a thread (a frame every `every_s`) until
+    stopped: it holds the one session slot in tests of a full session table."""
+
+    def __init__(self, url: str, sid: str, frames: list[bytes], every_s: float = 0.4):
+        import threading
+
+        self.url, self.sid, self.frames, self.every_s = url, sid, frames, every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        n = 0
+        while not self._stop.wait(self.every_s):
+            n += 1
+            frame(self.url, self.sid, n, self.frames[n % len(self.frames)])
+
+    def __enter__(self) -> KeepAlive:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=30)
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
 def in_background(fn, *args, **kw):
     """Run `fn(*args, **kw)` in a thread; returns its Future."""
     from concurrent.futures import ThreadPoolExecutor

@@ -198,13 +198,23 @@ async def create_session(client: httpx.AsyncClient, frames, box, preset, bursts:
         return str(creator.session_id)
 
 
-async def rest_session(
-    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats, bursts
+async def camera(
+    stream,
+    client,
+    frames,
+    box,
+    args,
+    stop: asyncio.Event,
+    measure: asyncio.Event,
+    stats: SessionStats,
+    bursts,
 ) -> None:
+    """One camera: a session that `stream` (rest_frames or ws_frames) feeds until the soak stops
+    or a burst makes it drop the session and start over with a new one."""
     while not stop.is_set():
         gen = bursts.generation
         sid = await create_session(client, frames, box, args.preset, bursts, gen)
-        await rest_frames(client, sid, frames, args, stop, measure, stats, bursts, gen)
+        await stream(client, sid, frames, args, stop, measure, stats, bursts, gen)
         await client.delete(f"/v1/sessions/{sid}")
 
 
@@ -239,16 +249,6 @@ async def rest_frames(client, sid, frames, args, stop, measure, stats: SessionSt
             else:
                 stats.error(code)
         await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
-
-
-async def ws_session(
-    client, frames, box, args, stop: asyncio.Event, measure: asyncio.Event, stats: SessionStats, bursts
-) -> None:
-    while not stop.is_set():
-        gen = bursts.generation
-        sid = await create_session(client, frames, box, args.preset, bursts, gen)
-        await ws_frames(client, sid, frames, args, stop, measure, stats, bursts, gen)
-        await client.delete(f"/v1/sessions/{sid}")
 
 
 async def ws_frames(client, sid, frames, args, stop, measure, stats: SessionStats, bursts, gen) -> None:
@@ -327,8 +327,8 @@ async def soak(args, service: Service) -> dict:
             transport = args.transport if args.transport != "mixed" else ("ws", "rest")[i % 2]
             s = SessionStats(transport)
             stats.append(s)
-            run = ws_session if transport == "ws" else rest_session
-            session = run(client, frames, box, args, stop, measure, s, bursts)
+            stream = ws_frames if transport == "ws" else rest_frames
+            session = camera(stream, client, frames, box, args, stop, measure, s, bursts)
             tasks.append(asyncio.create_task(guarded(session, s)))
         await asyncio.sleep(args.warmup)
         rss_start = service.rss_kib()
