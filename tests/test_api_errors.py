@@ -258,9 +258,15 @@ def test_too_many_sessions(keyed_url, jpeg_sequence):
 
 @pytest.fixture(scope="module")
 def slow_url(service_factory):
-    """Every step sleeps 1.5 s in the worker; one pool slot; no waiting for a busy lease."""
+    """Every step sleeps 1.5 s in the worker; one pool slot; no waiting for a busy lease; a
+    request waits 0.5 s for the slot (less than a step) before 503."""
     return service_factory(
-        {"TRACKER_STEP_DELAY_MS": "1500", "TRACKER_MAX_INFLIGHT": "1", "TRACKER_LEASE_WAIT_MS": "0"}
+        {
+            "TRACKER_STEP_DELAY_MS": "1500",
+            "TRACKER_MAX_INFLIGHT": "1",
+            "TRACKER_LEASE_WAIT_MS": "0",
+            "TRACKER_ADMISSION_WAIT_S": "0.5",
+        }
     ).url
 
 
