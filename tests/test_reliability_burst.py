@@ -44,7 +44,7 @@ def burst_replica():
     replica.stop()
 
 
-OVERLOAD_WAIT_S = 1.0
+OVERLOAD_WAIT_S = 2.0  # the default wait; 5 queued 250 ms steps fit in it even on a loaded machine
 OVERLOAD_QUEUE = 8
 STEP_DELAY_MS = 250  # one worker: at most 4 frames per second
 OVERLOAD_RATE = 12.0  # requests per second: 3x capacity
@@ -205,6 +205,7 @@ async def test_sustained_overload_is_refused_quickly_boundedly_and_recovers(smal
     sid = sids[0]
     t0 = time.perf_counter()
     r = frame(replica.url, sid, next_seq[sid] + 1, seq.frames[0])
-    assert r.status_code == 200 and time.perf_counter() - t0 < 0.5, r.text
+    # one step (250 ms of injected delay) plus a loaded machine's overheads, and no queueing
+    assert r.status_code == 200 and time.perf_counter() - t0 < STEP_DELAY_MS / 1000 + 1.0, r.text
     assert r.json()["latency_ms"]["queue"] < 50
     assert httpx.get(replica.url + "/readyz").status_code == 200

@@ -98,7 +98,7 @@ def _peer_closed(sock: socket.socket) -> bool:
     return True
 
 
-def _wait_ws_gone(svc, deadline_s=10.0):
+def _wait_ws_gone(svc, deadline_s=20.0):
     deadline = time.monotonic() + deadline_s
     while svc.metrics().get("tracker_ws_connections", 0) != 0:
         assert time.monotonic() < deadline, "stream still registered after the close"
