@@ -364,7 +364,11 @@ def test_cli_end_to_end_on_a_truncated_shared_sequence(tmp_path):
             png = out / "plots" / f"{kind}_{group}.png"
             assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
             assert cv2.imread(str(png)).shape[0] > 100
-    assert (out / "summary.md").read_text().count("| cv-KCF |") == 1
+    headline, states = (out / "summary.md").read_text().split("## What the state means")
+    assert headline.count("| cv-KCF |") == 1  # one row in the headline table
+    row = next(line for line in states.splitlines() if line.startswith("| cv-KCF |")).split("|")
+    tracking, lost, without = int(row[2]), int(row[4]), int(row[6])
+    assert tracking + lost == 29 and without <= 29  # KCF reports tracking or lost for its 29 updates
 
 
 def test_cli_rejects_unusable_preset_and_unknown_sequence(tmp_path):

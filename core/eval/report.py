@@ -205,6 +205,38 @@ def summary_table(summaries: list[TrackerSummary]) -> str:
     return "\n".join(lines)
 
 
+def state_table(runs: dict[str, list[SequenceRun]]) -> str:
+    """What each tracker's reported state meant, over every frame with a valid ground truth:
+    how often `tracking` had the target (IoU >= 0.1), how often `lost` had really lost it, and
+    how many of the frames without the target the tracker called uncertain or lost."""
+    lines = [
+        "| tracker | frames tracking | of them with the target | frames lost | of them really lost "
+        "| frames without the target | of them reported uncertain or lost |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, tracker_runs in runs.items():
+        counts: dict[str, list[int]] = {}
+        for run in tracker_runs:
+            for state, (kept, missed) in run.stats.get("state_vs_iou", {}).items():
+                total = counts.setdefault(state, [0, 0])
+                total[0] += kept
+                total[1] += missed
+        if not counts:
+            continue
+        tracking, lost = counts.get("tracking", [0, 0]), counts.get("lost", [0, 0])
+        without = sum(c[1] for c in counts.values())
+        flagged = counts.get("uncertain", [0, 0])[1] + lost[1]
+        lines.append(
+            f"| {name} | {sum(tracking)} | {_share(tracking[0], sum(tracking))} | {sum(lost)} | "
+            f"{_share(lost[1], sum(lost))} | {without} | {_share(flagged, without)} |"
+        )
+    return "\n".join(lines)
+
+
+def _share(part: int, whole: int) -> str:
+    return f"{100 * part / whole:.1f} %" if whole else "—"
+
+
 def attribute_table(summaries: list[TrackerSummary]) -> str:
     """AUC / DP per attribute (rows) and tracker (columns)."""
     groups = sorted({g for s in summaries for g in s.groups} - {ALL_SEQUENCES})
@@ -255,6 +287,13 @@ def summary_markdown(
         "",
         *_timing_warning(report),
         summary_table(summaries),
+        "",
+        "## What the state means",
+        "",
+        "A frame has the target when its IoU with the ground truth is at least 0.1 (frames without "
+        "a valid ground truth are left out).",
+        "",
+        state_table(runs),
         "",
         "## Per attribute",
         "",

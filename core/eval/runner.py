@@ -20,11 +20,12 @@ import numpy as np
 from core.interface import SingleObjectTracker
 from core.result import Box
 
-from .metrics import Scores, average_scores, evaluate_boxes
+from .metrics import Scores, average_scores, evaluate_boxes, overlaps
 from .otb import Sequence, decode_frames, to_one_based
 from .specs import TrackerSpec
 
 ALL_SEQUENCES = "ALL"  # the pseudo-attribute under which the overall numbers are stored
+LOST_IOU = 0.1  # below this overlap the target is counted as lost (as `diverge` counts it)
 
 
 @dataclass
@@ -57,9 +58,9 @@ def track_sequence(
     frames: list[np.ndarray],
     init_box: Box,
     on_frame: Callable[[], None] | None = None,
-) -> tuple[np.ndarray, float, float, Counter[str]]:
+) -> tuple[np.ndarray, float, float, list[str]]:
     """Run one pass; returns (0-based boxes (N, 4), wall seconds, CPU seconds in the tracker calls,
-    how many updates ended in each state).
+    the state of every frame: "" for the init frame, then each update's).
 
     Row 0 is the initial box itself, as the OTB toolkit records it. Only the tracker calls are
     timed; converting boxes and advancing the progress bar are not. Wall clock is the protocol's
@@ -68,7 +69,7 @@ def track_sequence(
     idle machine).
     """
     boxes = np.empty((len(frames), 4), dtype=np.float64)
-    states: Counter[str] = Counter()
+    states = [""]
     wall, cpu = time.perf_counter, time.process_time
     wall_start, cpu_start = wall(), cpu()
     tracker.init(frames[0], init_box)
@@ -82,7 +83,7 @@ def track_sequence(
         seconds += wall() - wall_start
         cpu_seconds += cpu() - cpu_start
         boxes[index] = result.box
-        states[result.state.value] += 1
+        states.append(result.state.value)
         if on_frame:
             on_frame()
     return boxes, seconds, cpu_seconds, states
@@ -93,6 +94,7 @@ def run_on_sequence(
 ) -> SequenceRun:
     boxes0, seconds, cpu_seconds, states = track_sequence(spec.build(), frames, sequence.init_box, on_frame)
     boxes = to_one_based(boxes0)
+    ious = overlaps(boxes, sequence.groundtruth)
     return SequenceRun(
         tracker=spec.name,
         sequence=sequence.name,
@@ -100,8 +102,20 @@ def run_on_sequence(
         seconds=seconds,
         cpu_seconds=cpu_seconds,
         scores=evaluate_boxes(boxes, sequence.groundtruth),
-        stats={"states": dict(states)},
+        stats={"states": dict(Counter(states[1:])), "state_vs_iou": state_vs_iou(states, ious)},
     )
+
+
+def state_vs_iou(states: list[str], ious: np.ndarray) -> dict[str, list[int]]:
+    """Per reported state, how many updates had the target (IoU >= LOST_IOU with a valid ground
+    truth) and how many had not: what `lost` or `tracking` meant on this sequence."""
+    table: dict[str, list[int]] = {}
+    for state, iou in zip(states[1:], ious[1:]):
+        if iou < 0:  # no valid ground truth on this frame
+            continue
+        counts = table.setdefault(state, [0, 0])
+        counts[0 if iou >= LOST_IOU else 1] += 1
+    return table
 
 
 WARM_UP_FRAMES = 3
