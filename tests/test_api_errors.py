@@ -3,7 +3,6 @@ each answered as application/problem+json with its documented status."""
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 
@@ -12,44 +11,12 @@ import httpx
 import numpy as np
 import pytest
 
-PROBLEM = "application/problem+json"
-
-
-def create(url, jpeg, box, config=None, headers=None):
-    data = {"box": box if isinstance(box, str) else ",".join(str(v) for v in box)}
-    if config is not None:
-        data["config"] = config if isinstance(config, str) else json.dumps(config)
-    return httpx.post(
-        f"{url}/v1/sessions",
-        files={"image": ("f.jpg", jpeg, "image/jpeg")},
-        data=data,
-        headers=headers,
-        timeout=60,
-    )
-
-
-def frame(url, sid, seq, body, content_type="image/jpeg", headers=None):
-    return httpx.post(
-        f"{url}/v1/sessions/{sid}/frames",
-        params={"seq": seq},
-        content=body,
-        headers={"content-type": content_type, **(headers or {})},
-        timeout=60,
-    )
-
-
-def assert_problem(resp, status, code):
-    assert resp.status_code == status, resp.text
-    assert resp.headers["content-type"] == PROBLEM
-    body = resp.json()
-    assert body["code"] == code and body["status"] == status
-    assert {"type", "title", "detail", "instance"} <= set(body)
-    return body
+from helpers.rest import FAST_CONFIG, assert_problem, create, frame
 
 
 @pytest.fixture(scope="module")
 def session(service_url, jpeg_sequence):
-    r = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"})
+    r = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, FAST_CONFIG)
     assert r.status_code == 201, r.text
     return r.json()["session_id"]
 
@@ -121,9 +88,9 @@ def test_stale_frame_and_frame_size_mismatch(service_url, session, jpeg_sequence
 
 
 def test_deleted_session_is_gone(service_url, jpeg_sequence):
-    sid = create(
-        service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"}
-    ).json()["session_id"]
+    sid = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, FAST_CONFIG).json()[
+        "session_id"
+    ]
     assert httpx.delete(f"{service_url}/v1/sessions/{sid}").status_code == 204
     assert_problem(frame(service_url, sid, 1, jpeg_sequence.frames[1]), 410, "session_expired")
 
@@ -226,7 +193,7 @@ def test_auth_and_ownership(keyed_url, jpeg_sequence):
         "unauthenticated",
     )
     assert r  # the problem body
-    made = create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a)
+    made = create(keyed_url, seq.frames[0], seq.first_box, FAST_CONFIG, headers=a)
     assert made.status_code == 201, made.text
     sid = made.json()["session_id"]
     assert_problem(httpx.get(f"{keyed_url}/v1/sessions/{sid}", headers=b), 403, "forbidden")
@@ -239,18 +206,14 @@ def test_auth_and_ownership(keyed_url, jpeg_sequence):
 
 def test_too_many_sessions(keyed_url, jpeg_sequence):
     seq, a = jpeg_sequence, {"Authorization": "Bearer key-a"}
-    made = [
-        create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a) for _ in range(2)
-    ]
+    made = [create(keyed_url, seq.frames[0], seq.first_box, FAST_CONFIG, headers=a) for _ in range(2)]
     assert [m.status_code for m in made] == [201, 201]
-    r = create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a)
+    r = create(keyed_url, seq.frames[0], seq.first_box, FAST_CONFIG, headers=a)
     assert_problem(r, 429, "too_many_sessions")
     assert int(r.headers["retry-after"]) >= 1
     for m in made:
         httpx.delete(f"{keyed_url}/v1/sessions/{m.json()['session_id']}", headers=a)
-    assert (
-        create(keyed_url, seq.frames[0], seq.first_box, {"preset": "baseline"}, headers=a).status_code == 201
-    )
+    assert create(keyed_url, seq.frames[0], seq.first_box, FAST_CONFIG, headers=a).status_code == 201
 
 
 # ------------------------------------------------------------------ 409 busy / 503
@@ -287,8 +250,8 @@ def _concurrently(*calls):
 
 def test_session_busy_and_overloaded(slow_url, jpeg_sequence):
     seq = jpeg_sequence
-    a = create(slow_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
-    b = create(slow_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
+    a = create(slow_url, seq.frames[0], seq.first_box, FAST_CONFIG).json()["session_id"]
+    b = create(slow_url, seq.frames[0], seq.first_box, FAST_CONFIG).json()["session_id"]
     first, busy = _concurrently(
         lambda: frame(slow_url, a, 1, seq.frames[1]), lambda: frame(slow_url, a, 2, seq.frames[2])
     )
@@ -329,8 +292,8 @@ def short_ttl_url(service_factory):
 
 def test_idle_session_expires_but_traffic_keeps_it(short_ttl_url, jpeg_sequence):
     seq = jpeg_sequence
-    idle = create(short_ttl_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
-    busy = create(short_ttl_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    idle = create(short_ttl_url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    busy = create(short_ttl_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     idle_id, busy_id = idle.json()["session_id"], busy.json()["session_id"]
     for i in range(1, 6):  # a frame every 0.5 s for 2.5 s: longer than the TTL
         time.sleep(0.5)

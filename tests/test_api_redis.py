@@ -12,15 +12,15 @@ import asyncio
 import json
 import threading
 
-import cv2
 import httpx
-import numpy as np
 import pytest
 import redis
 from websockets.asyncio.client import connect
 
-from core import Tracker, TrackerConfig
 from service.framing import encode_message
+
+from helpers.reference import library_boxes
+from helpers.rest import FAST_CONFIG, create, create_sid, frame
 
 pytestmark = pytest.mark.slow
 
@@ -31,39 +31,10 @@ def replicas(service_factory, redis_url, module_redis_prefix):
     return service_factory(env).url, service_factory(env).url
 
 
-def create(url, jpeg, box, config=None):
-    data = {"box": ",".join(str(v) for v in box)}
-    if config is not None:
-        data["config"] = json.dumps(config)
-    r = httpx.post(
-        f"{url}/v1/sessions", files={"image": ("f.jpg", jpeg, "image/jpeg")}, data=data, timeout=60
-    )
-    assert r.status_code == 201, r.text
-    return r.json()
-
-
-def frame(url, sid, seq, jpeg):
-    return httpx.post(
-        f"{url}/v1/sessions/{sid}/frames",
-        params={"seq": seq},
-        content=jpeg,
-        headers={"content-type": "image/jpeg"},
-        timeout=60,
-    )
-
-
-def library_boxes(frames, box, config=None):
-    tracker = Tracker(TrackerConfig(**(config or {})))
-    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
-    return [tracker.init(decoded[0], box).to_dict()["box"]] + [
-        tracker.update(img).to_dict()["box"] for img in decoded[1:]
-    ]
-
-
 def test_redis_store_is_used(replicas, redis_url, module_redis_prefix, jpeg_sequence):
     a, _ = replicas
     assert httpx.get(f"{a}/v1/info").json()["store"] == "redis"
-    sid = create(a, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"})["session_id"]
+    sid = create_sid(a, jpeg_sequence.frames[0], jpeg_sequence.first_box, FAST_CONFIG)
     client = redis.Redis.from_url(redis_url)
     stored = client.hmget(f"{module_redis_prefix}:{{{sid}}}:s", "ver", "seq")
     assert stored == [b"1", b"0"]
@@ -74,7 +45,9 @@ def test_redis_store_is_used(replicas, redis_url, module_redis_prefix, jpeg_sequ
 def test_frames_alternating_between_replicas_equal_the_library(replicas, jpeg_sequence):
     seq = jpeg_sequence
     expected = library_boxes(seq.frames, seq.first_box)
-    body = create(replicas[0], seq.frames[0], seq.first_box)
+    r = create(replicas[0], seq.frames[0], seq.first_box)
+    assert r.status_code == 201, r.text
+    body = r.json()
     sid, boxes = body["session_id"], [body["result"]["box"]]
     for i in range(1, len(seq.frames)):
         resp = frame(replicas[i % 2], sid, i, seq.frames[i])
@@ -87,7 +60,7 @@ def test_frames_alternating_between_replicas_equal_the_library(replicas, jpeg_se
 
 def test_same_seq_to_both_replicas_is_applied_once(replicas, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(replicas[0], seq.frames[0], seq.first_box, {"preset": "baseline"})["session_id"]
+    sid = create_sid(replicas[0], seq.frames[0], seq.first_box, FAST_CONFIG)
     for n in range(1, 9):
         responses = [None, None]
         barrier = threading.Barrier(2)
@@ -114,13 +87,11 @@ def test_same_seq_to_both_replicas_is_applied_once(replicas, jpeg_sequence):
 
 async def test_websocket_on_redis_equals_the_library(replicas, jpeg_sequence):
     seq = jpeg_sequence
-    expected = library_boxes(seq.frames[:20], seq.first_box, {"preset": "baseline"})
+    expected = library_boxes(seq.frames[:20], seq.first_box, FAST_CONFIG)
     url = replicas[1].replace("http://", "ws://")
     async with connect(f"{url}/v1/stream?mode=lossless", compression=None) as ws:
         await ws.send(
-            encode_message(
-                {"type": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}, seq.frames[0]
-            )
+            encode_message({"type": "init", "box": list(seq.first_box), "config": FAST_CONFIG}, seq.frames[0])
         )
         hello = json.loads(await asyncio.wait_for(ws.recv(), 30))
         results = [json.loads(await asyncio.wait_for(ws.recv(), 30))]

@@ -4,14 +4,13 @@ core.Tracker run on the same decoded JPEG frames."""
 
 from __future__ import annotations
 
-import json
-
 import cv2
 import httpx
 import numpy as np
 import pytest
 
-from core import Tracker, TrackerConfig
+from helpers.reference import library_results
+from helpers.rest import FAST_CONFIG, create, frame
 
 RESULT_FIELDS = {
     "session_id",
@@ -28,42 +27,6 @@ RESULT_FIELDS = {
     "dropped_since_last",
     "latency_ms",
 }
-
-
-def create(url, jpeg, box, config=None, headers=None):
-    data = {"box": ",".join(str(v) for v in box)}
-    if config is not None:
-        data["config"] = json.dumps(config)
-    return httpx.post(
-        f"{url}/v1/sessions",
-        files={"image": ("f.jpg", jpeg, "image/jpeg")},
-        data=data,
-        headers=headers,
-        timeout=60,
-    )
-
-
-def frame(url, sid, seq, jpeg, headers=None):
-    return httpx.post(
-        f"{url}/v1/sessions/{sid}/frames",
-        params={"seq": seq},
-        content=jpeg,
-        headers={"content-type": "image/jpeg", **(headers or {})},
-        timeout=60,
-    )
-
-
-def library_boxes(frames, box, config=None, reinit_at=None):
-    """What a library user gets: core.Tracker on the frames as cv2 decodes the same JPEGs."""
-    tracker = Tracker(TrackerConfig(**(config or {})))
-    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
-    out = [tracker.init(decoded[0], box).to_dict()]
-    for i, img in enumerate(decoded[1:], start=1):
-        if reinit_at and i == reinit_at[0]:
-            out.append(tracker.reinit(img, reinit_at[1]).to_dict())
-        else:
-            out.append(tracker.update(img).to_dict())
-    return out
 
 
 def test_ops_endpoints(service_url):
@@ -86,7 +49,7 @@ def test_ops_endpoints(service_url):
 
 def test_lifecycle_and_replay(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    r = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    r = create(service_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     assert r.status_code == 201, r.text
     body = r.json()
     sid = body["session_id"]
@@ -135,7 +98,7 @@ def test_rest_boxes_equal_library(service_url, jpeg_sequence):
     in one frames:batch call. Every box equals the library's on the same decoded frames."""
     seq = jpeg_sequence
     reinit_box = (seq.first_box[0] - 2.0, seq.first_box[1] - 1.0, seq.first_box[2], seq.first_box[3])
-    expected = library_boxes(seq.frames, seq.first_box, reinit_at=(20, reinit_box))
+    expected = library_results(seq.frames, seq.first_box, reinit_at=(20, reinit_box))
     r = create(service_url, seq.frames[0], seq.first_box)  # default config
     assert r.status_code == 201, r.text
     sid = r.json()["session_id"]
@@ -171,7 +134,7 @@ def test_rest_boxes_equal_library(service_url, jpeg_sequence):
 
 def test_reinit_may_change_resolution(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
+    sid = create(service_url, seq.frames[0], seq.first_box, FAST_CONFIG).json()["session_id"]
     img = cv2.imdecode(np.frombuffer(seq.frames[1], np.uint8), cv2.IMREAD_COLOR)
     big = cv2.imencode(".jpg", cv2.resize(img, (seq.width * 2, seq.height * 2)))[1].tobytes()
     mismatch = frame(service_url, sid, 1, big)
@@ -192,7 +155,7 @@ def test_reinit_may_change_resolution(service_url, jpeg_sequence):
 
 def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"}).json()["session_id"]
+    sid = create(service_url, seq.frames[0], seq.first_box, FAST_CONFIG).json()["session_id"]
     frame(service_url, sid, 1, seq.frames[1])
     text = httpx.get(f"{service_url}/metrics").text
     assert 'tracker_frames_processed_total{transport="rest"}' in text

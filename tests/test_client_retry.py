@@ -15,16 +15,6 @@ import sys
 import time
 
 import pytest
-from conftest import free_port
-from test_reliability_helpers import (
-    FAST_CONFIG,
-    KeepAlive,
-    Replica,
-    create_sid,
-    frame,
-    in_background,
-    one_slot_env,
-)
 
 from client import (
     NO_RETRY,
@@ -36,6 +26,9 @@ from client import (
     TransportError,
     UnavailableError,
 )
+
+from helpers.processes import Replica, free_port, one_slot_env
+from helpers.rest import FAST_CONFIG, KeepAlive, create_sid, frame, in_background
 
 pytestmark = pytest.mark.slow
 
@@ -58,7 +51,7 @@ class Notices(list):
 
 def test_503_from_the_queue_is_retried_after_retry_after(svc, jpeg_sequence):
     seq = jpeg_sequence
-    busy = create_sid(svc.url, seq.frames[0], seq.first_box)
+    busy = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     notices = Notices()
     with TrackerClient(svc.url, retry=RetryPolicy(on_retry=notices)) as client:
         running = in_background(frame, svc.url, busy, 1, seq.frames[1])
@@ -78,7 +71,7 @@ def test_503_from_the_queue_is_retried_after_retry_after(svc, jpeg_sequence):
 
 def test_without_retries_the_503_reaches_the_caller(svc, jpeg_sequence):
     seq = jpeg_sequence
-    busy = create_sid(svc.url, seq.frames[0], seq.first_box)
+    busy = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     with TrackerClient(svc.url, retry=NO_RETRY) as client:
         running = in_background(frame, svc.url, busy, 1, seq.frames[1])
         time.sleep(0.2)
@@ -164,7 +157,7 @@ def test_a_connection_broken_after_sending_is_retried_for_frames_not_for_creates
 
 def test_lossless_stream_sends_a_refused_frame_again(svc, jpeg_sequence):
     seq = jpeg_sequence
-    busy = create_sid(svc.url, seq.frames[0], seq.first_box)
+    busy = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     notices = Notices()
     with TrackerStream(svc.url, mode="lossless", retry=RetryPolicy(on_retry=notices)) as stream:
         stream.start(seq.frames[0], seq.first_box, FAST_CONFIG)
@@ -185,7 +178,7 @@ def test_cli_shows_that_it_retries(jpeg_sequence, tmp_path):
     seq = jpeg_sequence
     replica = Replica({"TRACKER_REDIS_URL": "", "TRACKER_MAX_SESSIONS": 1, "TRACKER_SESSION_TTL_S": 3})
     try:
-        holder = create_sid(replica.url, seq.frames[0], seq.first_box)
+        holder = create_sid(replica.url, seq.frames[0], seq.first_box, FAST_CONFIG)
         folder = tmp_path / "frames"
         folder.mkdir()
         for i, jpeg in enumerate(seq.frames[:3]):

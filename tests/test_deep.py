@@ -47,11 +47,14 @@ from core.deep.pth_reader import (
 from core.deep.sources import EFFICIENTNET_LITE0, OPENNSFW, fetch
 from core.deep.spec import load_spec, sha256_of, write_spec
 
+from helpers.data import SEQUENCES_DIR
+
 REPO = Path(__file__).resolve().parents[1]
-SEQUENCES = REPO.parent / "shared" / "data" / "sequences"
 SOURCES_CACHE = REPO / "models" / ".sources"
 
-needs_data = pytest.mark.skipif(not SEQUENCES.is_dir(), reason=f"shared data not found at {SEQUENCES}")
+needs_data = pytest.mark.skipif(
+    not SEQUENCES_DIR.is_dir(), reason=f"shared data not found at {SEQUENCES_DIR}"
+)
 
 
 # --------------------------------------------------------------------------------------- fixtures
@@ -80,7 +83,7 @@ def lite_state(source_files):
 
 def _frame_patch(sequence: str, frame: int = 1, context: float = 1.3, size: int = 224, dx: float = 0.0):
     """A square crop around the ground-truth box of a real frame, resized to ``size``."""
-    seq = SEQUENCES / sequence
+    seq = SEQUENCES_DIR / sequence
     x, y, w, h = np.loadtxt(seq / "groundtruth_rect.txt", delimiter=",")[frame - 1]
     image = cv2.imread(str(seq / "img" / f"{frame:04d}.jpg"))
     side = int(max(w, h) * context)
@@ -549,7 +552,9 @@ def test_features_are_translation_equivariant_on_real_frames(built, name):
     informative (a degenerate network gives no structure to match)."""
     extractor = FeatureExtractor(built / f"{name}.json")
     last = extractor.spec.outputs[-1]
-    scale = 200 / int(max(np.loadtxt(SEQUENCES / "Dog1" / "groundtruth_rect.txt", delimiter=",")[0][2:]) * 3)
+    scale = 200 / int(
+        max(np.loadtxt(SEQUENCES_DIR / "Dog1" / "groundtruth_rect.txt", delimiter=",")[0][2:]) * 3
+    )
     a = extractor.extract(_frame_patch("Dog1", context=3, size=200))[last.name]
     b = extractor.extract(_frame_patch("Dog1", context=3, size=200, dx=last.stride / scale))[last.name]
     interior_a, interior_b = a[3:-3, 4:-3], b[3:-3, 3:-4]  # b's content moved one cell to the left

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from helpers.data import VIDEOS_DIR
+
 REPO = Path(__file__).resolve().parents[1]
-VIDEOS = REPO.parent / "shared" / "data" / "videos"
-VIDEO = VIDEOS / "oneperson.mp4"
+VIDEO = VIDEOS_DIR / "oneperson.mp4"
 ARTIFACTS = REPO / "test-artifacts"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -284,13 +285,15 @@ def test_demo_page_retries_a_start_the_server_refuses_for_now(browser, service_f
     """Room for one session, held by another client that keeps it alive: the page's in-band
     init is refused (429 too_many_sessions, then close 1013); the page says it retries, counts
     the tries, and starts tracking once the other session has expired."""
-    from test_reliability_helpers import KeepAlive, create_sid
+    from helpers.rest import FAST_CONFIG, KeepAlive, create_sid
 
     service = service_factory(
         {"TRACKER_REDIS_URL": "", "TRACKER_MAX_SESSIONS": 1, "TRACKER_SESSION_TTL_S": 2}
     )
     seq = jpeg_sequence
-    holder = KeepAlive(service.url, create_sid(service.url, seq.frames[0], seq.first_box), seq.frames)
+    holder = KeepAlive(
+        service.url, create_sid(service.url, seq.frames[0], seq.first_box, FAST_CONFIG), seq.frames
+    )
     holder.__enter__()
     problems: list[str] = []
     page = open_page(browser, service.url, problems)

@@ -31,7 +31,8 @@ from core.features.color import CN_TABLE, IC_TABLE
 from core.features.hog import fhog_windowed
 from core.features.resize import resize_area, resize_area_window
 
-DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from helpers.data import DATA_DIR
+
 SENS = slice(0, 18)
 INSENS = slice(18, 27)
 TEXTURE = slice(27, 31)

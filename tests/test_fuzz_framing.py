@@ -18,11 +18,12 @@ import struct
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_fuzz_jpeg import BASE, base_session, mutated_jpegs
-from test_reliability_helpers import info
 from websockets.sync.client import connect
 
 from service.framing import MAX_HEADER_BYTES, FramingError, decode_message, encode_message
+
+from helpers.fuzz import BASE, base_session, mutated_jpegs
+from helpers.rest import info
 
 json_scalars = st.one_of(
     st.none(),

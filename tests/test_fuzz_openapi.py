@@ -18,11 +18,12 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
-from test_fuzz_jpeg import base_session
-from test_reliability_helpers import Replica
 
 from api.app import create_app
 from api.settings import Settings
+
+from helpers.fuzz import base_session
+from helpers.processes import Replica
 
 EXAMPLES_PER_OPERATION = 30
 # Excluded, so that everything else is checked: "schema-valid data must be accepted" cannot

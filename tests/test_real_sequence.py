@@ -1,18 +1,18 @@
 """The tracker on one real shared sequence (OTB Crossing, 120 frames), with a loose DP bound."""
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
 from core import Tracker, TrackerConfig
 
-SEQUENCE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sequences" / "Crossing"
+from helpers.data import SEQUENCES_DIR
+
+SEQUENCE = SEQUENCES_DIR / "Crossing"
 
 pytestmark = pytest.mark.skipif(
     not (SEQUENCE / "groundtruth_rect.txt").exists(),
-    reason=f"shared data absent: {SEQUENCE} (clone ../shared beside the repo to run this test)",
+    reason=f"shared data absent: {SEQUENCE} (clone shared/ beside the repo to run this test)",
 )
 
 

@@ -22,10 +22,12 @@ import time
 
 import httpx
 import pytest
-from conftest import load_jpeg_sequence
-from test_reliability_helpers import Replica, create_sid, frame, one_slot_env, parse_metrics
 
 from client import AsyncTrackerClient, RetryNotice, RetryPolicy
+
+from helpers.data import load_jpeg_sequence
+from helpers.processes import Replica, one_slot_env
+from helpers.rest import FAST_CONFIG, create_sid, frame, parse_metrics
 
 pytestmark = pytest.mark.slow
 
@@ -102,7 +104,7 @@ async def test_burst_of_64_creates_then_a_frame_each_all_succeed(burst_replica, 
 async def test_queued_requests_are_served_in_arrival_order_across_sessions(small_replica, jpeg_sequence):
     seq = jpeg_sequence
     replica = small_replica
-    sids = [create_sid(replica.url, seq.frames[0], seq.first_box) for _ in range(5)]
+    sids = [create_sid(replica.url, seq.frames[0], seq.first_box, FAST_CONFIG) for _ in range(5)]
     before = replica.metrics()
     finished: list[int] = []
 
@@ -133,7 +135,7 @@ async def test_queued_requests_are_served_in_arrival_order_across_sessions(small
 async def test_sustained_overload_is_refused_quickly_boundedly_and_recovers(small_replica, jpeg_sequence):
     seq = jpeg_sequence
     replica = small_replica
-    sids = [create_sid(replica.url, seq.frames[0], seq.first_box) for _ in range(24)]
+    sids = [create_sid(replica.url, seq.frames[0], seq.first_box, FAST_CONFIG) for _ in range(24)]
     next_seq = dict.fromkeys(sids, 0)
     idle = list(sids)  # sessions without a request in flight (one request per session at once)
     refusals: list[float] = []

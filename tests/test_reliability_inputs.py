@@ -15,7 +15,9 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from test_reliability_helpers import Replica, assert_problem, box_text, create, create_sid, frame, info
+
+from helpers.processes import Replica
+from helpers.rest import FAST_CONFIG, assert_problem, box_text, create, create_sid, frame, info
 
 MAX_IMAGE_BYTES = 256 * 1024
 
@@ -37,7 +39,7 @@ def svc():
 def session(svc, jpeg_sequence):
     """A fresh session with frame 1 applied: (sid, version, last_seq)."""
     seq = jpeg_sequence
-    sid = create_sid(svc.url, seq.frames[0], seq.first_box)
+    sid = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     assert frame(svc.url, sid, 1, seq.frames[1]).status_code == 200
     return sid
 
@@ -112,7 +114,7 @@ def test_oversized_body_without_content_length(svc, session, jpeg_sequence):
 def test_oversized_multipart_create(svc, jpeg_sequence):
     before = svc.metrics()["tracker_sessions_created_total"]
     big = b"\xff\xd8" + b"\0" * (MAX_IMAGE_BYTES + 10)
-    assert_problem(create(svc.url, big, jpeg_sequence.first_box), 413, "payload_too_large")
+    assert_problem(create(svc.url, big, jpeg_sequence.first_box, FAST_CONFIG), 413, "payload_too_large")
     assert svc.metrics()["tracker_sessions_created_total"] == before
 
 
@@ -202,7 +204,7 @@ def test_decompression_bomb_on_frame(svc, session, jpeg_sequence, width, height,
 def test_decompression_bomb_on_create(svc, jpeg_sequence):
     before = svc.metrics()["tracker_sessions_created_total"]
     bomb = with_dimensions(jpeg_sequence.frames[0], 30000, 30000)
-    assert_problem(create(svc.url, bomb, jpeg_sequence.first_box), 422, "image_too_large")
+    assert_problem(create(svc.url, bomb, jpeg_sequence.first_box, FAST_CONFIG), 422, "image_too_large")
     assert svc.metrics()["tracker_sessions_created_total"] == before
 
 
@@ -325,7 +327,7 @@ def test_missing_seq_is_400(svc, session, jpeg_sequence):
 )
 def test_bad_box_on_create(svc, jpeg_sequence, box):
     before = svc.metrics()["tracker_sessions_created_total"]
-    r = create(svc.url, jpeg_sequence.frames[0], box)
+    r = create(svc.url, jpeg_sequence.frames[0], box, FAST_CONFIG)
     assert r.status_code in (400, 422), r.text
     assert r.json()["code"] in ("invalid_box", "bad_request")
     assert svc.metrics()["tracker_sessions_created_total"] == before
@@ -345,11 +347,7 @@ def test_bad_box_on_reinit(svc, session, jpeg_sequence):
 
 @pytest.mark.parametrize("config", ['{"no_such_knob": 1}', "[1, 2]", "not json", '{"preset": "nope"}'])
 def test_bad_config_on_create(svc, jpeg_sequence, config):
-    r = httpx.post(
-        f"{svc.url}/v1/sessions",
-        files={"image": ("f.jpg", jpeg_sequence.frames[0], "image/jpeg")},
-        data={"box": box_text(jpeg_sequence.first_box), "config": config},
-    )
+    r = create(svc.url, jpeg_sequence.frames[0], jpeg_sequence.first_box, config)
     assert_problem(r, 422, "invalid_config")
 
 

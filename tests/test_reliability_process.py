@@ -17,19 +17,13 @@ import time
 
 import httpx
 import pytest
-from test_reliability_helpers import (
-    Replica,
-    assert_problem,
-    create_sid,
-    frame,
-    in_background,
-    info,
-    one_slot_env,
-)
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from service.framing import encode_message
+
+from helpers.processes import Replica, one_slot_env
+from helpers.rest import FAST_CONFIG, assert_problem, create_sid, frame, in_background, info
 
 pytestmark = pytest.mark.slow
 
@@ -51,7 +45,7 @@ def _recv_json(ws, timeout=30):
 
 def test_overload_rest_503_with_retry_after(svc, jpeg_sequence):
     seq = jpeg_sequence
-    busy, other = (create_sid(svc.url, seq.frames[0], seq.first_box) for _ in range(2))
+    busy, other = (create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG) for _ in range(2))
     running = in_background(frame, svc.url, busy, 1, seq.frames[1])
     time.sleep(0.3)  # the one slot is taken for another ~0.7 s
     create_while_busy = in_background(
@@ -79,7 +73,7 @@ def test_overload_rest_503_with_retry_after(svc, jpeg_sequence):
 
 def test_overload_drops_realtime_ws_frames_and_lossless_waits_bounded(svc, jpeg_sequence):
     seq = jpeg_sequence
-    busy, streamed = (create_sid(svc.url, seq.frames[0], seq.first_box) for _ in range(2))
+    busy, streamed = (create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG) for _ in range(2))
     with connect(f"{svc.ws_url}/v1/sessions/{streamed}/stream") as ws:
         assert _recv_json(ws)["type"] == "hello"
         running = in_background(frame, svc.url, busy, 1, seq.frames[1])
@@ -114,7 +108,7 @@ def test_worker_crash_rebuilds_the_pool(svc, jpeg_sequence):
     """SIGKILL the worker process while it tracks a frame: that frame answers 503 (nothing is
     committed), the pool is rebuilt with a new process, and the same seq then goes through."""
     seq = jpeg_sequence
-    sid = create_sid(svc.url, seq.frames[0], seq.first_box)
+    sid = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     [old_worker] = svc.worker_pids()
     restarts = svc.metrics()["tracker_pool_restarts"]
     running = in_background(frame, svc.url, sid, 1, seq.frames[1])
@@ -143,7 +137,7 @@ def test_worker_crash_rebuilds_the_pool(svc, jpeg_sequence):
 def test_worker_crash_while_idle(svc, jpeg_sequence):
     """A worker that dies between frames: the next frames succeed within a few retries."""
     seq = jpeg_sequence
-    sid = create_sid(svc.url, seq.frames[0], seq.first_box)
+    sid = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     [worker] = svc.worker_pids()
     os.kill(worker, signal.SIGKILL)
     time.sleep(0.5)
@@ -167,8 +161,8 @@ def test_graceful_shutdown_on_sigterm(jpeg_sequence):
     seq = jpeg_sequence
     replica = Replica(ENV)
     try:
-        rest_sid = create_sid(replica.url, seq.frames[0], seq.first_box)
-        ws_sid = create_sid(replica.url, seq.frames[0], seq.first_box)
+        rest_sid = create_sid(replica.url, seq.frames[0], seq.first_box, FAST_CONFIG)
+        ws_sid = create_sid(replica.url, seq.frames[0], seq.first_box, FAST_CONFIG)
         with connect(f"{replica.ws_url}/v1/sessions/{ws_sid}/stream?mode=lossless") as ws:
             assert _recv_json(ws)["type"] == "hello"
             in_flight = in_background(frame, replica.url, rest_sid, 1, seq.frames[1])

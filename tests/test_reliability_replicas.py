@@ -14,16 +14,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-from test_reliability_helpers import (
-    FAST_CONFIG,
-    RedisServer,
-    Replica,
-    assert_problem,
-    create,
-    create_sid,
-    frame,
-    info,
-)
+
+from helpers.processes import RedisServer, Replica
+from helpers.rest import FAST_CONFIG, assert_problem, create, create_sid, frame, info
 
 pytestmark = pytest.mark.slow
 
@@ -71,7 +64,7 @@ def test_two_replicas_racing_on_one_session(replicas, jpeg_sequence):
     at most once, the version rises by exactly the number of frames applied, nothing is lost."""
     a, b = replicas
     seq = jpeg_sequence
-    sid = create_sid(b.url, seq.frames[0], seq.first_box)
+    sid = create_sid(b.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     with ThreadPoolExecutor(2) as ex:
         fa = ex.submit(frame, a.url, sid, 1, seq.frames[1])
         time.sleep(0.2)  # A holds the lease now, its frame in the delayed step
@@ -112,7 +105,7 @@ def test_ttl_slides_with_traffic_then_expires(replicas, jpeg_sequence):
     """Frames every second keep a 4 s-TTL session alive for 7 s; then 5 s idle -> 410 expired."""
     _a, b = replicas
     seq = jpeg_sequence
-    sid = create_sid(b.url, seq.frames[0], seq.first_box)
+    sid = create_sid(b.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     t0 = time.monotonic()
     n = 0
     while time.monotonic() - t0 < 7.0:
@@ -133,7 +126,7 @@ def test_replica_killed_mid_frame(replicas, jpeg_sequence):
     seq on B: applied exactly once (ver 1 -> 2), and a further retry is a replay (ver stays 2)."""
     a, b = replicas
     seq = jpeg_sequence
-    sid = create_sid(b.url, seq.frames[0], seq.first_box)
+    sid = create_sid(b.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     outcome = {}
 
     def send_to_a():
@@ -193,7 +186,7 @@ def test_redis_restarted_mid_stream(jpeg_sequence):
         assert_problem(r, 503, "state_store_unavailable")
         assert r.headers["retry-after"]
         assert_problem(info(url, sid), 503, "state_store_unavailable")
-        assert_problem(create(url, seq.frames[3], seq.first_box), 503, "state_store_unavailable")
+        assert_problem(create(url, seq.frames[3], seq.first_box, FAST_CONFIG), 503, "state_store_unavailable")
         with pytest.raises(UnavailableError):
             sdk.track(seq.frames[3])
 

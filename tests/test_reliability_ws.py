@@ -16,9 +16,12 @@ import threading
 import time
 
 import pytest
-from test_reliability_helpers import RawWebSocket, Replica, create_sid, frame
 
 from service.framing import encode_message
+
+from helpers.processes import Replica
+from helpers.rest import FAST_CONFIG, create_sid, frame
+from helpers.ws import RawWebSocket
 
 pytestmark = pytest.mark.slow
 
@@ -108,8 +111,8 @@ def _wait_ws_gone(svc, deadline_s=20.0):
 def test_realtime_client_that_never_reads(svc, jpeg_sequence):
     """Valid frames, as fast as the socket takes them, never reading a result."""
     seq = jpeg_sequence
-    victim = create_sid(svc.url, seq.frames[0], seq.first_box)
-    other = create_sid(svc.url, seq.frames[0], seq.first_box)
+    victim = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    other = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     before = svc.metrics()
     rss_before = svc.process_rss_kib()["api"]
     probe = RestProbe(svc.url, other, seq.frames[:20])
@@ -165,7 +168,7 @@ def test_client_whose_socket_fills_is_dropped_by_send_timeout(svc, jpeg_sequence
     The close frame cannot be sent either, so the server aborts the TCP connection: the socket
     and its kernel buffers do not outlive the stream."""
     seq = jpeg_sequence
-    victim = create_sid(svc.url, seq.frames[0], seq.first_box)
+    victim = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     before = svc.metrics().get('tracker_errors_total{code="ws_send_timeout"}', 0)
     rss_before = svc.process_rss_kib()["api"]
     ws = RawWebSocket(svc.port, f"/v1/sessions/{victim}/stream")

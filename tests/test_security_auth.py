@@ -16,7 +16,6 @@ import time
 
 import httpx
 import pytest
-from test_reliability_helpers import FAST_CONFIG, Replica, assert_problem, create, create_sid, frame, info
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -24,6 +23,9 @@ from api.auth import ApiKeyAuth
 from api.settings import Settings
 from service.errors import ServiceError
 from service.framing import encode_message
+
+from helpers.processes import Replica
+from helpers.rest import FAST_CONFIG, assert_problem, create, create_sid, frame, info
 
 KEY_A = "ka-" + secrets.token_hex(12)
 KEY_B = "kb-" + secrets.token_hex(12)
@@ -46,7 +48,7 @@ def svc(redis_url, module_redis_prefix):
 
 @pytest.fixture
 def sid_a(svc, jpeg_sequence):
-    return create_sid(svc.url, jpeg_sequence.frames[0], jpeg_sequence.first_box, headers=A)
+    return create_sid(svc.url, jpeg_sequence.frames[0], jpeg_sequence.first_box, FAST_CONFIG, headers=A)
 
 
 def _ws(svc, path):
@@ -104,7 +106,7 @@ def _session_calls(url, sid, jpeg, headers):
     ids=["none", "unknown", "basic-scheme", "prefix-of-key", "empty", "key-plus-one"],
 )
 def test_rest_without_a_valid_key_is_401(svc, sid_a, jpeg_sequence, headers):
-    r = create(svc.url, jpeg_sequence.frames[0], jpeg_sequence.first_box, headers=headers)
+    r = create(svc.url, jpeg_sequence.frames[0], jpeg_sequence.first_box, FAST_CONFIG, headers=headers)
     assert_problem(r, 401, "unauthenticated")
     assert r.headers["www-authenticate"].lower().startswith("bearer")
     for _name, call in _session_calls(svc.url, sid_a, jpeg_sequence.frames[1], headers).items():
@@ -156,8 +158,8 @@ def test_other_key_gets_403_and_changes_nothing(svc, sid_a, jpeg_sequence):
 
 def test_sessions_of_each_key_are_separate(svc, jpeg_sequence):
     seq = jpeg_sequence
-    sid_b = create_sid(svc.url, seq.frames[0], seq.first_box, headers=B)
-    sid_a = create_sid(svc.url, seq.frames[0], seq.first_box, headers=A)
+    sid_b = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG, headers=B)
+    sid_a = create_sid(svc.url, seq.frames[0], seq.first_box, FAST_CONFIG, headers=A)
     assert frame(svc.url, sid_b, 1, seq.frames[1], headers=B).status_code == 200
     assert frame(svc.url, sid_a, 1, seq.frames[1], headers=A).status_code == 200
     assert_problem(frame(svc.url, sid_b, 2, seq.frames[2], headers=A), 403, "forbidden")

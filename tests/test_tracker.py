@@ -1,9 +1,6 @@
 """End-to-end tracker tests on a synthetic clip generated here, plus input validation and the
 bit-for-bit state round trip."""
 
-import math
-
-import cv2
 import numpy as np
 import pytest
 
@@ -19,48 +16,12 @@ from core import (
     TrackResult,
 )
 
-H, W = 180, 240
-OBJ = (30, 26)  # object height, width in pixels
-
-
-def _texture(rng, shape, blur):
-    noise = rng.uniform(0, 255, shape).astype(np.float32)
-    return cv2.GaussianBlur(noise, (0, 0), blur)
-
-
-def _clip(n_frames=40, seed=0, grey=False):
-    """A textured object moving on a smooth path over a textured background (BGR uint8)."""
-    rng = np.random.default_rng(seed)
-    background = _texture(rng, (H, W, 3), 3.0)
-    background = cv2.normalize(background, None, 40, 200, cv2.NORM_MINMAX)
-    obj = _texture(rng, (*OBJ, 3), 1.0)
-    obj = cv2.normalize(obj, None, 0, 255, cv2.NORM_MINMAX)
-    obj[..., 2] = np.clip(obj[..., 2] + 60, 0, 255)  # reddish, so colour features see it too
-    frames, boxes = [], []
-    for t in range(n_frames):
-        cx = 70 + 90 * t / n_frames + 6 * math.sin(t / 4)
-        cy = 80 + 25 * math.sin(t / 7)
-        x0, y0 = int(round(cx - OBJ[1] / 2)), int(round(cy - OBJ[0] / 2))
-        frame = background.copy()
-        frame[y0 : y0 + OBJ[0], x0 : x0 + OBJ[1]] = obj
-        frame = np.clip(frame + rng.normal(0, 4, frame.shape), 0, 255).astype(np.uint8)
-        if grey:
-            frame = cv2.cvtColor(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR)
-        frames.append(frame)
-        boxes.append((float(x0), float(y0), float(OBJ[1]), float(OBJ[0])))
-    return frames, boxes
-
-
-def _iou(a, b):
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
+from helpers.synthetic import H, W, iou, moving_object_clip
 
 
 @pytest.fixture(scope="module")
 def clip():
-    return _clip()
+    return moving_object_clip()
 
 
 @pytest.mark.parametrize("preset", ["baseline", "sr", "bs", "full"])
@@ -74,7 +35,7 @@ def test_tracks_synthetic_object(clip, preset):
         r = tracker.update(frame)
         assert isinstance(r, TrackResult)
         assert 0.0 <= r.confidence <= 1.0 and r.state in ("tracking", "uncertain", "lost")
-        ious.append(_iou(r.box, truth))
+        ious.append(iou(r.box, truth))
     assert min(ious) > 0.5, f"{preset}: IoU fell to {min(ious):.2f}"
     assert np.mean(ious) > 0.7
     assert r.age == len(frames) - 1 and r.state == "tracking" and r.confidence > 0.3
@@ -82,12 +43,12 @@ def test_tracks_synthetic_object(clip, preset):
 
 
 def test_grey_clip_and_hw_frames():
-    frames, boxes = _clip(n_frames=15, seed=3, grey=True)
+    frames, boxes = moving_object_clip(n_frames=15, seed=3, grey=True)
     tracker = Tracker(TrackerConfig(preset="full"))
     tracker.init(frames[0][:, :, 0], boxes[0])  # an HxW frame is accepted
     for frame in frames[1:]:
         r = tracker.update(frame)  # and HxWx3 grey frames afterwards
-    assert _iou(r.box, boxes[-1]) > 0.5
+    assert iou(r.box, boxes[-1]) > 0.5
 
 
 def test_result_to_dict_is_json_ready(clip):
@@ -263,4 +224,4 @@ def test_optional_switches_track_and_roundtrip(clip, overrides):
     for frame in frames[8:20]:
         a, b = tracker.update(frame), clone.update(frame)
         assert a == b
-    assert _iou(a.box, boxes[19]) > 0.5
+    assert iou(a.box, boxes[19]) > 0.5

@@ -5,18 +5,18 @@ Needs the built models (`make models`); every test that runs a backbone skips wi
 when they are absent."""
 
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from pydantic import ValidationError
-from test_tracker import _clip, _iou
 
 from core import Tracker, TrackerConfig, TrackerError
 from core.deep import BUILD_COMMAND, ModelFileError, available
 
-SEQUENCES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "sequences"
+from helpers.data import SEQUENCES_DIR
+from helpers.synthetic import iou, moving_object_clip
+
 DEEP_PRESETS = ["deep", "full-deep"]
 
 
@@ -27,7 +27,7 @@ def _require_models(config: TrackerConfig):
 
 @pytest.fixture(scope="module")
 def clip():
-    return _clip()
+    return moving_object_clip()
 
 
 def _tracker(**kwargs) -> Tracker:
@@ -43,7 +43,7 @@ def test_deep_presets_track_the_synthetic_object(clip, preset):
     assert tracker.deep is None  # built with the geometry, at init
     tracker.init(frames[0], boxes[0])
     assert tracker.deep is not None and tracker.deep.grid.M % 2 == 1
-    ious = [_iou(tracker.update(f).box, b) for f, b in zip(frames[1:], boxes[1:])]
+    ious = [iou(tracker.update(f).box, b) for f, b in zip(frames[1:], boxes[1:])]
     assert min(ious) > 0.5 and np.mean(ious) > 0.7, (
         f"{preset}: mean IoU {np.mean(ious):.2f}, min {min(ious):.2f}"
     )
@@ -155,9 +155,11 @@ def test_missing_model_is_a_tracker_error_naming_make_models(tmp_path, monkeypat
     assert "make models" in str(info.value)
 
 
-@pytest.mark.skipif(not (SEQUENCES / "Couple").is_dir(), reason=f"shared data not found at {SEQUENCES}")
+@pytest.mark.skipif(
+    not (SEQUENCES_DIR / "Couple").is_dir(), reason=f"shared data not found at {SEQUENCES_DIR}"
+)
 def test_full_deep_tracks_a_real_sequence():
-    seq = SEQUENCES / "Couple"
+    seq = SEQUENCES_DIR / "Couple"
     files = sorted((seq / "img").glob("*.jpg"))[:40]
     truth = np.loadtxt(seq / "groundtruth_rect.txt", delimiter=",")[: len(files)]
     truth[:, :2] -= 1  # 1-based OTB boxes -> 0-based
@@ -187,9 +189,9 @@ def test_service_step_reports_a_missing_model_as_invalid_config(clip, tmp_path, 
 
 def test_full_deep_on_a_grey_clip():
     # grey frames reach the backbone replicated to three channels; HxW frames are accepted
-    frames, boxes = _clip(n_frames=15, seed=3, grey=True)
+    frames, boxes = moving_object_clip(n_frames=15, seed=3, grey=True)
     tracker = _tracker(preset="full-deep")
     tracker.init(frames[0][:, :, 0], boxes[0])
     for frame in frames[1:]:
         r = tracker.update(frame)
-    assert _iou(r.box, boxes[-1]) > 0.5
+    assert iou(r.box, boxes[-1]) > 0.5

@@ -6,34 +6,19 @@ from __future__ import annotations
 import asyncio
 import json
 
-import cv2
 import httpx
-import numpy as np
 import pytest
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from core import Tracker, TrackerConfig
 from service.framing import encode_message
+
+from helpers.reference import library_boxes
+from helpers.rest import FAST_CONFIG, create_sid
 
 
 def ws_url(base: str, path: str) -> str:
     return base.replace("http://", "ws://") + path
-
-
-def create(url, jpeg, box, config=None, headers=None):
-    data = {"box": ",".join(str(v) for v in box)}
-    if config is not None:
-        data["config"] = json.dumps(config)
-    r = httpx.post(
-        f"{url}/v1/sessions",
-        files={"image": ("f.jpg", jpeg, "image/jpeg")},
-        data=data,
-        headers=headers,
-        timeout=60,
-    )
-    assert r.status_code == 201, r.text
-    return r.json()["session_id"]
 
 
 def frame_msg(seq: int, jpeg: bytes) -> bytes:
@@ -54,19 +39,11 @@ async def collect_until(ws, last_seq: int, timeout=60.0) -> list[dict]:
             return out
 
 
-def library_boxes(frames, box, config=None):
-    tracker = Tracker(TrackerConfig(**(config or {})))
-    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
-    return [tracker.init(decoded[0], box).to_dict()["box"]] + [
-        tracker.update(img).to_dict()["box"] for img in decoded[1:]
-    ]
-
-
 @pytest.mark.slow
 async def test_lossless_tracks_every_frame_like_the_library(service_url, jpeg_sequence):
     seq = jpeg_sequence
     expected = library_boxes(seq.frames, seq.first_box)
-    sid = create(service_url, seq.frames[0], seq.first_box)
+    sid = create_sid(service_url, seq.frames[0], seq.first_box)
     async with connect(
         ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"), compression=None
     ) as ws:
@@ -95,7 +72,7 @@ def slow_url(service_factory):
 
 async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(slow_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    sid = create_sid(slow_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     async with connect(ws_url(slow_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
         hello = await recv_json(ws)
         assert hello["mode"] == "realtime"
@@ -121,12 +98,10 @@ async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_
 
 async def test_inband_init_then_stream(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    expected = library_boxes(seq.frames[:6], seq.first_box, {"preset": "baseline"})
+    expected = library_boxes(seq.frames[:6], seq.first_box, FAST_CONFIG)
     async with connect(ws_url(service_url, "/v1/stream?mode=lossless"), compression=None) as ws:
         await ws.send(
-            encode_message(
-                {"type": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}, seq.frames[0]
-            )
+            encode_message({"type": "init", "box": list(seq.first_box), "config": FAST_CONFIG}, seq.frames[0])
         )
         hello = await recv_json(ws)
         assert hello["type"] == "hello" and hello["session_id"].startswith("s_")
@@ -156,7 +131,7 @@ async def test_inband_init_errors_close_the_stream(service_url, jpeg_frame):
 
 @pytest.mark.parametrize("path", ["/v1/stream", "/v1/sessions/{sid}/stream"])
 async def test_unknown_mode_is_an_error_then_1008(service_url, jpeg_sequence, path):
-    sid = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, {"preset": "baseline"})
+    sid = create_sid(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, FAST_CONFIG)
     url = ws_url(service_url, path.format(sid=sid) + "?mode=fastest")
     async with connect(url, compression=None) as ws:
         err = await recv_json(ws)
@@ -169,7 +144,7 @@ async def test_unknown_mode_is_an_error_then_1008(service_url, jpeg_sequence, pa
 
 async def test_bad_frames_are_errors_and_the_stream_goes_on(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    sid = create_sid(service_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     async with connect(
         ws_url(service_url, f"/v1/sessions/{sid}/stream?mode=lossless"), compression=None
     ) as ws:
@@ -192,7 +167,7 @@ async def test_bad_frames_are_errors_and_the_stream_goes_on(service_url, jpeg_se
 
 async def test_new_connection_supersedes_the_old_one(service_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    sid = create_sid(service_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     url = ws_url(service_url, f"/v1/sessions/{sid}/stream")
     async with connect(url, compression=None) as old:
         await recv_json(old)
@@ -212,7 +187,7 @@ async def test_unknown_and_deleted_sessions_close_4404_4410(service_url, jpeg_se
             await asyncio.wait_for(ws.recv(), 10)
         assert closed.value.rcvd.code == 4404
     seq = jpeg_sequence
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    sid = create_sid(service_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
         await recv_json(ws)
         assert httpx.delete(f"{service_url}/v1/sessions/{sid}").status_code == 204
@@ -230,7 +205,7 @@ async def test_unknown_and_deleted_sessions_close_4404_4410(service_url, jpeg_se
 async def test_oversized_message_closes_1009(service_url, jpeg_sequence):
     seq = jpeg_sequence
     limit = httpx.get(f"{service_url}/v1/info").json()["limits"]["ws_max_message_bytes"]
-    sid = create(service_url, seq.frames[0], seq.first_box, {"preset": "baseline"})
+    sid = create_sid(service_url, seq.frames[0], seq.first_box, FAST_CONFIG)
     async with connect(
         ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None, max_size=None
     ) as ws:
@@ -248,11 +223,11 @@ def keyed_url(service_factory):
 
 async def test_websocket_auth(keyed_url, jpeg_sequence):
     seq = jpeg_sequence
-    sid = create(
+    sid = create_sid(
         keyed_url,
         seq.frames[0],
         seq.first_box,
-        {"preset": "baseline"},
+        FAST_CONFIG,
         headers={"Authorization": "Bearer key-a"},
     )
     path = f"/v1/sessions/{sid}/stream"
