@@ -10,12 +10,15 @@ from pathlib import Path
 from fastapi import FastAPI
 from fastapi.responses import FileResponse
 
-from api import __version__, routes_ops, routes_sessions, ws
+from api import __version__, routes_ops, routes_sessions
 from api.auth import ApiKeyAuth
 from api.context import AppContext
 from api.metrics import ServiceMetrics
 from api.problems import install_problem_handlers
 from api.settings import Settings
+from api.ws import routes as ws_routes
+from api.ws.messages import CLOSE_GOING_AWAY
+from api.ws.transport import KeepServerSend
 from service.pool import WorkerPool
 from service.sessions import SessionManager
 from service.stores import open_store
@@ -83,7 +86,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             ctx.draining = True
             for conn in list(ctx.streams.values()):
-                await conn.stop(ws.CLOSE_GOING_AWAY, "server shutting down")
+                await conn.stop(CLOSE_GOING_AWAY, "server shutting down")
             await asyncio.sleep(0)
             await pool.close()
             await store.close()
@@ -96,10 +99,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "docs/api.md. Errors are application/problem+json with a stable `code`.",
     )
     install_problem_handlers(app, on_error=lambda code: metrics.errors.labels(code).inc())
-    app.add_middleware(ws.KeepServerSend)  # lets a stalled WebSocket client be disconnected
+    app.add_middleware(KeepServerSend)  # lets a stalled WebSocket client be disconnected
     app.include_router(routes_ops.router)
     app.include_router(routes_sessions.router)
-    app.include_router(ws.router)
+    app.include_router(ws_routes.router)
 
     add_demo_page_routes(app)
     return app
