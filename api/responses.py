@@ -6,6 +6,8 @@ import orjson
 from pydantic import BaseModel
 from starlette.responses import Response
 
+from core.result import TrackState
+
 
 class JSONBody(Response):
     media_type = "application/json"
@@ -35,7 +37,7 @@ class ResultModel(BaseModel):
     frame_size: SizeModel
     confidence: float
     psr: float
-    state: str
+    state: TrackState
     lost: bool
     age: int
     scale: float

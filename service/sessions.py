@@ -16,13 +16,13 @@ import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
+from core.result import TrackState
 from service.errors import ServiceError
 from service.jpeg import JpegInfo, check_frame_size, check_jpeg
 from service.pool import WorkerPool
 from service.step import validate_config
 from service.stores.base import SessionRecord, SessionStore
 
-CONFIDENT_STATES = {"initialized", "reinitialized", "tracking"}
 # seq must survive JSON (orjson: 64-bit ints; JavaScript: exact up to 2**53) and Redis round trips.
 MAX_SEQ = 2**53 - 1
 
@@ -135,24 +135,15 @@ class SessionManager:
         return new_state, out
 
     @staticmethod
-    def _result(
-        sid: str, seq: int, out: dict, *, previous: dict | None, dropped: int, lease_ms: float, t_start: float
-    ) -> dict:
-        """The result document; the caller fills in `state_io` once the store has answered."""
-        state = out["state"]
-        if "frames_since_confident" in out:  # the tracker counts it itself
-            since_confident = int(out["frames_since_confident"])
-        elif state in CONFIDENT_STATES:
-            since_confident = 0
-        else:
-            since_confident = int((previous or {}).get("frames_since_confident", 0)) + 1
+    def _result(sid: str, seq: int, out: dict, *, dropped: int, lease_ms: float, t_start: float) -> dict:
+        """The result document; the caller fills in `state_io` once the store has answered. The
+        tracker's own fields (box, state, frames_since_confident, ...) come as they are."""
         worker = out["latency_ms"]
         result = {
             "session_id": sid,
             "seq": seq,
             **{k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes")},
-            "lost": state == "lost",
-            "frames_since_confident": since_confident,
+            "lost": TrackState(out["state"]) is TrackState.LOST,
             "dropped_since_last": dropped,
         }
         result["latency_ms"] = {
@@ -224,7 +215,7 @@ class SessionManager:
             "owner": owner,
         }
         t_io = time.perf_counter()
-        result = self._result(sid, seq, out, previous=None, dropped=0, lease_ms=0.0, t_start=t_start)
+        result = self._result(sid, seq, out, dropped=0, lease_ms=0.0, t_start=t_start)
         rec = await self.store.create(
             sid,
             meta=meta,
@@ -305,9 +296,7 @@ class SessionManager:
             new_meta = None
             if box is not None:
                 new_meta = {**meta, "frame_size": out["frame_size"], "init_box": list(box)}
-            result = self._result(
-                sid, seq, out, previous=rec.last, dropped=dropped, lease_ms=lease_ms, t_start=t_start
-            )
+            result = self._result(sid, seq, out, dropped=dropped, lease_ms=lease_ms, t_start=t_start)
             t_io = time.perf_counter()
             new_ver = await self.store.commit(
                 sid,

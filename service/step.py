@@ -59,6 +59,7 @@ def advance(state, jpeg: bytes, params: dict):
         StateFormatError,
         TrackerError,
     )
+    from core.result import TrackState
 
     t0 = time.perf_counter()
     try:
@@ -119,7 +120,7 @@ def advance(state, jpeg: bytes, params: dict):
 
     out = result.to_dict()
     if op == "reinit":
-        out["state"] = "reinitialized"
+        out["state"] = str(TrackState.REINITIALIZED)
     out["frame_size"] = {"w": int(frame.shape[1]), "h": int(frame.shape[0])}
     out["latency_ms"] = {
         "queue": queue_ms,

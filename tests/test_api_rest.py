@@ -9,6 +9,8 @@ import httpx
 import numpy as np
 import pytest
 
+from core import TrackState
+
 from helpers.reference import library_results
 from helpers.rest import FAST_CONFIG, create, frame
 
@@ -44,6 +46,11 @@ def test_ops_endpoints(service_url):
         "/v1/sessions/{session_id}/target",
     ):
         assert path in spec["paths"]
+    # the result's `state` is core's TrackState, so the document lists every state a client can get
+    result_state = spec["components"]["schemas"]["ResultModel"]["properties"]["state"]
+    assert spec["components"]["schemas"][result_state["$ref"].rsplit("/", 1)[1]]["enum"] == [
+        s.value for s in TrackState
+    ]
     assert httpx.get(f"{service_url}/docs").status_code == 200
 
 
