@@ -13,6 +13,7 @@ from fastapi.responses import FileResponse
 from api import __version__, routes_ops, routes_sessions
 from api.auth import ApiKeyAuth
 from api.context import AppContext
+from api.faults import FaultInjection
 from api.metrics import ServiceMetrics
 from api.problems import install_problem_handlers
 from api.settings import Settings
@@ -27,8 +28,9 @@ log = logging.getLogger(__name__)
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, faults: FaultInjection | None = None) -> FastAPI:
     settings = settings or Settings()
+    faults = faults or FaultInjection()
     metrics = ServiceMetrics()
 
     @contextlib.asynccontextmanager
@@ -56,7 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             on_admission=metrics.observe_admission,
         )
         await pool.start()
-        manager = SessionManager(store, pool, settings.session_limits())
+        manager = SessionManager(store, pool, settings.session_limits(), step_delay_ms=faults.step_delay_ms)
         ctx = AppContext(
             settings=settings,
             store=store,
@@ -80,6 +82,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "AUTHENTICATION IS OFF with a shared state store (TRACKER_REDIS_URL set, "
                 "TRACKER_API_KEYS empty): anyone who reaches this port can create, read "
                 "and delete every session. Set TRACKER_API_KEYS for a shared deployment."
+            )
+        if faults.active:
+            log.warning(
+                "TEST-ONLY FAULT INJECTION is on: every step sleeps %d ms (TRACKER_TEST_STEP_DELAY_MS)",
+                faults.step_delay_ms,
             )
         try:
             yield

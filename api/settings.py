@@ -1,4 +1,6 @@
-"""Service settings from the environment (prefix TRACKER_), e.g. TRACKER_REDIS_URL."""
+"""Service settings from the environment (prefix TRACKER_), e.g. TRACKER_REDIS_URL.
+
+(Test-only fault injection is not a setting: `api.faults`.)"""
 
 from __future__ import annotations
 
@@ -48,9 +50,6 @@ class Settings(BaseSettings):
     # auth: comma-separated API keys; empty = auth off (embedded single-machine mode only)
     api_keys: str = ""
 
-    # test-only fault injection (SERVICE.md §3.6): sleep this long inside every step
-    step_delay_ms: int = Field(0, ge=0)
-
     @property
     def api_key_list(self) -> list[str]:
         return [k.strip() for k in self.api_keys.split(",") if k.strip()]
@@ -67,7 +66,6 @@ class Settings(BaseSettings):
             max_pixels=self.max_pixels,
             lease_ms=self.lease_ms,
             lease_wait_ms=self.lease_wait_ms,
-            step_delay_ms=self.step_delay_ms,
         )
 
     def public_limits(self) -> dict:

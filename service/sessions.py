@@ -35,7 +35,6 @@ class SessionLimits:
     max_pixels: int = 1920 * 1080 * 2
     lease_ms: int = 5000
     lease_wait_ms: int = 1000
-    step_delay_ms: int = 0  # test-only fault injection
 
     @property
     def ttl_ms(self) -> int:
@@ -81,11 +80,15 @@ def check_box_in_frame(box, info: JpegInfo) -> None:
 
 
 class SessionManager:
-    def __init__(self, store: SessionStore, pool: WorkerPool, limits: SessionLimits):
+    def __init__(
+        self, store: SessionStore, pool: WorkerPool, limits: SessionLimits, *, step_delay_ms: int = 0
+    ):
+        """`step_delay_ms`: test-only fault injection (`api.faults`), every step sleeps this long."""
         self.store = store
         self.pool = pool
         self.limits = limits
         self._creating = 0  # creates of this replica past the session-limit check, not yet stored
+        self.step_delay_ms = step_delay_ms
 
     # ------------------------------------------------------------------ helpers
 
@@ -122,8 +125,8 @@ class SessionManager:
     async def _compute(
         self, state, jpeg, params, *, wait: bool, session: tuple[str, int]
     ) -> tuple[bytes, dict]:
-        if self.limits.step_delay_ms:
-            params = {**params, "delay_ms": self.limits.step_delay_ms}
+        if self.step_delay_ms:
+            params = {**params, "delay_ms": self.step_delay_ms}
         t0 = time.perf_counter()
         new_state, out = await self.pool.step(state, jpeg, params, wait=wait, session=session)
         if "error" in out:

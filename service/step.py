@@ -13,7 +13,7 @@ params:
     config    dict (TrackerConfig)   (init, reinit with a new frame size)
     submitted perf_counter() in the parent when the task was queued (CLOCK_MONOTONIC is shared
               by all processes on Linux, so the difference is the pool's queueing time)
-    delay_ms  test-only fault injection: sleep inside the worker (SERVICE.md §3.6)
+    delay_ms  test-only fault injection (api.faults): sleep this long inside the worker first
 """
 
 from __future__ import annotations

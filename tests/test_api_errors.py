@@ -225,7 +225,7 @@ def slow_url(service_factory):
     request waits 0.5 s for the slot (less than a step) before 503."""
     return service_factory(
         {
-            "TRACKER_STEP_DELAY_MS": "1500",
+            "TRACKER_TEST_STEP_DELAY_MS": "1500",
             "TRACKER_MAX_INFLIGHT": "1",
             "TRACKER_LEASE_WAIT_MS": "0",
             "TRACKER_ADMISSION_WAIT_S": "0.5",

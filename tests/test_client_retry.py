@@ -131,7 +131,7 @@ def test_a_connection_broken_after_sending_is_retried_for_frames_not_for_creates
     flight: the create is not sent again (it may have created a session), the frame push is
     (the same seq can only be applied once) and gives up at its deadline."""
     seq = jpeg_sequence
-    replica = Replica({**ENV, "TRACKER_STEP_DELAY_MS": 1500, "TRACKER_MAX_INFLIGHT": 2})
+    replica = Replica({**ENV, "TRACKER_TEST_STEP_DELAY_MS": 1500, "TRACKER_MAX_INFLIGHT": 2})
     try:
         frame_notices, create_notices = Notices(), Notices()
         framer = TrackerClient(replica.url, retry=RetryPolicy(deadline_s=2.0, on_retry=frame_notices))

@@ -3,7 +3,7 @@ runs out, WebSocket drops), a worker process crash (pool rebuilt, service goes o
 shutdown on SIGTERM (in-flight frames finish, streams closed with 1001/1012, clean exit).
 SERVICE.md §3.6.
 
-The replica has one worker, one in-flight slot, a test-only step delay (TRACKER_STEP_DELAY_MS)
+The replica has one worker, one in-flight slot, a test-only step delay (TRACKER_TEST_STEP_DELAY_MS)
 longer than its admission wait, so "the pool is busy for longer than a request may wait" is a fact
 the test controls, not a race. (Bursts the queue absorbs: test_reliability_burst.py.)
 """

@@ -1,7 +1,7 @@
 """Several replicas on one Redis: a replica killed mid-frame, two replicas racing on one session,
 sliding TTL kept alive by traffic, idle expiry, and a Redis restart mid-stream (SERVICE.md §3.6).
 
-Replica A injects a step delay (TRACKER_STEP_DELAY_MS) so a frame is reliably "in flight" when the
+Replica A injects a step delay (TRACKER_TEST_STEP_DELAY_MS) so a frame is reliably "in flight" when the
 test acts; replica B runs at full speed. Both share the real Redis on 127.0.0.1:6379 under a key
 prefix private to this module. The Redis-restart test runs its own redis-server on a free port.
 """
@@ -36,7 +36,7 @@ def replicas(redis_url, module_redis_prefix):
         "TRACKER_TOMBSTONE_GRACE_S": 600,
     }
     with ThreadPoolExecutor(2) as ex:  # start both at once: half the wait
-        fa = ex.submit(Replica, {**common, "TRACKER_STEP_DELAY_MS": DELAY_MS})
+        fa = ex.submit(Replica, {**common, "TRACKER_TEST_STEP_DELAY_MS": DELAY_MS})
         fb = ex.submit(Replica, common)
         a, b = fa.result(), fb.result()
     yield a, b

@@ -135,8 +135,8 @@ def test_problem_codes_cover_the_contract():
 
 
 def test_documented_settings_are_the_real_ones():
-    """The settings table of docs/api.md names exactly the service's settings (the test-only
-    fault injection TRACKER_STEP_DELAY_MS aside), so neither can drift from the other."""
+    """The settings table of docs/api.md names exactly the service's settings, so neither can
+    drift from the other. (Test-only fault injection is no setting: api.faults.)"""
     import re
     from pathlib import Path
 
@@ -145,4 +145,4 @@ def test_documented_settings_are_the_real_ones():
     doc = (Path(__file__).resolve().parents[1] / "docs" / "api.md").read_text()
     table = doc[doc.index("### Settings (environment") :]
     documented = {name.lower() for name in re.findall(r"`TRACKER_([A-Z0-9_]+)`", table)}
-    assert documented == set(Settings.model_fields) - {"step_delay_ms"}
+    assert documented == set(Settings.model_fields)

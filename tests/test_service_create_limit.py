@@ -21,7 +21,7 @@ async def test_creates_beyond_the_room_are_refused_at_once_while_the_others_queu
     await pool.start()
     try:
         manager = SessionManager(
-            MemoryStore(), pool, SessionLimits(max_sessions=2, step_delay_ms=STEP_DELAY_MS)
+            MemoryStore(), pool, SessionLimits(max_sessions=2), step_delay_ms=STEP_DELAY_MS
         )
 
         async def create():

@@ -67,7 +67,7 @@ async def _send_all(ws, frames, start):
 
 @pytest.fixture(scope="module")
 def slow_url(service_factory):
-    return service_factory({"TRACKER_STEP_DELAY_MS": "250"}).url
+    return service_factory({"TRACKER_TEST_STEP_DELAY_MS": "250"}).url
 
 
 async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_sequence):

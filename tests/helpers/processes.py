@@ -176,7 +176,7 @@ def one_slot_env(step_delay_ms: int, admission_wait_s: float, **extra) -> dict:
         "TRACKER_REDIS_URL": "",
         "TRACKER_POOL_SIZE": 1,
         "TRACKER_MAX_INFLIGHT": 1,
-        "TRACKER_STEP_DELAY_MS": step_delay_ms,
+        "TRACKER_TEST_STEP_DELAY_MS": step_delay_ms,
         "TRACKER_ADMISSION_WAIT_S": admission_wait_s,
         **extra,
     }
