@@ -37,15 +37,11 @@ def create_app(settings: Settings | None = None, faults: FaultInjection | None =
     async def lifespan(app: FastAPI):
         import core  # noqa: F401 - import the tracker once now, not inside the first request
 
-        store = (
-            open_store(
-                settings.redis_url,
-                prefix=settings.redis_prefix,
-                socket_timeout_s=settings.redis_timeout_s,
-                tombstone_grace_ms=int(settings.tombstone_grace_s * 1000),
-            )
-            if settings.redis_url
-            else open_store("")
+        store = open_store(
+            settings.redis_url,
+            tombstone_grace_ms=int(settings.tombstone_grace_s * 1000),
+            prefix=settings.redis_prefix,
+            socket_timeout_s=settings.redis_timeout_s,
         )
         pool = WorkerPool(
             settings.pool_size,

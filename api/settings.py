@@ -1,6 +1,8 @@
 """Service settings from the environment (prefix TRACKER_), e.g. TRACKER_REDIS_URL.
 
-(Test-only fault injection is not a setting: `api.faults`.)"""
+This is the one place each limit is defined, with its default; `create_app` passes the values
+down to the store, the worker pool and the session manager, which have no defaults of their own
+for them. (Test-only fault injection is not a setting: `api.faults`.)"""
 
 from __future__ import annotations
 

@@ -40,8 +40,8 @@ _WORKER_ENV = {
     "NUMBA_NUM_THREADS": "1",
 }
 _LEN = struct.Struct(">I")
-READY_TIMEOUT_S = 180.0
-HOLDERS_MAX = 4096  # sessions whose worker affinity is remembered  # a cold worker imports the tracker and compiles its numba paths
+READY_TIMEOUT_S = 180.0  # a cold worker imports the tracker and compiles its numba paths
+HOLDERS_MAX = 4096  # sessions whose worker affinity is remembered
 
 
 class WorkerDied(Exception):
@@ -98,16 +98,18 @@ class WorkerPool:
         self,
         size: int,
         *,
-        max_inflight: int | None = None,
+        max_inflight: int,
         max_pixels: int,
-        max_tasks_per_child: int | None = None,
-        step_timeout_s: float = 30.0,
-        queue_max: int = 64,
-        queue_wait_s: float = 2.0,
+        max_tasks_per_child: int | None,
+        step_timeout_s: float,
+        queue_max: int,
+        queue_wait_s: float,
         on_admission: Observer | None = None,
     ):
+        """The limits are the service's settings (`api.settings`), passed in; none has a default
+        here. `max_tasks_per_child=None`: workers are never recycled."""
         self.size = size
-        self.max_inflight = max_inflight or 2 * size
+        self.max_inflight = max_inflight
         self.max_pixels = max_pixels
         self.max_tasks_per_child = max_tasks_per_child
         self.step_timeout_s = step_timeout_s

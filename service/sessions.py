@@ -29,12 +29,15 @@ MAX_SEQ = 2**53 - 1
 
 @dataclass(frozen=True)
 class SessionLimits:
-    max_sessions: int = 64
-    session_ttl_s: float = 300.0
-    max_image_bytes: int = 4 * 1024 * 1024
-    max_pixels: int = 1920 * 1080 * 2
-    lease_ms: int = 5000
-    lease_wait_ms: int = 1000
+    """The service's limits for sessions and frames. No defaults here: the values (and their
+    defaults) are the settings' (`api.settings.Settings.session_limits`)."""
+
+    max_sessions: int
+    session_ttl_s: float
+    max_image_bytes: int
+    max_pixels: int
+    lease_ms: int
+    lease_wait_ms: int
 
     @property
     def ttl_ms(self) -> int:

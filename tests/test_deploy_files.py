@@ -20,18 +20,12 @@ DOCKERFILE = REPO / "docker" / "Dockerfile"
 NGINX_CONF = REPO / "docker" / "nginx.conf"
 DOCKERIGNORE = REPO / ".dockerignore"
 
-# The documented defaults (SERVICE.md §2.4, docs/api.md), used when api.settings cannot be imported.
-DOCUMENTED = {"max_image_bytes": 4 * 1024 * 1024, "ws_ping_interval_s": 20.0}
-
 
 def service_default(name: str) -> float:
-    """A default of the service's settings, read from api.settings when it imports."""
-    try:
-        from api.settings import Settings
-    except ImportError:
-        return DOCUMENTED[name]
-    field = Settings.model_fields.get(name)
-    return field.default if field is not None else DOCUMENTED[name]
+    """A default of the service's settings (api.settings, where each is defined once)."""
+    from api.settings import Settings
+
+    return Settings.model_fields[name].default
 
 
 def models_dir_env() -> str:

@@ -7,9 +7,10 @@ from __future__ import annotations
 import asyncio
 import time
 
+from api.settings import Settings
 from service.errors import ServiceError
 from service.pool import WorkerPool
-from service.sessions import SessionLimits, SessionManager
+from service.sessions import SessionManager
 from service.stores.memory import MemoryStore
 
 STEP_DELAY_MS = 400
@@ -17,11 +18,23 @@ STEP_DELAY_MS = 400
 
 async def test_creates_beyond_the_room_are_refused_at_once_while_the_others_queue(jpeg_sequence):
     seq = jpeg_sequence
-    pool = WorkerPool(1, max_inflight=1, max_pixels=10**7, queue_wait_s=10.0)
+    settings = Settings(max_sessions=2)
+    pool = WorkerPool(
+        1,
+        max_inflight=1,
+        max_pixels=settings.max_pixels,
+        max_tasks_per_child=None,
+        step_timeout_s=settings.step_timeout_s,
+        queue_max=settings.admission_queue,
+        queue_wait_s=10.0,
+    )
     await pool.start()
     try:
         manager = SessionManager(
-            MemoryStore(), pool, SessionLimits(max_sessions=2), step_delay_ms=STEP_DELAY_MS
+            MemoryStore(tombstone_grace_ms=int(settings.tombstone_grace_s * 1000)),
+            pool,
+            settings.session_limits(),
+            step_delay_ms=STEP_DELAY_MS,
         )
 
         async def create():

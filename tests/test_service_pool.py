@@ -10,10 +10,12 @@ import pytest
 from service.errors import ServiceError
 from service.pool import WorkerPool
 
+QUEUE = {"queue_max": 64, "queue_wait_s": 2.0}  # the admission queue of the tests that wait
+
 
 @pytest.fixture
 async def pool():
-    p = WorkerPool(1, max_inflight=1, max_pixels=10**7, step_timeout_s=5.0)
+    p = WorkerPool(1, max_inflight=1, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=5.0, **QUEUE)
     await p.start()
     yield p
     await p.close()
@@ -60,7 +62,9 @@ async def test_crashed_worker_answers_503_and_is_replaced(pool):
 
 
 async def test_hung_step_times_out_and_the_worker_is_replaced(jpeg_frame):
-    pool = WorkerPool(1, max_pixels=10**7, step_timeout_s=0.5)
+    pool = WorkerPool(
+        1, max_inflight=2, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=0.5, **QUEUE
+    )
     await pool.start()
     try:
         before = await pool.ping()
@@ -125,7 +129,9 @@ async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_seq
     for i in range(6):
         ref_state, out = step(ref_state, seq.frames[i], init if i == 0 else {"op": "update"})
         ref.append(out["box"])
-    pool = WorkerPool(2, max_pixels=10**7)
+    pool = WorkerPool(
+        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
     await pool.start()
     try:
         states, boxes = {"a": None, "b": None}, {"a": [], "b": []}

@@ -1,5 +1,8 @@
 """Each limit is defined once, in api.settings, and reaches the part that enforces it.
 
+These are the places where a second definition used to disagree with the settings:
+- the memory store kept its own tombstone grace and ignored TRACKER_TOMBSTONE_GRACE_S;
+- SessionLimits had its own max_pixels default (1920·1080·2, the settings say 3840·2160).
 And the test-only step delay is no production setting (api.faults).
 """
 
@@ -7,14 +10,64 @@ from __future__ import annotations
 
 import time
 
+import cv2
+import httpx
+import numpy as np
 import pytest
 
 from api.faults import FaultInjection
 from api.settings import Settings
+from service.pool import WorkerPool
+from service.sessions import SessionLimits
+from service.stores.memory import MemoryStore
+from service.stores.redis import RedisStore
 
-from helpers.rest import FAST_CONFIG, create_sid
+from helpers.rest import FAST_CONFIG, assert_problem, create, create_sid
 
 DELAY_MS = 1500
+
+# ------------------------------------------------------------------ no second default
+
+
+def test_service_parts_take_their_limits_from_the_settings_only():
+    """None of the parts the settings configure has a default of its own to fall back on."""
+    for make in (
+        lambda: SessionLimits(),
+        lambda: WorkerPool(1),
+        lambda: MemoryStore(),
+        lambda: RedisStore("redis://127.0.0.1:6379/0"),
+    ):
+        with pytest.raises(TypeError):
+            make()
+    settings = Settings()
+    limits = settings.session_limits()
+    assert limits.max_pixels == settings.max_pixels == 3840 * 2160
+    assert (limits.max_sessions, limits.session_ttl_s, limits.max_image_bytes) == (
+        settings.max_sessions,
+        settings.session_ttl_s,
+        settings.max_image_bytes,
+    )
+    assert (limits.lease_ms, limits.lease_wait_ms) == (settings.lease_ms, settings.lease_wait_ms)
+
+
+def _gradient_jpeg(width: int, height: int) -> bytes:
+    """A smooth frame (a small file even at 4K) with a square to track."""
+    ramp = np.linspace(0, 255, width, dtype=np.float32)
+    img = np.repeat(np.tile(ramp, (height, 1))[:, :, None], 3, axis=2).astype(np.uint8)
+    img[100:160, 100:160] = (20, 200, 60)
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 70])[1].tobytes()
+
+
+def test_default_pixel_cap_is_the_settings_one(service_url):
+    """A service started with no settings takes a 3840x2160 frame (the settings' max_pixels) and
+    refuses one pixel row more, from the header."""
+    cap_w, cap_h = 3840, 2160
+    assert cap_w * cap_h == Settings().max_pixels
+    sid = create_sid(service_url, _gradient_jpeg(cap_w, cap_h), (100, 100, 60, 60), FAST_CONFIG, timeout=120)
+    assert httpx.get(f"{service_url}/v1/sessions/{sid}").json()["frame_size"] == {"w": cap_w, "h": cap_h}
+    over = create(service_url, _gradient_jpeg(cap_w, cap_h + 1), (100, 100, 60, 60), FAST_CONFIG)
+    assert_problem(over, 422, "image_too_large")
+
 
 # ------------------------------------------------------------------ test-only fault injection
 
@@ -23,12 +76,6 @@ DELAY_MS = 1500
 def slow(service_factory):
     """One worker slot, every step sleeping DELAY_MS (test-only fault injection)."""
     return service_factory({"TRACKER_TEST_STEP_DELAY_MS": DELAY_MS, "TRACKER_MAX_INFLIGHT": 1})
-
-
-@pytest.fixture(scope="module")
-def plain(service_factory):
-    """The old name of the step delay set, which must change nothing."""
-    return service_factory({"TRACKER_REDIS_URL": "", "TRACKER_STEP_DELAY_MS": DELAY_MS})
 
 
 def test_fault_injection_is_not_a_setting(monkeypatch):
@@ -49,9 +96,31 @@ def test_fault_injection_slows_steps_and_says_so(slow, jpeg_sequence):
     assert "TEST-ONLY FAULT INJECTION is on" in slow.log_tail(20_000)
 
 
-def test_old_step_delay_name_is_ignored(plain, jpeg_sequence):
+# ------------------------------------------------------------------ memory store tombstones
+
+
+@pytest.fixture(scope="module")
+def short_grace(service_factory):
+    """The embedded memory store with a one-second tombstone grace; the old name of the step
+    delay set too, which must change nothing."""
+    return service_factory(
+        {"TRACKER_REDIS_URL": "", "TRACKER_TOMBSTONE_GRACE_S": 1, "TRACKER_STEP_DELAY_MS": DELAY_MS}
+    )
+
+
+def test_memory_store_keeps_tombstones_for_the_configured_grace(short_grace, jpeg_sequence):
+    seq = jpeg_sequence
+    sid = create_sid(short_grace.url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    assert httpx.delete(f"{short_grace.url}/v1/sessions/{sid}").status_code == 204
+    gone = httpx.get(f"{short_grace.url}/v1/sessions/{sid}")
+    assert assert_problem(gone, 410, "session_expired")["reason"] == "deleted"
+    time.sleep(1.3)
+    assert_problem(httpx.get(f"{short_grace.url}/v1/sessions/{sid}"), 404, "session_not_found")
+
+
+def test_old_step_delay_name_is_ignored(short_grace, jpeg_sequence):
     seq = jpeg_sequence
     t0 = time.monotonic()
-    create_sid(plain.url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    create_sid(short_grace.url, seq.frames[0], seq.first_box, FAST_CONFIG)
     assert time.monotonic() - t0 < DELAY_MS / 1000
-    assert "FAULT INJECTION" not in plain.log_tail(20_000)
+    assert "FAULT INJECTION" not in short_grace.log_tail(20_000)

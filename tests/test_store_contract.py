@@ -9,22 +9,41 @@ import contextlib
 import pytest
 
 from service.errors import ServiceError
-from service.stores.memory import MemoryStore
+from service.stores import open_store
 from service.stores.redis import RedisStore
 
 TTL_MS = 60_000
+GRACE_MS = 60_000  # how long an ended session answers 410
+TIMEOUT_S = 2.0
 
 
 @pytest.fixture(params=["memory", "redis"])
-async def store(request):
-    if request.param == "memory":
-        s = MemoryStore()
-    else:
-        url = request.getfixturevalue("redis_url")
-        prefix = request.getfixturevalue("redis_prefix")
-        s = RedisStore(url, prefix=prefix)
-    yield s
-    await s.close()
+async def open_test_store(request):
+    """Call with a tombstone grace to get the memory or the Redis store, as the service opens
+    them (`open_store`); all are closed afterwards."""
+    url = request.getfixturevalue("redis_url") if request.param == "redis" else ""
+    prefix = request.getfixturevalue("redis_prefix") if request.param == "redis" else "unused"
+    opened = []
+
+    def open_one(tombstone_grace_ms: int = GRACE_MS):
+        s = open_store(url, tombstone_grace_ms=tombstone_grace_ms, prefix=prefix, socket_timeout_s=TIMEOUT_S)
+        opened.append(s)
+        return s
+
+    yield open_one
+    for s in opened:
+        await s.close()
+
+
+@pytest.fixture
+async def store(open_test_store):
+    return open_test_store()
+
+
+def _redis_store(url: str, prefix: str, **options) -> RedisStore:
+    return RedisStore(
+        url, **{"prefix": prefix, "socket_timeout_s": TIMEOUT_S, "tombstone_grace_ms": GRACE_MS, **options}
+    )
 
 
 async def _create(store, sid="s1", ttl_ms=TTL_MS, max_sessions=100):
@@ -114,6 +133,25 @@ async def test_deleted_session_leaves_410_tombstone(store):
         assert (err.value.code, err.value.extra["reason"]) == ("session_expired", "deleted")
 
 
+async def test_tombstones_last_the_grace_they_are_given(open_test_store):
+    """Both stores keep a 410 for exactly the configured grace, then answer 404 (the memory
+    store used to ignore TRACKER_TOMBSTONE_GRACE_S and keep its own hour)."""
+    store = open_test_store(tombstone_grace_ms=1000)
+    await _create(store, "deleted")
+    await _create(store, "idle", ttl_ms=100)
+    await store.delete("deleted")
+    await asyncio.sleep(0.3)  # "idle" expired 0.2 s ago; both within their grace
+    for sid, reason in (("deleted", "deleted"), ("idle", "expired")):
+        with pytest.raises(ServiceError) as err:
+            await store.read(sid)
+        assert (err.value.code, err.value.extra["reason"]) == ("session_expired", reason)
+    await asyncio.sleep(1.0)  # past the grace for both (1 s after the delete, 1 s after the expiry)
+    for sid in ("deleted", "idle"):
+        with pytest.raises(ServiceError) as err:
+            await store.read(sid)
+        assert err.value.code == "session_not_found"
+
+
 async def test_idle_session_expires_to_410_and_traffic_slides_ttl(store):
     await _create(store, ttl_ms=300)
     for seq in (1, 2, 3):  # a commit every 150 ms keeps a 300 ms TTL alive
@@ -146,7 +184,7 @@ async def test_ping(store):
 
 async def test_redis_down_is_state_store_unavailable():
     """A Redis that does not answer surfaces as 503 state_store_unavailable, never a crash."""
-    store = RedisStore("redis://127.0.0.1:1/0", connect_timeout_s=0.2, socket_timeout_s=0.2)
+    store = _redis_store("redis://127.0.0.1:1/0", "unused", connect_timeout_s=0.2, socket_timeout_s=0.2)
     try:
         assert await store.ping() is False
         with pytest.raises(ServiceError) as err:
@@ -159,7 +197,7 @@ async def test_redis_down_is_state_store_unavailable():
 async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, redis_prefix):
     """Each replica caches the state it last saw by version; after the other replica commits,
     a read must return the new state, not the cached one."""
-    a, b = RedisStore(redis_url, prefix=redis_prefix), RedisStore(redis_url, prefix=redis_prefix)
+    a, b = _redis_store(redis_url, redis_prefix), _redis_store(redis_url, redis_prefix)
     try:
         await _create(a)
         for i, (writer, reader) in enumerate([(a, b), (b, a), (a, a), (b, b), (a, b)], start=1):
@@ -180,7 +218,7 @@ async def _store_and_raw_client(redis_url, prefix):
     """A RedisStore under `prefix` and a plain client on the same Redis, to look behind it."""
     import redis.asyncio as aioredis
 
-    store = RedisStore(redis_url, prefix=prefix)
+    store = _redis_store(redis_url, prefix)
     raw = aioredis.Redis.from_url(redis_url)
     try:
         yield store, raw

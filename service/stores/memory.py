@@ -15,8 +15,6 @@ from dataclasses import dataclass, replace
 from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error
 
-TOMBSTONE_GRACE_MS = 3_600_000  # how long a deleted/expired session answers 410 before 404
-
 
 def _now_ms() -> int:
     return int(time.time() * 1000)
@@ -31,7 +29,8 @@ class _Lease:
 class MemoryStore:
     kind = "memory"
 
-    def __init__(self, tombstone_grace_ms: int = TOMBSTONE_GRACE_MS):
+    def __init__(self, *, tombstone_grace_ms: int):
+        """`tombstone_grace_ms`: how long a deleted or expired session answers 410 before 404."""
         self._records: dict[str, SessionRecord] = {}
         self._leases: dict[str, _Lease] = {}
         # sid -> (reason, until_ms); "created" entries outlive the record so expiry answers 410

@@ -37,8 +37,6 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error
 
-TOMBSTONE_GRACE_MS = 3_600_000
-
 # KEYS: s, known, index, blob   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, seq, meta,
 # last, blob_id
 _CREATE = """
@@ -128,13 +126,15 @@ class RedisStore:
         self,
         url: str,
         *,
-        prefix: str = "trk",
-        socket_timeout_s: float = 2.0,
+        prefix: str,
+        socket_timeout_s: float,
+        tombstone_grace_ms: int,
         connect_timeout_s: float = 1.0,
         health_check_interval_s: float = 5.0,
-        tombstone_grace_ms: int = TOMBSTONE_GRACE_MS,
         state_cache_entries: int = 256,
     ):
+        """`prefix`, `socket_timeout_s` and `tombstone_grace_ms` are the service's settings
+        (`open_store` passes them); the rest are how this client talks to Redis."""
         self.prefix = prefix
         self._grace_ms = tombstone_grace_ms
         # sid -> (ver, state) this replica wrote or read last. `ver` names one immutable state,
