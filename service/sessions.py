@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
-import math
 import secrets
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
-from core.result import TrackState
+from core import boxes
+from core.errors import InvalidBoxError
+from core.result import Box, TrackState
 from service.errors import ServiceError
 from service.jpeg import JpegInfo, check_frame_size, check_jpeg
 from service.pool import WorkerPool
@@ -55,31 +56,28 @@ def iso_ms(ms: int) -> str:
     return datetime.fromtimestamp(ms / 1000, tz=UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def parse_box(box) -> tuple[float, float, float, float]:
-    """Box from "x,y,w,h" or a 4-list; 422 invalid_box unless 4 finite numbers with w, h > 0."""
+# The box rule is the tracker's own (core.boxes); the service checks it before any worker decodes
+# the frame, and answers 422 invalid_box with core's reason.
+
+
+def parse_box(box) -> Box:
+    """A box from the wire: the "x,y,w,h" form field or an [x, y, w, h] header field."""
     if isinstance(box, str):
-        parts = box.split(",")
-    elif isinstance(box, (list, tuple)):
-        parts = list(box)
-    else:
+        box = box.split(",")
+    if not isinstance(box, (list, tuple)):
         raise ServiceError("invalid_box", "box must be 'x,y,w,h' or [x, y, w, h]")
-    if len(parts) != 4:
-        raise ServiceError("invalid_box", f"box needs 4 numbers, got {len(parts)}")
     try:
-        x, y, w, h = (float(v) for v in parts)
-    except (TypeError, ValueError, OverflowError):  # OverflowError: ints beyond float range
-        raise ServiceError("invalid_box", f"box values must be numbers: {box!r:.80}") from None
-    if not all(math.isfinite(v) for v in (x, y, w, h)):
-        raise ServiceError("invalid_box", "box values must be finite")
-    if w <= 0 or h <= 0:
-        raise ServiceError("invalid_box", f"box has no area (w={w}, h={h})")
-    return x, y, w, h
+        return boxes.parse_box(box)
+    except InvalidBoxError as exc:
+        raise ServiceError("invalid_box", str(exc)) from None
 
 
-def check_box_in_frame(box, info: JpegInfo) -> None:
-    x, y, w, h = box
-    if x >= info.width or y >= info.height or x + w <= 0 or y + h <= 0:
-        raise ServiceError("invalid_box", f"box {box} lies outside the {info.width}x{info.height} frame")
+def check_box_in_frame(box: Box, info: JpegInfo) -> None:
+    """The box overlaps the frame whose JPEG header is `info`."""
+    try:
+        boxes.check_box(box, (info.height, info.width))
+    except InvalidBoxError as exc:
+        raise ServiceError("invalid_box", str(exc)) from None
 
 
 class SessionManager:

@@ -2,27 +2,34 @@
 
 These are the places where a second definition used to disagree with the settings:
 - the memory store kept its own tombstone grace and ignored TRACKER_TOMBSTONE_GRACE_S;
-- SessionLimits had its own max_pixels default (1920·1080·2, the settings say 3840·2160).
+- SessionLimits had its own max_pixels default (1920·1080·2, the settings say 3840·2160);
+- the service's box rule was w, h > 0 where the tracker's is w, h >= 1 (core.boxes).
 And the test-only step delay is no production setting (api.faults).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 import cv2
 import httpx
 import numpy as np
 import pytest
+from websockets.sync.client import connect
 
 from api.faults import FaultInjection
 from api.settings import Settings
+from core.boxes import parse_box as core_parse_box
+from core.errors import InvalidBoxError
+from service.errors import ServiceError
+from service.framing import encode_message
 from service.pool import WorkerPool
-from service.sessions import SessionLimits
+from service.sessions import SessionLimits, parse_box
 from service.stores.memory import MemoryStore
 from service.stores.redis import RedisStore
 
-from helpers.rest import FAST_CONFIG, assert_problem, create, create_sid
+from helpers.rest import FAST_CONFIG, assert_problem, create, create_sid, frame
 
 DELAY_MS = 1500
 
@@ -69,13 +76,58 @@ def test_default_pixel_cap_is_the_settings_one(service_url):
     assert_problem(over, 422, "image_too_large")
 
 
-# ------------------------------------------------------------------ test-only fault injection
+# ------------------------------------------------------------------ one box rule
+
+
+@pytest.mark.parametrize(
+    "box", [(1, 2, 1, 1), (1, 2, 0.999, 5), (1, 2, 5, 0.5), (1, 2, 1e-9, 1e-9), (0, 0, 0, 4), (1, 2, 1.0, 30)]
+)
+def test_service_box_rule_is_the_trackers(box):
+    """The service accepts exactly the boxes core accepts (w, h >= 1 px), with core's reason."""
+    try:
+        expected = core_parse_box(box)
+    except InvalidBoxError as exc:
+        with pytest.raises(ServiceError) as err:
+            parse_box(",".join(map(str, box)))
+        assert (err.value.code, err.value.detail) == ("invalid_box", str(exc))
+        with pytest.raises(ServiceError):
+            parse_box(list(box))
+    else:
+        assert parse_box(",".join(map(str, box))) == parse_box(list(box)) == expected
 
 
 @pytest.fixture(scope="module")
 def slow(service_factory):
     """One worker slot, every step sleeping DELAY_MS (test-only fault injection)."""
     return service_factory({"TRACKER_TEST_STEP_DELAY_MS": DELAY_MS, "TRACKER_MAX_INFLIGHT": 1})
+
+
+def test_sub_pixel_box_is_refused_before_it_reaches_a_worker(slow, jpeg_sequence):
+    """While the one worker slot is busy, a box of w = 0.5 px is answered 422 invalid_box at
+    once: the service checks the tracker's rule itself instead of queueing the frame for a
+    worker (where the old w > 0 rule sent it) to find out."""
+    seq = jpeg_sequence
+    sid = create_sid(slow.url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    busy = threading.Thread(target=frame, args=(slow.url, sid, 1, seq.frames[1]))
+    busy.start()
+    time.sleep(0.3)  # the frame holds the one slot for DELAY_MS
+    try:
+        x, y = seq.first_box[:2]
+        t0 = time.monotonic()
+        r = create(slow.url, seq.frames[0], (x, y, 0.5, 20), FAST_CONFIG)
+        elapsed = time.monotonic() - t0
+        body = assert_problem(r, 422, "invalid_box")
+        assert "at least 1x1" in body["detail"]
+        assert elapsed < 0.8, f"answered after {elapsed:.2f} s: it waited for the busy worker"
+        with connect(slow.ws_url + "/v1/stream") as ws:
+            ws.send(encode_message({"type": "init", "box": [x, y, 20, 0.5]}, seq.frames[0]))
+            err = ws.recv(timeout=0.8)
+        assert '"invalid_box"' in err
+    finally:
+        busy.join()
+
+
+# ------------------------------------------------------------------ test-only fault injection
 
 
 def test_fault_injection_is_not_a_setting(monkeypatch):
