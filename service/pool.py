@@ -19,7 +19,6 @@ import asyncio
 import contextlib
 import logging
 import multiprocessing
-import os
 import socket
 import struct
 import time
@@ -32,13 +31,6 @@ from service.worker import pack, worker_main
 
 log = logging.getLogger(__name__)
 
-# Inherited by spawned workers: one thread per numeric library, so processes x threads <= cores.
-_WORKER_ENV = {
-    "OMP_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "NUMBA_NUM_THREADS": "1",
-}
 _LEN = struct.Struct(">I")
 READY_TIMEOUT_S = 180.0  # a cold worker imports the tracker and compiles its numba paths
 HOLDERS_MAX = 4096  # sessions whose worker affinity is remembered
@@ -138,8 +130,6 @@ class WorkerPool:
     # ------------------------------------------------------------------ lifecycle
 
     async def _spawn(self) -> _Worker:
-        os.environ.update(_WORKER_ENV)
-        os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(self.max_pixels)
         ours, theirs = socket.socketpair()
         process = multiprocessing.get_context("spawn").Process(
             target=worker_main, args=(theirs, self.max_pixels), daemon=True, name="tracker-worker"

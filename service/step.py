@@ -160,14 +160,9 @@ def validate_config(config: dict | None) -> dict:
         raise ServiceError("invalid_config", str(exc)) from None
 
 
-def warm_worker(max_pixels: int) -> None:
-    """Process-pool initializer: one thread per library, a decoder pixel cap, features warmed."""
-    import os
-
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ[var] = "1"
-    # Second line of defence behind the header check: cv2 refuses anything bigger.
-    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(max_pixels)
+def warm_worker() -> None:
+    """A worker's start: OpenCV on one thread, every compiled path of the tracker warmed. (The
+    worker's environment, set before this module loads, is `service.worker.worker_environment`.)"""
     cv2.setNumThreads(1)
     import core.features
 

@@ -25,6 +25,23 @@ from service.framing import decode_message, encode_message
 
 _LEN = struct.Struct(">I")
 
+# One thread per numeric library, so that processes x threads <= cores: the pool runs one worker
+# per core. numpy's BLAS, OpenMP and numba read these once, when they load.
+THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+# OpenCV refuses to decode images with more pixels than this: the second line of defence behind
+# the JPEG header check of the API process.
+PIXEL_CAP_ENV = "OPENCV_IO_MAX_IMAGE_PIXELS"
+
+
+def worker_environment(max_pixels: int) -> dict[str, str]:
+    """The environment variables a worker sets for itself before it loads any numeric library."""
+    return {**THREAD_ENV, PIXEL_CAP_ENV: str(max_pixels)}
+
 
 def pack(header: dict, payload: bytes = b"") -> bytes:
     body = encode_message(header, payload)
@@ -95,8 +112,9 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
         if sid and tracker is not None:
             reply["tag"] = cache.put(sid, tracker)
         return reply, new_state
-    if op == "ping":
-        return {"ok": True, "pid": os.getpid()}, b""
+    if op == "ping":  # also says what the worker set for itself (tests, debugging)
+        env = {name: os.environ.get(name) for name in (*THREAD_ENV, PIXEL_CAP_ENV)}
+        return {"ok": True, "pid": os.getpid(), "env": env}, b""
     if op == "crash":  # test-only: die the way a native crash would
         os._exit(70)
     return {"ok": False, "error": f"unknown op {op!r}"}, b""
@@ -104,6 +122,10 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
 
 def worker_main(sock: socket.socket, max_pixels: int) -> None:
     """Entry point of a worker process (multiprocessing spawn target)."""
+    # First of all, in this process only: nothing numeric is loaded yet (this module and what
+    # spawn imported to reach it are standard library and service.framing), and the API
+    # process's own environment stays as it was.
+    os.environ.update(worker_environment(max_pixels))
     import signal
 
     # Ctrl-C in a terminal reaches the whole process group: let the API process shut down
@@ -111,7 +133,7 @@ def worker_main(sock: socket.socket, max_pixels: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     from service.step import warm_worker
 
-    warm_worker(max_pixels)
+    warm_worker()
     sock.sendall(pack({"op": "ready", "pid": os.getpid()}))
     cache = TrackerCache()
     while True:

@@ -4,6 +4,7 @@ a crashed or hung worker."""
 from __future__ import annotations
 
 import asyncio
+import os
 
 import pytest
 
@@ -149,5 +150,31 @@ async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_seq
             await asyncio.gather(one("a", i, 30 * (i % 2)), one("b", i, 30 * ((i + 1) % 2)))
         assert boxes["a"] == ref and boxes["b"] == ref
         assert pool.affinity_hits > 0
+    finally:
+        await pool.close()
+
+
+async def test_workers_set_their_own_environment_and_leave_ours_alone(monkeypatch, jpeg_frame):
+    """Each worker sets the thread variables and OpenCV's pixel cap for itself, before it loads
+    numpy or OpenCV; the API process's environment stays as it was (the pool used to write them
+    into it)."""
+    from service.worker import PIXEL_CAP_ENV, THREAD_ENV
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    for name in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", PIXEL_CAP_ENV):
+        monkeypatch.delenv(name, raising=False)
+    ours = dict(os.environ)
+    small_cap = 300 * 200  # below the 360x240 test frame
+    pool = WorkerPool(
+        1, max_inflight=1, max_pixels=small_cap, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        assert dict(os.environ) == ours
+        header, _, _ = await pool.call({"op": "ping"})
+        assert header["env"] == {**THREAD_ENV, PIXEL_CAP_ENV: str(small_cap)}
+        # the cap really reached OpenCV in the worker: it refuses to decode the frame
+        _, out = await pool.step(None, jpeg_frame, {"op": "init", "box": [200, 150, 17, 50]})
+        assert out["error"]["code"] == "image_too_large", out
     finally:
         await pool.close()

@@ -1,9 +1,11 @@
 """Each limit is defined once, in api.settings, and reaches the part that enforces it.
 
-These are the places where a second definition used to disagree with the settings:
+These are the four places where a second definition used to disagree with the settings:
 - the memory store kept its own tombstone grace and ignored TRACKER_TOMBSTONE_GRACE_S;
 - SessionLimits had its own max_pixels default (1920·1080·2, the settings say 3840·2160);
-- the service's box rule was w, h > 0 where the tracker's is w, h >= 1 (core.boxes).
+- the service's box rule was w, h > 0 where the tracker's is w, h >= 1 (core.boxes);
+- the worker thread variables were set in the pool (changing the API process's own
+  environment) and again in the worker (tests/test_service_pool.py checks the worker's side).
 And the test-only step delay is no production setting (api.faults).
 """
 
