@@ -25,13 +25,13 @@ from core.features import (
     is_grey_frame,
     sample_patch,
     sample_patches,
-    warmup,
 )
 from core.features.color import CN_TABLE, IC_TABLE
 from core.features.hog import fhog_windowed
 from core.features.resize import resize_area, resize_area_window
 
 from helpers.data import DATA_DIR
+from helpers.warmup import first_frames_after
 
 SENS = slice(0, 18)
 INSENS = slice(18, 27)
@@ -639,5 +639,11 @@ def test_extract_hc_windowed_rejects_mismatched_arrays(rng):
     assert empty.shape == (31, 0, 10)
 
 
-def test_warmup_runs():
-    warmup()
+def test_warmup_compiles_what_the_first_frames_need():
+    """In a fresh process, warmup() compiles every numba kernel the hand-crafted presets use: the
+    first init + update of each, on a colour and on a grey frame, compiles nothing more."""
+    presets = ["baseline", "sr", "bs", "full"]
+    got = first_frames_after("import core.features; core.features.warmup()", presets)
+    assert not any(got["before"].values()), "a fresh process should start with nothing compiled"
+    assert sum(got["warm"].values()) > 0
+    assert got["after_first_frames"] == got["warm"]

@@ -11,6 +11,8 @@ import pytest
 from service.errors import ServiceError
 from service.pool import WorkerPool
 
+from helpers.warmup import first_frames_after
+
 QUEUE = {"queue_max": 64, "queue_wait_s": 2.0}  # the admission queue of the tests that wait
 
 
@@ -178,3 +180,24 @@ async def test_workers_set_their_own_environment_and_leave_ours_alone(monkeypatc
         assert out["error"]["code"] == "image_too_large", out
     finally:
         await pool.close()
+
+
+def test_worker_warm_up_leaves_the_first_frames_nothing_to_do():
+    """A worker's warm-up (what it runs before it reports ready) ran the tracker's init and
+    update and opened the most accurate preset's backbone: the first frames of every preset then
+    compile no kernel and open no model."""
+    from core import TrackerConfig
+    from core.deep import available
+    from core.deep.registry import resolve_backbone
+
+    backbone = TrackerConfig(preset="full-deep").deep_backbone
+    deep_built = backbone in available()
+    presets = ["baseline", "full"] + (["full-deep"] if deep_built else [])
+    got = first_frames_after("from service.step import warm_worker; warm_worker()", presets)
+    assert not any(got["before"].values()) and sum(got["warm"].values()) > 0
+    assert got["after_first_frames"] == got["warm"]
+    assert got["opened_by_first_frames"] == []
+    if deep_built:
+        assert got["opened_by_warm_up"] == [str(resolve_backbone(backbone)[1])]
+    else:
+        pytest.skip(f"deep model {backbone} not built: the warm-up's deep half was not checked")
