@@ -20,7 +20,7 @@ services:
   api:
     build:
       context: .
-      dockerfile: docker/Dockerfile
+      dockerfile: Dockerfile
     image: astabscf-tracking:latest
     environment:
       TRACKER_REDIS_URL: redis://redis:6379/0

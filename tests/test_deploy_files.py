@@ -16,7 +16,7 @@ yaml = pytest.importorskip("yaml", reason="PyYAML (dev extra) parses docker-comp
 
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = REPO / "docker-compose.yml"
-DOCKERFILE = REPO / "docker" / "Dockerfile"
+DOCKERFILE = REPO / "Dockerfile"  # at the top level, where `docker build .` looks
 NGINX_CONF = REPO / "docker" / "nginx.conf"
 DOCKERIGNORE = REPO / ".dockerignore"
 
@@ -121,6 +121,16 @@ def _dockerfile_instructions() -> list[tuple[str, str]]:
             word, _, rest = line.partition(" ")
             out.append((word.upper(), rest.strip()))
     return out
+
+
+def test_dockerfile_needs_no_registry_but_its_base_image():
+    """No `# syntax=` parser directive: BuildKit would pull that frontend from Docker Hub, which
+    air-gapped users cannot reach (the directive counts only before the first instruction)."""
+    for line in DOCKERFILE.read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        assert not re.match(r"#\s*syntax\s*=", line, re.I), line
+    assert not (REPO / "docker" / "Dockerfile").exists(), "one Dockerfile, at the top level"
 
 
 def test_dockerfile_base_user_healthcheck_and_command():

@@ -1,6 +1,7 @@
-# syntax=docker/dockerfile:1
 # ASTABSCF tracking service image. Build from the repository root:
-#   docker build -f docker/Dockerfile -t astabscf-tracking .
+#   docker build -t astabscf-tracking .
+# (No `# syntax=` line: it would make BuildKit fetch a frontend image from Docker Hub, which an
+# air-gapped build machine cannot reach; the built-in frontend reads this file.)
 # The deep-feature models are built here, at image build time, by the same command CI and
 # `make models` run (python -m core.deep.build); nothing is fetched when the container starts.
 
