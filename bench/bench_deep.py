@@ -4,7 +4,7 @@
     .venv/bin/python bench/bench_deep.py --sizes 200 232 --threads 1 2 --repeats 30
 
 Times ``FeatureExtractor.extract`` end to end (normalisation, layout change, forward, NCHW ->
-(h, w, C)) on a real frame patch when ../shared/data is present (else a random one), after warm-up
+(h, w, C)) on a real frame patch when the shared data set is present (else a random one), after warm-up
 runs. Prints a markdown table of median and minimum: on a shared machine the minimum is closer to
 the real cost, the median to what a loaded box sees. Sizes are the odd deep grids the tracker uses
 (200 px -> 25 cells at stride 8 and 13 at stride 16; 232 -> 29 / 15; 208 -> 26 / 13; 240 -> 30 / 15).

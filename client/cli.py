@@ -1,7 +1,7 @@
 """`astabscf-track`: track one object through a video file or an image folder, from a first box.
 
     astabscf-track bag.avi --box 300,120,80,110 --out boxes.csv --video-out annotated.mp4
-    astabscf-track ../shared/data/sequences/Basketball --box 197,213,34,81 --local --preset full
+    astabscf-track sequences/Basketball --box 197,213,34,81 --local --preset full
 
 By default the frames go to a running service (REST, or `--ws` for one lossless WebSocket
 stream); `--local` runs the tracker in this process instead, without any server.

@@ -1,1 +1,1 @@
-"""Session manager, state stores, worker pool and the pure per-frame compute function."""
+"""Session manager, state stores, worker pool and the per-frame compute the workers run."""

@@ -1,4 +1,4 @@
-"""A bounded pool of worker processes running `service.step.step`.
+"""A bounded pool of worker processes, each running the tracker step (`service.step.advance`).
 
 Each worker is a spawned process reached over its own Unix socket pair (`service.worker`): the
 event loop writes the request and awaits the reply directly, with no executor threads to wake on

@@ -1,6 +1,6 @@
 """The session manager: one per-frame algorithm for REST and WebSocket, on any replica.
 
-Per frame (SERVICE.md §3.3): cheap checks (JPEG header, pixel cap) -> lease -> read record ->
+Per frame (docs/ARCHITECTURE.md, "One frame"): cheap checks (JPEG header, pixel cap) -> lease -> read record ->
 `seq` rules (same seq = stored result again, smaller = 409 stale_frame) -> frame size check ->
 compute in the worker pool -> compare-and-set commit (ver + 1) -> reply. The lease is released on
 every failure path; the commit's version check makes correctness independent of lease timing.

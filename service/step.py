@@ -1,11 +1,15 @@
-"""The pure per-frame compute function, run inside a worker process.
+"""The per-frame compute, run inside a worker process.
 
     step(state_bytes | None, jpeg_bytes, params) -> (state_bytes | None, result_dict)
 
-The tracker state goes in and comes out as core's versioned binary blob, so any worker of any
-replica can serve any frame of any session. Only bytes and plain dicts of numbers and strings
-cross the process boundary; failures come back as `{"error": {"code", "detail"}}` data (with a
-stable problem code) instead of exception objects.
+is the pure function: the tracker state goes in and comes out as core's versioned binary blob, so
+any worker of any replica can serve any frame of any session. What a worker runs is `advance`,
+the same computation that also accepts and returns the live Tracker: the worker keeps the
+trackers it produced last (`service.worker.TrackerCache`), and a session's next frame that comes
+back to it starts from that tracker instead of `Tracker.from_state(blob)`. Both give the same
+results and state bytes (tests/test_service_pool.py). Only bytes and plain dicts of numbers and
+strings cross the process boundary; failures come back as `{"error": {"code", "detail"}}` data
+(with a stable problem code) instead of exception objects.
 
 params:
     op        "init" | "update" | "reinit"

@@ -1,4 +1,4 @@
-"""Hostile and wrong input against a real service process (SERVICE.md §3.6, issue 6).
+"""Hostile and wrong input against a real service process (docs/RELIABILITY.md rows 6-20).
 
 Every rejected request must answer the documented problem code AND leave the session exactly as
 it was (same version, same last seq), and the session must go on tracking afterwards.

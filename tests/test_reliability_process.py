@@ -1,7 +1,7 @@
 """Process-level faults on one replica: overload (REST 503 + Retry-After once the admission wait
 runs out, WebSocket drops), a worker process crash (pool rebuilt, service goes on), and graceful
 shutdown on SIGTERM (in-flight frames finish, streams closed with 1001/1012, clean exit).
-SERVICE.md §3.6.
+docs/RELIABILITY.md.
 
 The replica has one worker, one in-flight slot, a test-only step delay (TRACKER_TEST_STEP_DELAY_MS)
 longer than its admission wait, so "the pool is busy for longer than a request may wait" is a fact

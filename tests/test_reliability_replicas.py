@@ -1,5 +1,5 @@
 """Several replicas on one Redis: a replica killed mid-frame, two replicas racing on one session,
-sliding TTL kept alive by traffic, idle expiry, and a Redis restart mid-stream (SERVICE.md §3.6).
+sliding TTL kept alive by traffic, idle expiry, and a Redis restart mid-stream (docs/RELIABILITY.md).
 
 Replica A injects a step delay (TRACKER_TEST_STEP_DELAY_MS) so a frame is reliably "in flight" when the
 test acts; replica B runs at full speed. Both share the real Redis on 127.0.0.1:6379 under a key

@@ -1,4 +1,4 @@
-"""WebSocket clients that send fast and never read (SERVICE.md §2.4 flow control, §3.6).
+"""WebSocket clients that send fast and never read: flow control (docs/RELIABILITY.md rows 4-5).
 
 The clients here are raw sockets with a 4 KiB receive buffer and no background reader, so a
 "stalled" client really reads nothing. What must hold: the server's memory stays bounded, the

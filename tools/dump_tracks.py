@@ -1,6 +1,6 @@
 """Run tracker presets over sequences and record every frame's full-precision output.
 
-    python tools/dump_tracks.py --sequences ../shared/data/sequences --preset full --out a.npz
+    python tools/dump_tracks.py --sequences path/to/sequences --preset full --out a.npz
     python tools/dump_tracks.py ... --out b.npz --compare a.npz     # exit 1 unless identical
 
 One ``.npz`` holds, per (preset, sequence): the boxes (float64, 0-based), PSR, confidence and the

@@ -11,12 +11,13 @@ Keys (hash-tagged on the session id so each per-session script stays in one clus
 A commit writes the new blob under a fresh key with a plain SET, then runs a small Lua
 compare-and-set (lease token and `ver`, the fencing token) that points the hash at it, deletes
 the previous blob and slides the TTL of every key; both go in one pipelined round trip. Passing a
-half-megabyte blob through a Lua script costs about twice a plain SET (SERVICE.md §3.3), hence
-the indirection. A losing writer's blob is deleted (and would expire anyway).
+half-megabyte blob through a Lua script as an argument costs about twice a plain SET, hence the
+indirection (commit 1.7 -> 1.1 ms, docs/BENCHMARKS.md, Service). A losing writer's blob is deleted
+(and would expire anyway).
 
 Each replica keeps the last state blob it saw per session, keyed by `ver`: a read then fetches
-the blob only when another replica has committed since (SERVICE.md §3.3, "local cache validated by
-version"). Connection errors become 503 state_store_unavailable; the client retries with backoff,
+the blob only when another replica has committed since. `ver` names one immutable state, so the
+cache is exact, never stale (read 0.64 -> 0.14 ms, same section). Connection errors become 503 state_store_unavailable; the client retries with backoff,
 has timeouts and health checks, so it reconnects by itself after a Redis restart.
 """
 
