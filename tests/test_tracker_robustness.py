@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic import Scene, iou
 
 from core import Tracker, TrackerConfig
+
+from helpers.synthetic import Scene, iou
 
 GATED = {
     "learn_min_quality": 0.6,

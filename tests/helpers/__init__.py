@@ -8,7 +8,7 @@
 - `data`: where the shared OTB sequences are, and real frames re-encoded as JPEG.
 - `reference`: what a library user gets from `core.Tracker` on the same JPEGs (the results the
   service must equal).
-- `synthetic`: a generated clip with its true boxes, and IoU.
+- `synthetic`: generated clips with their true boxes (a moving object, occluders, jumps), IoU.
 - `fuzz`: the fuzz suites' base JPEG, its live session and the mutated-JPEG strategy.
 
 The fixtures built on these live in `tests/conftest.py`.
