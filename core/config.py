@@ -179,6 +179,7 @@ class TrackerConfig(BaseModel):
     redetect_offset: float = Field(default=0.5, gt=0, le=2)  # candidate offset / search window side
     redetect_refine: int = Field(default=3, ge=1, le=9)  # coarse candidates searched again, centred
     redetect_min_quality: float = Field(default=0.6, ge=0, le=2)  # accept a candidate with q >= this
+    redetect_min_confidence: float = Field(default=0.0, ge=0, le=1)  # ... and this confidence
 
     @model_validator(mode="before")
     @classmethod

@@ -292,8 +292,10 @@ class Tracker:
         about +-1.5 target sizes, so the ring reaches about three times as far). The cosine window
         damps a target seen off-centre, so the `redetect_refine` candidates with the highest
         peaks are searched again centred on their peak, with every block; the best of those is
-        accepted if its PSR reaches `redetect_min_quality` of the reference and the recovery
-        confidence, and beats the normal detection."""
+        accepted if its PSR reaches `redetect_min_quality` of the reference and the higher of the
+        recovery confidence and `redetect_min_confidence` (the reference falls with a target that
+        fades, and a jump onto background must not pass a faded reference), and beats the normal
+        detection."""
         cfg = self.config
         step = cfg.redetect_offset * s.window_px * s.scale
         coarse = []
@@ -312,8 +314,9 @@ class Tracker:
             if best is None or refined.psr > best.psr:
                 best = refined
         assert best is not None
-        recover_psr = cfg.psr_floor + cfg.recover_confidence * (cfg.psr_full - cfg.psr_floor)
-        if best.psr > current.psr and best.psr >= max(cfg.redetect_min_quality * s.psr_ref, recover_psr):
+        floor = max(cfg.recover_confidence, cfg.redetect_min_confidence)
+        floor_psr = cfg.psr_floor + floor * (cfg.psr_full - cfg.psr_floor)
+        if best.psr > current.psr and best.psr >= max(cfg.redetect_min_quality * s.psr_ref, floor_psr):
             return best
         return None
 
