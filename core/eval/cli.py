@@ -1,6 +1,7 @@
 """The command line of ``python -m core.eval``: one sub-command per job, ``run`` by default.
 
     python -m core.eval [run] --sequences DIR --preset P ... --out DIR      one-pass evaluation
+                        [--perturb N]                                      N passes, shifted starts
     python -m core.eval compare A B [--json FILE]                          paired statistics
     python -m core.eval diverge A B [--images DIR]                         where one loses the target
     python -m core.eval speed --sequences DIR --preset P ... --peer cv-CSRT  interleaved timing
@@ -15,6 +16,8 @@ was. A and B name earlier ``run`` outputs: ``DIR`` (a folder holding one tracker
 from __future__ import annotations
 
 import argparse
+
+from .perturb import MAX_PASSES, OFFSETS, format_offsets
 
 COMMANDS = ("run", "compare", "diverge", "speed", "inspect")
 _HELP_FLAGS = ("-h", "--help")
@@ -80,6 +83,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="worker processes, one sequence each at a time (default 1); results are identical, "
         "but with more than one the timings are not comparable",
+    )
+    run.add_argument(
+        "--perturb",
+        type=int,
+        default=1,
+        metavar="N",
+        help=f"track every sequence N times (1 to {MAX_PASSES}, default 1), pass k from the first "
+        f"ground-truth box shifted by offset k (x, y px): {format_offsets(list(OFFSETS))}; "
+        "a sequence scores the mean of its passes",
     )
 
     compare = commands.add_parser(
@@ -161,6 +173,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             parser.error("--max-frames must be at least 2 (one init frame and one update)")
     if args.command == "run" and args.jobs < 1:
         parser.error("--jobs must be at least 1")
+    if args.command == "run" and not 1 <= args.perturb <= MAX_PASSES:
+        parser.error(f"--perturb must be 1 to {MAX_PASSES} (the offsets core.eval.perturb defines)")
     if args.command == "speed" and not args.preset and not args.variant:
         parser.error("speed: give at least one --preset or --variant to time against the peer")
     return args

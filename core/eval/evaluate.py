@@ -1,7 +1,9 @@
 """The ``run`` command: one-pass evaluation of every requested tracker on every sequence.
 
 Writes ``<out>/report.json``, ``<out>/summary.md`` (also printed), ``<out>/plots/*.png`` and the
-OTB-style result files ``<out>/<tracker>/<sequence>.txt``.
+OTB-style result files ``<out>/<tracker>/<sequence>.txt``. With ``--perturb N`` every tracker
+tracks every sequence N times from shifted first boxes (:mod:`core.eval.perturb`); the further
+passes' results go to ``<out>/<tracker>/<sequence>.pass<k>.txt``.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ def main(args: argparse.Namespace, argv: list[str]) -> int:
 
     started = datetime.now(UTC)
     load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    total = sum(len(s) for s in sequences) * len(specs)
+    total = sum(len(s) for s in sequences) * len(specs) * args.perturb
     progress = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -79,9 +81,10 @@ def main(args: argparse.Namespace, argv: list[str]) -> int:
                 manifest=manifest_path,
                 max_frames=args.max_frames,
                 progress=progress,
+                passes=args.perturb,
             )
         else:
-            runs = run_all(specs, sequences, progress)
+            runs = run_all(specs, sequences, progress, passes=args.perturb)
     except RuntimeError as exc:
         print(f"\nerror: {exc}", file=sys.stderr)
         return 1
@@ -107,6 +110,7 @@ def main(args: argparse.Namespace, argv: list[str]) -> int:
         max_frames=args.max_frames,
         started=started,
         load_average_start=load_start,
+        passes=args.perturb,
     )
     write_report(report, out / "report.json")
     markdown = summary_markdown(summaries, runs, report)

@@ -5,10 +5,13 @@ sequences it is handed, exactly as :func:`core.eval.runner.run_all` does in-proc
 same warm-up, same tracker calls). Parent and worker talk in JSON lines over the worker's stdin
 and stdout, never pickle:
 
-* parent -> worker: one job line ``{"specs", "sequences_dir", "manifest", "max_frames", "threads"}``,
-  then one ``{"sequence": NAME}`` line per task; closing stdin ends the worker.
+* parent -> worker: one job line ``{"specs", "sequences_dir", "manifest", "max_frames", "threads",
+  "passes"}``, then one ``{"sequence": NAME}`` line per task; closing stdin ends the worker.
 * worker -> parent: ``{"frames": k}`` as frames are tracked (the progress bar), then per task
-  ``{"runs": [...]}`` (each tracker's 1-based boxes, seconds, CPU seconds, stats) or ``{"error": ...}``.
+  ``{"runs": [...]}`` (each tracker's and pass's 1-based boxes, seconds, CPU seconds, stats) or
+  ``{"error": ...}``.
+
+A task is one sequence with all its passes (``--perturb``), so each worker decodes a sequence once.
 
 Boxes travel as JSON numbers, which Python writes and reads back bit for bit, and the parent
 scores them against its own ground truth, so every number matches ``--jobs 1``. Timings do not:
@@ -30,7 +33,7 @@ import numpy as np
 
 from .metrics import evaluate_boxes
 from .otb import Sequence
-from .runner import SequenceRun
+from .runner import SequenceResult, SequenceRun, group_passes
 from .specs import TrackerSpec
 
 REPO = Path(__file__).resolve().parents[2]
@@ -45,6 +48,7 @@ def run_to_wire(run: SequenceRun) -> dict[str, Any]:
         "seconds": run.seconds,
         "cpu_seconds": run.cpu_seconds,
         "stats": run.stats,
+        "pass": run.pass_index,
     }
 
 
@@ -58,6 +62,7 @@ def run_from_wire(data: dict[str, Any], sequence: Sequence) -> SequenceRun:
         cpu_seconds=float(data["cpu_seconds"]),
         scores=evaluate_boxes(boxes, sequence.groundtruth),
         stats=dict(data["stats"]),
+        pass_index=int(data["pass"]),
     )
 
 
@@ -107,7 +112,8 @@ def run_parallel(
     manifest: str | Path | None,
     max_frames: int | None,
     progress=None,
-) -> dict[str, list[SequenceRun]]:
+    passes: int = 1,
+) -> dict[str, list[SequenceResult]]:
     """What :func:`core.eval.runner.run_all` returns, computed by ``jobs`` worker processes.
 
     The longest sequences are handed out first, so the workers finish at about the same time. The
@@ -120,6 +126,7 @@ def run_parallel(
         "manifest": str(manifest) if manifest else None,
         "max_frames": max_frames,
         "threads": threads,
+        "passes": passes,
     }
     by_name = {sequence.name: sequence for sequence in sequences}
     tasks: queue.SimpleQueue[str] = queue.SimpleQueue()
@@ -174,11 +181,8 @@ def run_parallel(
         thread.join()
     if errors:
         raise RuntimeError(errors[0])
-    runs: dict[str, list[SequenceRun]] = {spec.name: [] for spec in specs}
-    for sequence in sequences:  # the order run_all gives: sequences as listed, per tracker
-        for run in done[sequence.name]:
-            runs[run.tracker].append(run)
-    return runs
+    # the order run_all gives: sequences as listed, per tracker
+    return group_passes(specs, sequences, (run for sequence in sequences for run in done[sequence.name]))
 
 
 # ---------------------------------------------------------------- the worker process
@@ -214,7 +218,9 @@ def _worker_main(commands: IO[str], replies: IO[str]) -> int:
             sequence = otb.load_sequence(
                 job["sequences_dir"], name, manifest.get(name), max_frames=job["max_frames"]
             )
-            runs = run_sequence(specs, sequence, otb.decode_frames(sequence), warmed, count_frame)
+            frames = otb.decode_frames(sequence)
+            runs = run_sequence(specs, sequence, frames, warmed, count_frame, passes=int(job["passes"]))
+            del frames
         except Exception as exc:  # run_sequence names the tracker; anything else is the data's
             reply({"error": str(exc) if isinstance(exc, RuntimeError) else f"{name}: {exc}"})
             return 1

@@ -10,7 +10,8 @@ from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
-from .runner import ALL_SEQUENCES, SequenceRun, TrackerSummary
+from .perturb import OFFSETS, format_offsets, offsets, result_name
+from .runner import ALL_SEQUENCES, SequenceResult, TrackerSummary
 
 REPORT_VERSION = 2  # 2: trackers' configs, sequences' datasets, jobs and timing_valid
 CSRT = "cv-CSRT"
@@ -85,22 +86,58 @@ def machine_info(threads: int) -> dict:
     }
 
 
-def _run_record(run: SequenceRun, dataset: str | None) -> dict:
-    return {
+BIG_SPREAD = 0.10  # a sequence whose passes' AUCs differ by more than this is counted as fragile
+
+
+def _run_record(result: SequenceResult, dataset: str | None) -> dict:
+    """One tracker on one sequence. With several passes the scores and curves are the passes'
+    mean, time and state counts their sum (``frames`` stays the sequence's length), and
+    ``passes`` lists each pass's own numbers."""
+    record = {
         "dataset": dataset,
-        **run.scores.to_dict(with_curves=True),
-        "frames": run.frames,
-        "seconds": run.seconds,
-        "fps": run.fps,
-        "cpu_seconds": run.cpu_seconds,
-        "cpu_fps": run.cpu_fps,
-        **run.stats,
+        **result.scores.to_dict(with_curves=True),
+        "frames": result.frames,
+        "seconds": result.seconds,
+        "fps": result.fps,
+        "cpu_seconds": result.cpu_seconds,
+        "cpu_fps": result.cpu_fps,
+        **result.stats,
+    }
+    if len(result.passes) > 1:
+        record["auc_spread"] = result.auc_spread
+        record["passes"] = [
+            {
+                "pass": run.pass_index,
+                "offset": list(OFFSETS[run.pass_index]),
+                "result_file": result_name(run.sequence, run.pass_index),
+                "auc": run.scores.auc,
+                "dp": run.scores.dp,
+                "op": run.scores.op,
+                "seconds": run.seconds,
+                "fps": run.fps,
+                "cpu_seconds": run.cpu_seconds,
+                "cpu_fps": run.cpu_fps,
+            }
+            for run in result.passes
+        ]
+    return record
+
+
+def spread(results: list[SequenceResult]) -> dict:
+    """How much the start decided, over one tracker's sequences: the mean (and the largest) of
+    each sequence's max − min AUC across its passes, and how many exceed :data:`BIG_SPREAD`."""
+    largest = max(results, key=lambda r: r.auc_spread)
+    return {
+        "auc_spread_mean": sum(r.auc_spread for r in results) / len(results),
+        "auc_spread_max": largest.auc_spread,
+        "auc_spread_max_sequence": largest.sequence,
+        "sequences_spread_over_10": sum(1 for r in results if r.auc_spread > BIG_SPREAD),
     }
 
 
 def build_report(
     summaries: list[TrackerSummary],
-    runs: dict[str, list[SequenceRun]],
+    runs: dict[str, list[SequenceResult]],
     *,
     trackers: dict[str, dict],
     datasets: dict[str, str | None],
@@ -112,12 +149,19 @@ def build_report(
     max_frames: int | None,
     started: datetime,
     load_average_start: list[float] | None,
+    passes: int = 1,
 ) -> dict:
     """Everything about the run. ``trackers`` maps each tracker to its kind and effective config
     (:meth:`TrackerSpec.describe`), ``datasets`` each sequence to its manifest dataset. With
-    ``jobs`` > 1 the trackers shared the cores with each other, so ``timing_valid`` is false."""
+    ``jobs`` > 1 the trackers shared the cores with each other, so ``timing_valid`` is false.
+
+    With ``passes`` > 1 (``--perturb``) the report gains ``perturb`` (the passes and their
+    offsets), each tracker ``perturb_spread`` (:func:`spread`) and each sequence ``auc_spread``
+    and ``passes``; with one pass it is exactly what it was before ``--perturb`` existed (a
+    report without ``perturb`` is one unshifted pass)."""
     machine = machine_info(threads)
     machine["load_average_start"] = load_average_start
+    perturbed = passes > 1
     return {
         "report_version": REPORT_VERSION,
         "started_utc": started.isoformat(),
@@ -128,6 +172,7 @@ def build_report(
         "max_frames": max_frames,
         "jobs": jobs,
         "timing_valid": jobs == 1,
+        **({"perturb": perturb_record(passes)} if perturbed else {}),
         "protocol": "OTB one-pass evaluation (ALGORITHM.md §5): DP at 20 px, AUC = mean of 21 "
         "success values (IoU > t, t = 0:0.05:1), OP = success at 0.5, curves averaged over sequences; "
         "FPS = frames / wall clock inside init + update (decoding excluded; each tracker first makes "
@@ -143,6 +188,7 @@ def build_report(
                 "cpu_fps_total": summary.cpu_fps_total,
                 "frames": summary.frames,
                 "seconds": summary.seconds,
+                **({"perturb_spread": spread(runs[summary.name])} if perturbed else {}),
                 "attributes": {
                     g: {
                         **s.to_dict(),
@@ -158,6 +204,20 @@ def build_report(
             }
             for summary in summaries
         },
+    }
+
+
+def perturb_record(passes: int) -> dict:
+    """report.json's ``perturb``: the passes, their offsets and what the numbers mean."""
+    return {
+        "passes": passes,
+        "offsets": [list(offset) for offset in offsets(passes)],
+        "start": "pass k starts from the first ground-truth box shifted by offsets[k] (x, y) in "
+        "pixels, width and height unchanged; every pass is scored against the true ground truth",
+        "scores": "a sequence's curves are the mean of its passes' curves (its AUC the mean of their "
+        "AUCs); overall and per attribute the sequences are averaged as with one pass; seconds and "
+        "state counts add up over the passes, FPS = every pass's frames / their seconds",
+        "result_files": "<tracker>/<sequence>.txt is pass 0, <tracker>/<sequence>.pass<k>.txt pass k",
     }
 
 
@@ -205,10 +265,11 @@ def summary_table(summaries: list[TrackerSummary]) -> str:
     return "\n".join(lines)
 
 
-def state_table(runs: dict[str, list[SequenceRun]]) -> str:
+def state_table(runs: dict[str, list[SequenceResult]]) -> str:
     """What each tracker's reported state meant, over every frame with a valid ground truth:
     how often `tracking` had the target (IoU >= 0.1), how often `lost` had really lost it, and
-    how many of the frames without the target the tracker called uncertain or lost."""
+    how many of the frames without the target the tracker called uncertain or lost (every pass's
+    frames, with ``--perturb``)."""
     lines = [
         "| tracker | frames tracking | of them with the target | frames lost | of them really lost "
         "| frames without the target | of them reported uncertain or lost |",
@@ -254,24 +315,69 @@ def attribute_table(summaries: list[TrackerSummary]) -> str:
     return "\n".join(lines)
 
 
-def sequence_table(summaries: list[TrackerSummary], runs: dict[str, list[SequenceRun]]) -> str:
-    """AUC / DP / FPS per sequence (rows) and tracker (columns)."""
+def sequence_table(summaries: list[TrackerSummary], runs: dict[str, list[SequenceResult]]) -> str:
+    """AUC / DP / FPS per sequence (rows) and tracker (columns); with several passes the AUC is
+    their mean, followed by the lowest and highest pass's AUC."""
     names = sorted({r.sequence for rs in runs.values() for r in rs}, key=str.lower)
     by_key = {(r.tracker, r.sequence): r for rs in runs.values() for r in rs}
-    header = "| sequence (frames) | " + " | ".join(f"{s.name} AUC / DP / FPS" for s in summaries) + " |"
+    perturbed = any(len(r.passes) > 1 for r in by_key.values())
+    auc = "AUC (min–max)" if perturbed else "AUC"
+    header = "| sequence (frames) | " + " | ".join(f"{s.name} {auc} / DP / FPS" for s in summaries) + " |"
     lines = [header, "|---|" + "---|" * len(summaries)]
     for name in names:
         frames = next(r.frames for (t, q), r in by_key.items() if q == name)
         cells = []
         for s in summaries:
-            run = by_key.get((s.name, name))
-            cells.append(f"{_pct(run.scores.auc)} / {_pct(run.scores.dp)} / {run.fps:.0f}" if run else "—")
+            result = by_key.get((s.name, name))
+            if result is None:
+                cells.append("—")
+                continue
+            text = _pct(result.scores.auc)
+            if perturbed:
+                aucs = [run.scores.auc for run in result.passes]
+                text += f" ({_pct(min(aucs))}–{_pct(max(aucs))})"
+            cells.append(f"{text} / {_pct(result.scores.dp)} / {result.fps:.0f}")
         lines.append(f"| {name} ({frames}) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+def spread_table(summaries: list[TrackerSummary], report: dict) -> str:
+    """Per tracker, how much its scores depend on the exact first box (report's perturb_spread)."""
+    lines = [
+        "| tracker | mean AUC spread (max − min over the passes) | largest spread (sequence) "
+        f"| sequences with a spread over {_pct(BIG_SPREAD)} |",
+        "|---|---|---|---|",
+    ]
+    for s in sorted(summaries, key=lambda s: s.groups[ALL_SEQUENCES].auc, reverse=True):
+        values = report["trackers"][s.name]["perturb_spread"]
+        lines.append(
+            f"| {s.name} | {_pct(values['auc_spread_mean'])} | {_pct(values['auc_spread_max'])} "
+            f"({values['auc_spread_max_sequence']}) | {values['sequences_spread_over_10']} |"
+        )
+    return "\n".join(lines)
+
+
+def _perturb_section(summaries: list[TrackerSummary], report: dict) -> list[str]:
+    perturb = report.get("perturb")
+    if not perturb:
+        return []
+    passes = perturb["passes"]
+    return [
+        f"## Perturbed starts: {passes} passes per sequence",
+        "",
+        f"Pass k starts from the first ground-truth box shifted by offset k, (x, y) in pixels: "
+        f"{format_offsets(perturb['offsets'])}; width and height unchanged, scoring against the true "
+        f"ground truth. Every score above and below is the mean over the {passes} passes (a "
+        "sequence's AUC is the mean of its passes' AUCs; each sequence weighs the same); FPS counts "
+        "every pass. The spread says how much the exact first box decided (AUC points):",
+        "",
+        spread_table(summaries, report),
+        "",
+    ]
+
+
 def summary_markdown(
-    summaries: list[TrackerSummary], runs: dict[str, list[SequenceRun]], report: dict
+    summaries: list[TrackerSummary], runs: dict[str, list[SequenceResult]], report: dict
 ) -> str:
     machine = report["machine"]
     parts = [
@@ -283,11 +389,13 @@ def summary_markdown(
         "Versions: " + ", ".join(f"{k} {v}" for k, v in machine["versions"].items() if v) + "  ",
         f"Commit: {machine.get('git_commit')}",
         "",
-        "DP, AUC and OP in percent; FPS is update-only (init + updates, decoding excluded).",
+        "DP, AUC and OP in percent; FPS is update-only (init + updates, decoding excluded)."
+        + _passes_note(report),
         "",
         *_timing_warning(report),
         summary_table(summaries),
         "",
+        *_perturb_section(summaries, report),
         "## What the state means",
         "",
         "A frame has the target when its IoU with the ground truth is at least 0.1 (frames without "
@@ -305,6 +413,16 @@ def summary_markdown(
         "",
     ]
     return "\n".join(parts)
+
+
+def _passes_note(report: dict) -> str:
+    perturb = report.get("perturb")
+    if not perturb:
+        return ""
+    return (
+        f" **Perturbed starts:** every number is the mean over {perturb['passes']} passes per "
+        "sequence, each from a slightly shifted first box (see below)."
+    )
 
 
 def _timing_warning(report: dict) -> list[str]:
