@@ -1,5 +1,5 @@
-"""``run --perturb N``: N passes per sequence from shifted first boxes. Everything runs on small
-synthetic clips (no shared data needed)."""
+"""``run --perturb N``: N passes per sequence from shifted first boxes, and what compare and diverge
+make of such runs. Everything runs on small synthetic clips (no shared data needed)."""
 
 from __future__ import annotations
 
@@ -70,6 +70,9 @@ def test_the_offsets_are_fixed_and_a_run_uses_the_first_n(capsys):
         with pytest.raises(SystemExit) as exit_info:
             parse_args(["--sequences", "S", "--peer", "cv-KCF", "--out", "O", *argv])
         assert exit_info.value.code == 2 and "--perturb must be 1 to 9" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        parse_args(["diverge", "A", "B", "--pass", "-1"])
+    assert "--pass must be at least 0" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- N = 1: what the harness always did
@@ -228,3 +231,98 @@ def test_jobs_2_gives_the_passes_of_jobs_1_and_the_bar_counts_every_pass(perturb
     total = PASSES * len(TRACKERS) * sum(frames for frames, _ in CLIPS.values())
     for stderr in perturbed["stderr"]:
         assert f"{total}/{total}" in stderr
+
+
+# ---------------------------------------------------------------- compare
+
+
+def test_compare_pairs_the_averaged_scores_and_says_the_bootstrap_is_over_sequences(perturbed, tmp_path):
+    root = perturbed["root"]
+    done = run_cli(
+        "compare", f"{root / 'j1'}:cv-KCF", f"{root / 'j1'}:baseline", "--json", str(tmp_path / "c.json")
+    )
+    assert done.returncode == 0, done.stderr
+    assert "bootstrap resamples sequences, not passes" in done.stdout
+    assert "not independent samples" in done.stdout
+    compared = json.loads((tmp_path / "c.json").read_text())
+    assert compared["passes"] == PASSES and compared["compared"] == len(CLIPS)
+    trackers = _report(root / "j1")["trackers"]
+    for row in compared["sequences"]:
+        averaged = {t: trackers[t]["sequences"][row["sequence"]]["auc"] for t in TRACKERS}
+        assert row["d_auc"] == pytest.approx(100 * (averaged["baseline"] - averaged["cv-KCF"]))
+    assert compared["subsets"]["all"]["auc"]["sequences"] == len(CLIPS)  # sequences, not passes
+    # the paired numbers are the passes' means, which here are not pass 0's own
+    baseline = trackers["baseline"]["sequences"]
+    assert any(baseline[name]["auc"] != baseline[name]["passes"][0]["auc"] for name in CLIPS)
+
+
+def _edited_copy(source, target, edit):
+    shutil.copytree(source, target)
+    report = _report(target)
+    edit(report)
+    (target / "report.json").write_text(json.dumps(report))
+    return target
+
+
+def test_compare_refuses_runs_with_other_passes(perturbed, tmp_path):
+    root = perturbed["root"]
+    # The same folder read as a plain run (no "perturb" in its report): without the check, compare
+    # would pair it with the perturbed run and succeed.
+    plain = _edited_copy(root / "j1", tmp_path / "plain", lambda report: report.pop("perturb"))
+    assert run_cli("compare", f"{plain}:cv-KCF", f"{plain}:baseline").returncode == 0
+    done = run_cli("compare", f"{plain}:baseline", f"{root / 'j1'}:baseline")
+    assert done.returncode == 2 and done.stdout == ""
+    assert "cannot pair these runs" in done.stderr
+    assert "made one pass per sequence" in done.stderr and "made 3 passes per sequence" in done.stderr
+
+    # The same number of passes from other offsets (a run made after OFFSETS changed) is refused too.
+    def other_third_offset(report: dict) -> None:
+        report["perturb"]["offsets"][2] = [2, 0]
+
+    edited = _edited_copy(root / "j1", tmp_path / "edited", other_third_offset)
+    done = run_cli("compare", f"{edited}:baseline", f"{root / 'j1'}:baseline")
+    assert done.returncode == 2 and "(+2, 0)" in done.stderr and "cannot pair these runs" in done.stderr
+
+
+# ---------------------------------------------------------------- diverge --pass
+
+
+def test_diverge_reads_the_pass_it_is_given(tmp_path):
+    # A run folder as `run --perturb 2` writes it, with boxes made by hand: "keeper" follows the
+    # ground truth in both passes; "loser" does too in pass 0 but loses the target at frame 6 of
+    # pass 1.
+    groundtruth = moving_square_sequence(tmp_path / "seq", "Square", frames=16)
+    lost = groundtruth.copy()
+    lost[5:, 0] += 60
+    run = tmp_path / "run"
+    for tracker, passes in (("keeper", [groundtruth, groundtruth]), ("loser", [groundtruth, lost])):
+        for k, boxes in enumerate(passes):
+            otb.write_results(run / tracker / result_name("Square", k), boxes)
+    record = {"auc": 0.5, "dp": 0.5, "frames": 16, "dataset": None}
+    report = {
+        "report_version": 2,
+        "sequences_dir": str(tmp_path / "seq"),
+        "perturb": {"passes": 2, "offsets": [[0, 0], [1, 1]]},
+        "trackers": {t: {"sequences": {"Square": record}} for t in ("keeper", "loser")},
+    }
+    (run / "report.json").write_text(json.dumps(report))
+
+    default = run_cli("diverge", f"{run}:keeper", f"{run}:loser", "--json", str(tmp_path / "d0.json"))
+    assert default.returncode == 0, default.stderr
+    assert "pass 0 (first box shifted by (0, 0) px)" in default.stdout
+    assert json.loads((tmp_path / "d0.json").read_text())["events"] == []
+
+    images = tmp_path / "strips"
+    second = run_cli(
+        "diverge", f"{run}:keeper", f"{run}:loser", "--pass", "1", "--json", str(tmp_path / "d1.json"),
+        "--images", str(images),
+    )  # fmt: skip
+    assert second.returncode == 0, second.stderr
+    assert "pass 1 (first box shifted by (+1, +1) px)" in second.stdout
+    found = json.loads((tmp_path / "d1.json").read_text())
+    assert found["pass"] == 1 and found["offset"] == [1, 1]
+    assert [(e["lost_by"], e["frame"]) for e in found["events"]] == [("loser", 6)]
+    assert [p.name for p in images.iterdir()] == ["Square_pass1_frame00006_loser-lost.png"]
+
+    beyond = run_cli("diverge", f"{run}:keeper", f"{run}:loser", "--pass", "2")
+    assert beyond.returncode == 2 and "--pass 2" in beyond.stderr and "made 2 passes" in beyond.stderr

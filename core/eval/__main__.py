@@ -4,7 +4,7 @@
                         [--variant NAME=JSON ...] [--peer cv-CSRT --peer cv-KCF] --out DIR
                         [--sequence NAME ...] [--max-frames N] [--threads 1] [--jobs N] [--perturb N]
     python -m core.eval compare A B [--json FILE]
-    python -m core.eval diverge A B [--images DIR] [--sequence NAME ...]
+    python -m core.eval diverge A B [--images DIR] [--sequence NAME ...] [--pass K]
     python -m core.eval speed --sequences DIR --preset P ... [--peer cv-CSRT] [--max-frames N]
 
 The commands that run trackers (``run``, ``speed``) pin the thread pools first.

@@ -119,6 +119,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--images", default=None, metavar="DIR", help="write a PNG strip per divergence here"
     )
     diverge.add_argument("--json", default=None, metavar="FILE", help="also write the events as JSON")
+    diverge.add_argument(
+        "--pass",
+        dest="pass_index",
+        type=int,
+        default=0,
+        metavar="K",
+        help="with runs made with --perturb, compare pass K (default 0, the unshifted start)",
+    )
 
     speed = commands.add_parser(
         "speed",
@@ -175,6 +183,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         parser.error("--jobs must be at least 1")
     if args.command == "run" and not 1 <= args.perturb <= MAX_PASSES:
         parser.error(f"--perturb must be 1 to {MAX_PASSES} (the offsets core.eval.perturb defines)")
+    if args.command == "diverge" and args.pass_index < 0:
+        parser.error("--pass must be at least 0")
     if args.command == "speed" and not args.preset and not args.variant:
         parser.error("speed: give at least one --preset or --variant to time against the peer")
     return args

@@ -8,6 +8,11 @@ mean, median, wins/losses/ties and the bootstrap 90 % interval of the mean ΔAUC
 * **adopt**: the interval's lower bound is above 0 and the mean ΔAUC of both halves is above 0;
 * **neutral**: the interval contains 0;
 * **reject**: otherwise (the interval lies below 0, or it lies above 0 while a half does not gain).
+
+Runs made with ``run --perturb N`` pair only with runs of the same passes and offsets; each
+sequence then contributes its passes' mean score, once. The bootstrap still resamples sequences,
+never passes: the passes of one sequence share its frames and its target, so they are not
+independent samples, and counting them as such would narrow the interval falsely.
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .saved import SavedRun, SavedRunError, datasets_of, labels, load_saved_run
+from .perturb import format_offsets
+from .saved import SavedRun, SavedRunError, check_same_passes, datasets_of, labels, load_saved_run
 from .splits import GROUPS, dataset_group, two_way_split
 from .stats import CONFIDENCE, RESAMPLES, SEED, TIE_POINTS, PairedSummary, paired_summary
 
@@ -61,6 +67,11 @@ class Comparison:
     subsets: dict[str, dict[str, PairedSummary]] = field(default_factory=dict)  # name -> auc/dp
     verdict: str = NEUTRAL
     reason: str = ""
+    offsets: list[tuple[int, int]] = field(default_factory=lambda: [(0, 0)])  # both runs' passes
+
+    @property
+    def passes(self) -> int:
+        return len(self.offsets)
 
     @property
     def big_losses(self) -> list[SequencePair]:
@@ -88,7 +99,9 @@ def decide(overall: PairedSummary, halves: list[PairedSummary]) -> tuple[str, st
 
 
 def compare_runs(a: SavedRun, b: SavedRun, manifest: str | Path | None = None) -> Comparison:
-    """Pair the sequences both runs have and summarise B − A (SavedRunError if none are shared)."""
+    """Pair the sequences both runs have and summarise B − A (SavedRunError if none are shared,
+    or if the runs made different passes: :func:`core.eval.saved.check_same_passes`)."""
+    check_same_passes(a, b)
     seq_a, seq_b = a.sequences, b.sequences
     common = [name for name in seq_a if name in seq_b]
     comparable = [name for name in common if seq_a[name]["frames"] == seq_b[name]["frames"]]
@@ -140,6 +153,7 @@ def compare_runs(a: SavedRun, b: SavedRun, manifest: str | Path | None = None) -
         subsets=subsets,
         verdict=verdict,
         reason=reason,
+        offsets=a.offsets,
     )
 
 
@@ -152,6 +166,19 @@ def _names(names: list[str]) -> str:
 
 def _listed(pairs: list[SequencePair]) -> str:
     return ", ".join(f"{p.sequence} ({p.d_auc:+.1f})" for p in pairs) if pairs else "none"
+
+
+def _passes_note(c: Comparison) -> list[str]:
+    if c.passes == 1:
+        return []
+    return [
+        f"Perturbed starts: both runs tracked every sequence {c.passes} times, from the first box "
+        f"shifted by {format_offsets(c.offsets)} px, and each sequence's AUC and DP here are the "
+        "mean of its passes. Every statistic below treats a sequence as one sample: the bootstrap "
+        "resamples sequences, not passes, because the passes of one sequence share its frames and "
+        "target and are not independent samples.",
+        "",
+    ]
 
 
 def to_markdown(c: Comparison) -> str:
@@ -171,6 +198,7 @@ def to_markdown(c: Comparison) -> str:
         "",
         f"**Verdict: {c.verdict}** — {c.reason}.",
         "",
+        *_passes_note(c),
         f"| sequences | n | mean ΔAUC | median ΔAUC | {pct} CI of mean ΔAUC | W / L / T (AUC) "
         f"| mean ΔDP | median ΔDP | {pct} CI of mean ΔDP | W / L / T (DP) |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -225,6 +253,10 @@ def to_json(c: Comparison) -> dict:
         "b_loses_by_more_than_10_auc": [p.sequence for p in c.big_losses],
         "b_wins_by_more_than_10_auc": [p.sequence for p in c.big_wins],
         "bootstrap": {"resamples": RESAMPLES, "seed": SEED, "confidence": CONFIDENCE, "kind": "percentile"},
+        "passes": c.passes,
+        "offsets": [list(offset) for offset in c.offsets],
+        "pass_scores": "each sequence's AUC and DP are the mean over its passes; the bootstrap "
+        "resamples sequences, not passes (the passes of one sequence are not independent samples)",
         "tie_points": TIE_POINTS,
         "sequences": [
             {

@@ -7,7 +7,9 @@ truth is invalid (NaN, or a value <= 0: no target to overlap) are skipped: they 
 event nor count towards, or interrupt, the 5 frames.
 
 Boxes come from the run folders' result files, ground truth and frames from the sequences folder.
-``--images DIR`` writes a PNG strip of frames around each event (:mod:`core.eval.strips`).
+``--images DIR`` writes a PNG strip of frames around each event (:mod:`core.eval.strips`). Runs
+made with ``run --perturb N`` are compared pass by pass: pass 0 (the unshifted start) by
+default, pass k with ``--pass k`` (both runs must have it, from the same offset).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np
 
 from . import otb
 from .metrics import overlaps, valid_groundtruth
-from .saved import SavedRunError, labels, load_saved_run
+from .perturb import format_offsets
+from .saved import SavedRun, SavedRunError, describe_passes, labels, load_saved_run
 
 LOST_IOU = 0.1  # below this IoU the target counts as lost (issue 9)
 MIN_LOST_FRAMES = 5  # ... and the loser must stay below it this long
@@ -128,10 +131,32 @@ def _ious(event: Divergence, values: list[float]) -> str:
     )
 
 
-def to_markdown(a: str, b: str, results: list[SequenceDivergences], skipped: dict[str, str]) -> str:
+def check_pass(a: SavedRun, b: SavedRun, pass_index: int) -> tuple[int, int]:
+    """The offset both runs started pass ``pass_index`` from (SavedRunError if a run lacks that
+    pass or the two started it from different offsets)."""
+    for run in (a, b):
+        if pass_index >= run.passes:
+            raise SavedRunError(f"--pass {pass_index}: {describe_passes(run)}")
+    offset_a, offset_b = a.offsets[pass_index], b.offsets[pass_index]
+    if offset_a != offset_b:
+        raise SavedRunError(
+            f"--pass {pass_index}: {a.selector} started it from offset {format_offsets([offset_a])}, "
+            f"{b.selector} from {format_offsets([offset_b])}"
+        )
+    return offset_a
+
+
+def to_markdown(
+    a: str,
+    b: str,
+    results: list[SequenceDivergences],
+    skipped: dict[str, str],
+    which_pass: str = "",
+) -> str:
+    """The events as a table; ``which_pass`` names the pass compared (empty for plain runs)."""
     events = [e for r in results for e in r.events]
     lines = [
-        f"# Divergences: {a} (A) and {b} (B)",
+        f"# Divergences: {a} (A) and {b} (B)" + (f", {which_pass}" if which_pass else ""),
         "",
         f"First frame where one tracker has lost the target (IoU < {LOST_IOU} there and on the next "
         f"{MIN_LOST_FRAMES - 1} valid frames) while the other keeps it (IoU >= {LOST_IOU}). Frame = "
@@ -177,6 +202,12 @@ def main(args: argparse.Namespace) -> int:
     if label_a == label_b:
         print(f"error: A and B are the same run ({args.a})", file=sys.stderr)
         return 2
+    pass_index = args.pass_index
+    try:
+        offset = check_pass(run_a, run_b, pass_index)
+    except SavedRunError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     sequences_dir = args.sequences or run_a.report.get("sequences_dir")
     if not sequences_dir or not Path(sequences_dir).is_dir():
         print(f"error: sequences folder {sequences_dir!r} not found; give --sequences", file=sys.stderr)
@@ -195,7 +226,7 @@ def main(args: argparse.Namespace) -> int:
 
     results, skipped = [], {}
     for name in sorted(names, key=str.lower):
-        boxes = {label_a: run_a.boxes(name), label_b: run_b.boxes(name)}
+        boxes = {label_a: run_a.boxes(name, pass_index), label_b: run_b.boxes(name, pass_index)}
         rows = len(boxes[label_a])
         if len(boxes[label_b]) != rows:
             skipped[name] = f"{rows} boxes in A's result file, {len(boxes[label_b])} in B's"
@@ -210,10 +241,14 @@ def main(args: argparse.Namespace) -> int:
             continue
         results.append(find_divergences(sequence, boxes))
 
-    print(to_markdown(label_a, label_b, results, skipped))
+    which_pass = ""
+    if pass_index or run_a.passes > 1 or run_b.passes > 1:
+        which_pass = f"pass {pass_index} (first box shifted by {format_offsets([offset])} px)"
+    print(to_markdown(label_a, label_b, results, skipped, which_pass))
     if args.images:
+        labels_ab = (label_a, label_b)
         written = [
-            write_strip(Path(args.images), r.sequence_data, event, r.boxes, r.ious, (label_a, label_b))
+            write_strip(Path(args.images), r.sequence_data, event, r.boxes, r.ious, labels_ab, pass_index)
             for r in results
             for event in r.events
         ]
@@ -232,6 +267,8 @@ def main(args: argparse.Namespace) -> int:
         payload = {
             "a": args.a,
             "b": args.b,
+            "pass": pass_index,
+            "offset": list(offset),
             "lost_iou": LOST_IOU,
             "min_lost_frames": MIN_LOST_FRAMES,
             "sequences": [r.sequence for r in results],

@@ -3,6 +3,10 @@
 A run folder holds ``report.json`` (per-tracker, per-sequence scores) and one result file per
 tracker and sequence, ``<folder>/<tracker>/<sequence>.txt`` (1-based x, y, w, h). A selector is
 ``DIR`` when the folder holds one tracker, or ``DIR:TRACKER`` to pick one of several.
+
+A run made with ``--perturb N`` records its passes and offsets in report.json's ``perturb``; its
+per-sequence scores are the passes' mean, and pass k >= 1 has its own result file,
+``<sequence>.pass<k>.txt``. A report without ``perturb`` is one unshifted pass.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from . import otb
+from .perturb import format_offsets, result_name
 
 
 class SavedRunError(ValueError):
@@ -32,12 +37,23 @@ class SavedRun:
         """Per-sequence records of report.json: auc, dp (fractions), frames, dataset, ..."""
         return self.report["trackers"][self.tracker]["sequences"]
 
-    def result_file(self, sequence: str) -> Path:
-        return self.folder / self.tracker / f"{sequence}.txt"
+    @property
+    def passes(self) -> int:
+        """Passes per sequence (``run --perturb N``; 1 for a plain run)."""
+        return int(self.report.get("perturb", {}).get("passes", 1))
 
-    def boxes(self, sequence: str) -> np.ndarray:
-        """The tracker's (N, 4) 1-based boxes on ``sequence``."""
-        return otb.read_boxes(self.result_file(sequence))
+    @property
+    def offsets(self) -> list[tuple[int, int]]:
+        """Each pass's shift of the first box, (x, y) pixels."""
+        recorded = self.report.get("perturb", {}).get("offsets", [[0, 0]])
+        return [(int(dx), int(dy)) for dx, dy in recorded]
+
+    def result_file(self, sequence: str, pass_index: int = 0) -> Path:
+        return self.folder / self.tracker / result_name(sequence, pass_index)
+
+    def boxes(self, sequence: str, pass_index: int = 0) -> np.ndarray:
+        """The tracker's (N, 4) 1-based boxes on ``sequence`` in pass ``pass_index``."""
+        return otb.read_boxes(self.result_file(sequence, pass_index))
 
     def manifest_path(self) -> Path | None:
         recorded = self.report.get("manifest")
@@ -70,6 +86,25 @@ def load_saved_run(selector: str) -> SavedRun:
             f"{selector}: no tracker {tracker!r} in {report_path} (it has {', '.join(trackers)})"
         )
     return SavedRun(selector=selector, folder=folder, tracker=tracker, report=report)
+
+
+def check_same_passes(a: SavedRun, b: SavedRun) -> None:
+    """SavedRunError unless both runs made the same passes from the same offsets: scores averaged
+    over other starts are not paired measurements of the same thing."""
+    if a.offsets == b.offsets:
+        return
+
+    raise SavedRunError(
+        f"cannot pair these runs: {describe_passes(a)}, but {describe_passes(b)}; their per-sequence "
+        "scores average different starts. Rerun one of them with the other's --perturb."
+    )
+
+
+def describe_passes(run: SavedRun) -> str:
+    """``DIR:T made one pass per sequence`` or ``... made 3 passes per sequence, from ...``."""
+    if run.passes == 1:
+        return f"{run.selector} made one pass per sequence, from offset {format_offsets(run.offsets)}"
+    return f"{run.selector} made {run.passes} passes per sequence, from offsets {format_offsets(run.offsets)}"
 
 
 def labels(a: SavedRun, b: SavedRun) -> tuple[str, str]:

@@ -154,9 +154,11 @@ def render_strip(
     return np.vstack([title, body])
 
 
-def strip_name(event: Divergence) -> str:
+def strip_name(event: Divergence, pass_index: int = 0) -> str:
+    """``<sequence>_frame<N>_<loser>-lost.png``, with ``_pass<k>`` after the sequence for pass k >= 1."""
     safe = re.sub(r"[^A-Za-z0-9._+-]+", "_", event.lost_by)
-    return f"{event.sequence}_frame{event.frame:05d}_{safe}-lost.png"
+    where = event.sequence if pass_index == 0 else f"{event.sequence}_pass{pass_index}"
+    return f"{where}_frame{event.frame:05d}_{safe}-lost.png"
 
 
 def write_strip(
@@ -166,11 +168,12 @@ def write_strip(
     boxes: dict[str, np.ndarray],
     ious: dict[str, np.ndarray],
     labels: tuple[str, str],
+    pass_index: int = 0,
 ) -> Path:
     import cv2
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / strip_name(event)
+    path = out_dir / strip_name(event, pass_index)
     if not cv2.imwrite(str(path), render_strip(sequence, event, boxes, ious, labels)):
         raise OSError(f"cannot write {path}")
     return path
