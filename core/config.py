@@ -110,7 +110,12 @@ class TrackerConfig(BaseModel):
     fourier_shift_training: bool
     update_interval: int = Field(default=1, ge=1, le=10)
 
-    # detection (§1.9)
+    # detection (§1.9); scale_estimator "search": the translation filter searches num_scales
+    # windows (BACF); "dsst": one window, and a 1-D scale filter over dsst_scales picks the scale
+    scale_estimator: Literal["search", "dsst"] = "search"
+    dsst_scales: int = Field(default=17, ge=3, le=65)
+    dsst_step: float = Field(default=1.02, gt=1.0, le=1.2)
+    dsst_learning_rate: float = Field(default=0.025, ge=0, le=1)
     num_scales: int = Field(ge=1, le=33)
     scale_step: float = Field(ge=1.0, le=1.5)
     newton_iterations: int = Field(ge=0, le=100)
@@ -198,6 +203,8 @@ class TrackerConfig(BaseModel):
             raise ValueError("psr_full must be greater than psr_floor")
         if self.recover_confidence < self.min_confidence:
             raise ValueError("recover_confidence must be >= min_confidence (hysteresis)")
+        if self.dsst_scales % 2 == 0:
+            raise ValueError("dsst_scales must be odd (symmetric around no change)")
         if self.num_scales % 2 == 0:
             raise ValueError("num_scales must be odd (scales are symmetric around 1)")
         if len(set(self.features)) != len(self.features):

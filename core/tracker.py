@@ -43,6 +43,7 @@ from core.features.color import is_grey_frame
 from core.filters.bacf import Grid, irfft2
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
+from core.filters.scale_dsst import ScaleFilter
 from core.result import Box, TrackResult, TrackState
 from core.scalars import TrackerScalars, initial_scalars
 
@@ -162,6 +163,10 @@ class Tracker:
         sample = hc.features(image, (s.pos_y, s.pos_x), [s.scale])[0]
         deep_sample = self._deep_features(s, deep, image, first=True) if deep is not None else None
         self._learn(s, image, sample, deep_sample, first=True)
+        if self.scale_filter is not None:
+            self.scale_filter.learn(
+                self._arrays, self.scale_filter.sample(image, (s.pos_y, s.pos_x), s.scale), True
+            )
         return TrackResult(
             box=(x, y, w, h),
             confidence=1.0,
@@ -183,6 +188,11 @@ class Tracker:
         )
         half = cfg.num_scales // 2
         self.scale_factors = cfg.scale_step ** np.arange(-half, half + 1, dtype=np.float64)
+        self.scale_filter = None
+        if cfg.scale_estimator == "dsst":
+            # the translation filter searches one window; the scale filter picks the scale
+            self.scale_factors = _NO_SCALE_CHANGE
+            self.scale_filter = ScaleFilter(base_hw, cfg.dsst_scales, cfg.dsst_step, cfg.dsst_learning_rate)
         if self._extractor is not None:
             self.deep = DeepBlock(cfg, self._extractor, s.window_px, base_hw, grid)
         return self.hc, self.deep
@@ -190,6 +200,8 @@ class Tracker:
     def _array_shapes(self) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
         assert self.hc is not None
         shapes = self.hc.array_shapes()
+        if self.scale_filter is not None:
+            shapes.update(self.scale_filter.array_shapes())
         if self.deep is not None:
             shapes.update(self.deep.array_shapes())
         return shapes
@@ -351,7 +363,13 @@ class Tracker:
         move_y, move_x = round(det.dy * step_px), round(det.dx * step_px)
         s.pos_y = float(min(max(det.center[0] + move_y, 0.0), s.frame_h - 1.0))
         s.pos_x = float(min(max(det.center[1] + move_x, 0.0), s.frame_w - 1.0))
-        s.scale = float(min(max(s.scale * det.scale_factor, s.scale_min), s.scale_max))
+        factor = det.scale_factor
+        scale_sample = scale_steps = None
+        if self.scale_filter is not None and not redetected:
+            scale_sample = self.scale_filter.sample(image, (s.pos_y, s.pos_x), s.scale)
+            scale_steps = self.scale_filter.detect(self._arrays, scale_sample)
+            factor = self.scale_filter.step**scale_steps
+        s.scale = float(min(max(s.scale * factor, s.scale_min), s.scale_max))
         s.age += 1
 
         state = self._next_state(s, confidence, quality)
@@ -393,6 +411,11 @@ class Tracker:
                 if deep is not None:
                     deep_sample = self._deep_features(s, deep, image)
             self._learn(s, image, sample, deep_sample, first=False, rate_scale=rate_scale)
+            if self.scale_filter is not None and scale_sample is not None and scale_steps is not None:
+                # the detection sample moved onto the scale just chosen (DSST samples again)
+                self.scale_filter.learn(
+                    self._arrays, self.scale_filter.shifted(scale_sample, scale_steps), False
+                )
         if self.record_diagnostics:
             self.diagnostics = self._diagnose(det, quality, confidence, state, updated, redetected)
         return TrackResult(

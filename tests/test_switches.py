@@ -41,6 +41,7 @@ HAND_CRAFTED = {
     "output_sigma_factor": 0.1,
     "learn_quality_ramp": 2.0,
     "learn_min_quality": 0.95,
+    "scale_estimator": "dsst",
 }
 DEEP = {
     "deep_weight": 0.2,
