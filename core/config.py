@@ -2,8 +2,10 @@
 
 A preset mirrors the paper's ablation: ``baseline`` (BACF, ALGORITHM.md §1), ``sr`` (+ adaptive
 spatial weight, §2/§3.6), ``bs`` (+ background suppression: saliency mask, target filter, coupled
-global filter, response fusion, §3.1-3.4/§3.7), ``full`` (+ channel-wise binary attention, §3.5); ``deep`` (baseline + a deep-feature block, §4) and
-``full-deep`` (full + the deep block: ASTABSCF with deep features, the most accurate mode).
+global filter, response fusion, §3.1-3.4/§3.7), ``full`` (+ channel-wise binary attention, §3.5,
+and the robustness rules of §6: quality-gated learning and re-detection; the service default);
+``deep`` (baseline + a deep-feature block, §4) and ``full-deep`` (full + the deep block, without
+re-detection).
 The preset only supplies defaults; any field given explicitly wins. ``model_dump()`` contains every
 field, so ``TrackerConfig(**cfg.model_dump()) == cfg``.
 """
@@ -65,14 +67,37 @@ _DEEP = {
     "deep_cells": 25,
 }
 
+# Robustness for the service's tracker (ALGORITHM.md §6; measured on the 26 dev sequences in
+# docs/BENCHMARKS.md, "Decisions on 26 sequences"): learn and report `tracking` only on frames
+# whose PSR reaches half the target's running reference, and re-detect around the last confident
+# position while the target is not tracked. On plain BACF the same rules lose (BENCHMARKS), so
+# the ablation presets keep the paper's form and only `full` carries them.
+_ROBUST = {
+    "quality_rate": 0.3,
+    "quality_ref_min": 0.75,
+    "learn_min_quality": 0.5,
+    "track_min_quality": 0.5,
+    "learn_only_tracking": True,
+    "redetect": True,
+    "redetect_min_quality": 0.8,
+}
+
 PRESETS: dict[str, dict] = {
     "baseline": _BACF,
     "sr": {**_ASTABSCF, "adaptive_weight": True},
     "bs": {**_ASTABSCF, "adaptive_weight": True, "background_suppression": True},
-    "full": {**_ASTABSCF, "adaptive_weight": True, "background_suppression": True, "attention": True},
+    "full": {
+        **_ASTABSCF,
+        "adaptive_weight": True,
+        "background_suppression": True,
+        "attention": True,
+        **_ROBUST,
+    },
 }
 PRESETS["deep"] = {**PRESETS["baseline"], **_DEEP}
-PRESETS["full-deep"] = {**PRESETS["full"], **_DEEP}
+# Re-detection stays off with the deep block: its refined candidates are scored with every block,
+# and on the dev set the deep response made it jump onto look-alike distractors (BENCHMARKS).
+PRESETS["full-deep"] = {**PRESETS["full"], **_DEEP, "redetect": False}
 
 
 class TrackerConfig(BaseModel):

@@ -16,6 +16,18 @@ def test_presets_are_cumulative_ablation():
     assert TrackerConfig().preset == "full"
 
 
+def test_only_full_carries_the_robustness_rules():
+    # measured on the 26 dev sequences: the rules help ASTABSCF and hurt plain BACF (BENCHMARKS)
+    for preset in ("baseline", "sr", "bs", "deep"):
+        cfg = TrackerConfig(preset=preset)
+        assert cfg.learn_min_quality == 0 and not cfg.redetect and not cfg.learn_only_tracking
+    full, full_deep = TrackerConfig(preset="full"), TrackerConfig(preset="full-deep")
+    assert full.learn_min_quality > 0 and full.track_min_quality > 0 and full.learn_only_tracking
+    assert full.redetect and full.scale_estimator == "search"
+    # the deep block keeps the gate, not the re-detection (it jumped onto distractors)
+    assert full_deep.learn_min_quality == full.learn_min_quality and not full_deep.redetect
+
+
 def test_explicit_fields_override_preset():
     cfg = TrackerConfig(preset="baseline", learning_rate=0.02, num_scales=3, features=["hog", "cn"])
     assert cfg.learning_rate == 0.02 and cfg.num_scales == 3 and cfg.features == ["hog", "cn"]

@@ -30,5 +30,8 @@ def test_preset_reproduces_its_golden_output(preset, clip):
     except ModelFileError as exc:
         pytest.skip(f"{preset} needs the deep models: {exc}")
     np.testing.assert_allclose(np.array(got["box"]), np.array(expected["box"]), rtol=0, atol=1e-6)
-    np.testing.assert_allclose(np.array(got["psr"]), np.array(expected["psr"]), rtol=0, atol=1e-5)
+    # PSR is a float32 ratio of order 10-100, so its last bit is worth a few 1e-6: a relative
+    # bound (a few ulps) on top of the absolute one. Seen: the deep presets' PSR moved by 2e-7
+    # relative between two builds of the same ONNX models while every box stayed identical.
+    np.testing.assert_allclose(np.array(got["psr"]), np.array(expected["psr"]), rtol=1e-6, atol=1e-5)
     assert got["state"] == expected["state"]

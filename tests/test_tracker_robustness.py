@@ -12,6 +12,17 @@ from core import Tracker, TrackerConfig
 
 from helpers.synthetic import Scene, iou
 
+# The full preset with every robustness rule off (the paper's ASTABSCF): the tests switch the rules
+# on one by one from here, so they do not depend on which rules the preset itself carries.
+PAPER = {
+    "preset": "full",
+    "quality_rate": 0.1,
+    "quality_ref_min": 0.0,
+    "learn_min_quality": 0.0,
+    "track_min_quality": 0.0,
+    "learn_only_tracking": False,
+    "redetect": False,
+}
 GATED = {
     "learn_min_quality": 0.6,
     "track_min_quality": 0.6,
@@ -46,7 +57,7 @@ def _run(config: dict, frames, first_box, diagnostics=False):
 
 def test_gated_learning_skips_the_occluded_frames_and_keeps_the_target():
     frames, boxes = _occlusion_clip()
-    gated, diagnostics = _run({"preset": "full", **GATED}, frames, boxes[0], diagnostics=True)
+    gated, diagnostics = _run({**PAPER, **GATED}, frames, boxes[0], diagnostics=True)
     occluded = range(13, 18)
     assert not any(gated[i].model_updated for i in occluded), "the gate let the occluder into the model"
     assert any(gated[i].state != "tracking" for i in occluded)
@@ -54,13 +65,13 @@ def test_gated_learning_skips_the_occluded_frames_and_keeps_the_target():
     assert iou(gated[-1].box, boxes[-1]) > 0.5
     assert gated[-1].state == "tracking" and gated[-1].model_updated
 
-    ungated, _ = _run({"preset": "full"}, frames, boxes[0])
+    ungated, _ = _run(PAPER, frames, boxes[0])
     assert any(ungated[i].model_updated for i in occluded), "without the gate the model learns the occluder"
 
 
 def test_no_learning_outside_state_tracking():
     frames, boxes = _occlusion_clip()
-    config = {"preset": "full", "track_min_quality": 0.6}  # occluded frames are not 'tracking'
+    config = {**PAPER, "track_min_quality": 0.6}  # occluded frames are not 'tracking'
     free, _ = _run(config, frames, boxes[0])
     assert any(r.model_updated and r.state != "tracking" for r in free[1:]), (
         "the clip must have frames that learn while not tracking, or this test proves nothing"
@@ -89,7 +100,7 @@ def _jump_clip():
 
 def test_redetection_finds_a_target_that_reappears_far_away():
     frames, boxes = _jump_clip()
-    config = {"preset": "full", **GATED, "redetect_min_quality": 0.8}
+    config = {**PAPER, **GATED, "redetect_min_quality": 0.8}
     searched, diagnostics = _run({**config, "redetect": True}, frames, boxes[0], diagnostics=True)
     assert any(d and d["redetected"] for d in diagnostics), "re-detection never moved the target"
     assert iou(searched[-1].box, boxes[-1]) > 0.5 and searched[-1].state == "tracking"
@@ -105,7 +116,7 @@ def test_a_vanished_target_is_reported_lost_and_no_candidate_is_accepted():
         frames.append(frame)
         boxes.append(box)
     results, diagnostics = _run(
-        {"preset": "full", **GATED, "redetect": True, "redetect_min_quality": 0.8, "max_uncertain_frames": 5},
+        {**PAPER, **GATED, "redetect": True, "redetect_min_quality": 0.8, "max_uncertain_frames": 5},
         frames,
         boxes[0],
         True,
