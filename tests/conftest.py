@@ -3,6 +3,8 @@
 - `redis_url` / `redis_prefix`: the Redis on 127.0.0.1:6379 (TRACKER_TEST_REDIS_URL overrides);
   every test gets its own key prefix, and its keys are deleted afterwards
   (`module_redis_prefix`: one per module, for replicas a whole module shares).
+- `redis_cluster`: a private 3-master Redis Cluster on free ports, started once per test run
+  (`RedisClusterServers`; `.url` is the `redis+cluster://` URL the service takes).
 - `service_factory`: starts `python -m api` as a real uvicorn process on a free port with the given
   TRACKER_* settings, waits for /readyz and returns its base URL; the processes stop at module end.
 - `service_url`: one such process with the embedded memory store, shared by a module.
@@ -21,7 +23,7 @@ import pytest
 from hypothesis import settings as hypothesis_settings
 
 from helpers.data import JpegSequence, load_jpeg_sequence
-from helpers.processes import Replica, ServiceProcess
+from helpers.processes import RedisClusterServers, Replica, ServiceProcess
 
 # CI replays the same examples every run (a red CI then means a regression, not a new random
 # draw); local runs keep exploring new inputs and store what they find in .hypothesis/.
@@ -71,6 +73,15 @@ def module_redis_prefix(redis_url, request):
     """A key prefix shared by one module's replicas (named after the module); its keys are
     removed when the module is done."""
     yield from _private_prefix(redis_url, "test-" + request.module.__name__.removeprefix("test_"))
+
+
+@pytest.fixture(scope="session")
+def redis_cluster():
+    """A private 3-master Redis Cluster for the whole run (skips when redis-server is missing);
+    tests share it, so each keeps to its own key prefix."""
+    cluster = RedisClusterServers(masters=3)
+    yield cluster
+    cluster.stop()
 
 
 # ---------------------------------------------------------------- service processes

@@ -4,6 +4,7 @@
 - Horizontal scaling: two processes on two ports share one Redis; one session's frames alternate
   between them and the boxes equal a single process's; the same `seq` sent to both at once is
   applied exactly once; the version rises by one per applied frame.
+- The same two-replica run on a real 3-master Redis Cluster (`redis+cluster://`).
 """
 
 from __future__ import annotations
@@ -56,6 +57,26 @@ def test_frames_alternating_between_replicas_equal_the_library(replicas, jpeg_se
     assert boxes == expected
     info = httpx.get(f"{replicas[1]}/v1/sessions/{sid}").json()
     assert (info["version"], info["last_seq"]) == (len(seq.frames), len(seq.frames) - 1)
+
+
+def test_replicas_on_a_redis_cluster_equal_the_library(service_factory, redis_cluster, jpeg_sequence):
+    """TRACKER_REDIS_URL=redis+cluster://...: sessions on a real cluster, frames alternating
+    between two replicas, boxes equal to the library's."""
+    env = {"TRACKER_REDIS_URL": redis_cluster.url, "TRACKER_REDIS_PREFIX": "test-api-cluster"}
+    replicas = service_factory(env).url, service_factory(env).url
+    seq = jpeg_sequence
+    frames = seq.frames[:6]
+    r = create(replicas[0], frames[0], seq.first_box)
+    assert r.status_code == 201, r.text
+    sid, boxes = r.json()["session_id"], [r.json()["result"]["box"]]
+    for i in range(1, len(frames)):
+        resp = frame(replicas[i % 2], sid, i, frames[i])
+        assert resp.status_code == 200, resp.text
+        boxes.append(resp.json()["box"])
+    assert boxes == library_boxes(frames, seq.first_box)
+    raw = redis.RedisCluster.from_url(redis_cluster.node_url)
+    assert raw.hget(f"test-api-cluster:{{{sid}}}:s", "ver") == str(len(frames)).encode()
+    raw.close()
 
 
 def test_same_seq_to_both_replicas_is_applied_once(replicas, jpeg_sequence):

@@ -1,10 +1,12 @@
-"""One contract, two stores: the memory store and the Redis store (real redis-server) must agree on
-lease, compare-and-set commit, sliding TTL, tombstones and the session cap."""
+"""One contract, three backends: the memory store, the Redis store on a single redis-server and the
+Redis store on a real 3-master Redis Cluster must agree on lease, compare-and-set commit, sliding
+TTL, tombstones and the session cap."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import secrets
 
 import pytest
 
@@ -17,12 +19,24 @@ GRACE_MS = 60_000  # how long an ended session answers 410
 TIMEOUT_S = 2.0
 
 
-@pytest.fixture(params=["memory", "redis"])
+def _redis_target(request, kind: str) -> tuple[str, str]:
+    """(URL, key prefix) of the single Redis or of the Redis Cluster; the prefix is private to
+    the test (the single Redis' keys are removed afterwards, the cluster is private to the run)."""
+    if kind == "redis":
+        return request.getfixturevalue("redis_url"), request.getfixturevalue("redis_prefix")
+    return request.getfixturevalue("redis_cluster").url, f"test-{secrets.token_hex(4)}"
+
+
+@pytest.fixture(params=["redis", "redis-cluster"])
+def redis_target(request) -> tuple[str, str]:
+    return _redis_target(request, request.param)
+
+
+@pytest.fixture(params=["memory", "redis", "redis-cluster"])
 async def open_test_store(request):
-    """Call with a tombstone grace to get the memory or the Redis store, as the service opens
-    them (`open_store`); all are closed afterwards."""
-    url = request.getfixturevalue("redis_url") if request.param == "redis" else ""
-    prefix = request.getfixturevalue("redis_prefix") if request.param == "redis" else "unused"
+    """Call with a tombstone grace to get the memory store, or the Redis store on one Redis or
+    on the cluster, as the service opens them (`open_store`); all are closed afterwards."""
+    url, prefix = ("", "unused") if request.param == "memory" else _redis_target(request, request.param)
     opened = []
 
     def open_one(tombstone_grace_ms: int = GRACE_MS):
@@ -194,10 +208,10 @@ async def test_redis_down_is_state_store_unavailable():
         await store.close()
 
 
-async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, redis_prefix):
+async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_target):
     """Each replica caches the state it last saw by version; after the other replica commits,
     a read must return the new state, not the cached one."""
-    a, b = _redis_store(redis_url, redis_prefix), _redis_store(redis_url, redis_prefix)
+    a, b = _redis_store(*redis_target), _redis_store(*redis_target)
     try:
         await _create(a)
         for i, (writer, reader) in enumerate([(a, b), (b, a), (a, a), (b, b), (a, b)], start=1):
@@ -215,11 +229,16 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
 
 @contextlib.asynccontextmanager
 async def _store_and_raw_client(redis_url, prefix):
-    """A RedisStore under `prefix` and a plain client on the same Redis, to look behind it."""
+    """A RedisStore under `prefix` and a plain client on the same Redis (or cluster), to look
+    behind it."""
     import redis.asyncio as aioredis
 
     store = _redis_store(redis_url, prefix)
-    raw = aioredis.Redis.from_url(redis_url)
+    raw = (
+        aioredis.RedisCluster.from_url(redis_url.replace("+cluster", ""))
+        if store.cluster
+        else aioredis.Redis.from_url(redis_url)
+    )
     try:
         yield store, raw
     finally:
@@ -227,8 +246,9 @@ async def _store_and_raw_client(redis_url, prefix):
         await store.close()
 
 
-async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
+async def test_redis_keeps_one_blob_per_session(redis_target):
     """Committed, refused and deleted writes leave no orphan state blobs behind."""
+    redis_url, redis_prefix = redis_target
     async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
         await _create(store)
         for i in range(1, 4):
@@ -244,9 +264,9 @@ async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
         assert [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")] == []
 
 
-async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url, redis_prefix):
+async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_target):
     """After a Redis restart the script cache is empty; commits must still go through."""
-    async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
+    async with _store_and_raw_client(*redis_target) as (store, raw):
         await raw.script_flush()
         await _create(store)
         await raw.script_flush()
@@ -272,3 +292,31 @@ async def test_acquire_read_takes_lease_and_record_together(store):
     with pytest.raises(ServiceError) as err:
         await store.acquire_read("s1", 2000)
     assert err.value.code == "session_expired"
+
+
+async def test_cluster_spreads_sessions_over_its_masters_and_counts_them_all(redis_cluster):
+    """On the cluster each session's keys share one slot (its `{sid}` tag), different sessions
+    land on different masters, and the session count still covers all of them."""
+    import redis.asyncio as aioredis
+
+    prefix = f"test-{secrets.token_hex(4)}"
+    store = _redis_store(redis_cluster.url, prefix)
+    raw = aioredis.RedisCluster.from_url(redis_cluster.node_url)
+    try:
+        sids = [f"s{i}" for i in range(24)]
+        for sid in sids:
+            await _create(store, sid)
+        assert await store.count() == len(sids)
+        masters = set()
+        for sid in sids:
+            keys = [k async for k in raw.scan_iter(match=f"{prefix}:{{{sid}}}:*")]
+            assert len(keys) == 3  # hash, tombstone marker, state blob
+            slots = {raw.keyslot(k) for k in keys}
+            assert len(slots) == 1, f"{sid}: keys in slots {slots}"
+            masters.add(raw.get_node_from_key(keys[0]).name)
+        assert len(masters) == 3, f"24 sessions should reach all 3 masters, got {masters}"
+        await store.delete(sids[0])
+        assert await store.count() == len(sids) - 1
+    finally:
+        await raw.aclose()
+        await store.close()

@@ -8,6 +8,14 @@ Keys (hash-tagged on the session id so each per-session script stays in one clus
     {p}:{sid}:known    string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
     {p}:sessions       zset   sid -> expiry (ms); counts live sessions for max_sessions
 
+On a Redis Cluster (URL scheme `redis+cluster://`, or `rediss+cluster://`) every per-session key
+lands in the slot of its `{sid}` tag, so each Lua script below runs on one node. The index is the
+one cross-session key: it lives in its own slot, so no script touches it together with a
+session's keys. Create reserves a place in it first (`_RESERVE`, the max_sessions check), a commit
+slides its score in the same pipelined round trip (ZADD XX GT: never re-adds a deleted session),
+and a delete removes it after the session's keys. A create that fails after its reservation
+leaves an entry that expires with the TTL. Single Redis runs the same code.
+
 A commit writes the new blob under a fresh key with a plain SET, then runs a small Lua
 compare-and-set (lease token and `ver`, the fencing token) that points the hash at it, deletes
 the previous blob and slides the TTL of every key; both go in one pipelined round trip. Passing a
@@ -27,6 +35,7 @@ import json
 import secrets
 import time
 from collections import OrderedDict
+from typing import Any
 
 import redis.asyncio as aioredis
 from redis.asyncio.retry import Retry
@@ -38,39 +47,40 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error
 
-# KEYS: s, known, index, blob   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, seq, meta,
-# last, blob_id
-_CREATE = """
-redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[2])
-if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[5]) then
-  redis.call('DEL', KEYS[4])
-  return 0
-end
-redis.call('HSET', KEYS[1], 'ver', 1, 'seq', ARGV[6], 'meta', ARGV[7], 'last', ARGV[8],
-           'processed', 1, 'dropped', 0, 'blob', ARGV[9])
-redis.call('PEXPIRE', KEYS[1], ARGV[3])
-redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[3]) + tonumber(ARGV[4]))
-redis.call('ZADD', KEYS[3], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
+# KEYS: index   ARGV: sid, now_ms, ttl_ms, max_sessions. Drops expired entries, then takes a
+# place for sid unless max_sessions are live: 1 taken, 0 full.
+_RESERVE = """
+redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[2])
+if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[4]) then return 0 end
+redis.call('ZADD', KEYS[1], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
 return 1
 """
 
-# KEYS: s, lock, known, index, new blob   ARGV: token, ver, seq, last, meta ('' = keep),
-# dropped, ttl_ms, grace_ms, sid, now_ms, new blob id, blob key prefix
+# KEYS: s, known   ARGV: ttl_ms, grace_ms, seq, meta, last, blob_id
+_CREATE = """
+redis.call('HSET', KEYS[1], 'ver', 1, 'seq', ARGV[3], 'meta', ARGV[4], 'last', ARGV[5],
+           'processed', 1, 'dropped', 0, 'blob', ARGV[6])
+redis.call('PEXPIRE', KEYS[1], ARGV[1])
+redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[1]) + tonumber(ARGV[2]))
+return 1
+"""
+
+# KEYS: s, lock, known, new blob   ARGV: token, ver, seq, last, meta ('' = keep), dropped,
+# ttl_ms, grace_ms, new blob id, blob key prefix
 _COMMIT = """
 if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
 local f = redis.call('HMGET', KEYS[1], 'ver', 'blob')
 if not f[1] then return -2 end
 if tonumber(f[1]) ~= tonumber(ARGV[2]) then return -3 end
 local new_ver = tonumber(f[1]) + 1
-redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'last', ARGV[4], 'blob', ARGV[11])
+redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'last', ARGV[4], 'blob', ARGV[9])
 if ARGV[5] ~= '' then redis.call('HSET', KEYS[1], 'meta', ARGV[5]) end
 redis.call('HINCRBY', KEYS[1], 'processed', 1)
 redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[6])
-if f[2] and f[2] ~= ARGV[11] then redis.call('DEL', ARGV[12] .. f[2]) end
+if f[2] and f[2] ~= ARGV[9] then redis.call('DEL', ARGV[10] .. f[2]) end
 redis.call('PEXPIRE', KEYS[1], ARGV[7])
-redis.call('PEXPIRE', KEYS[5], ARGV[7])
+redis.call('PEXPIRE', KEYS[4], ARGV[7])
 redis.call('SET', KEYS[3], 'created', 'PX', tonumber(ARGV[7]) + tonumber(ARGV[8]))
-redis.call('ZADD', KEYS[4], tonumber(ARGV[10]) + tonumber(ARGV[7]), ARGV[9])
 redis.call('DEL', KEYS[2])
 return new_ver
 """
@@ -105,15 +115,16 @@ if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) 
 return 0
 """
 
-# KEYS: s, lock, known, index   ARGV: sid, grace_ms, blob key prefix
+# KEYS: s, lock, known   ARGV: grace_ms, blob key prefix
 _DELETE = """
 local blob = redis.call('HGET', KEYS[1], 'blob')
 if not blob then return 0 end
-redis.call('DEL', KEYS[1], KEYS[2], ARGV[3] .. blob)
-redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[2])
-redis.call('ZREM', KEYS[4], ARGV[1])
+redis.call('DEL', KEYS[1], KEYS[2], ARGV[2] .. blob)
+redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[1])
 return 1
 """
+
+CLUSTER_SCHEMES = {"redis+cluster": "redis", "rediss+cluster": "rediss"}
 
 
 def _now_ms() -> int:
@@ -144,14 +155,23 @@ class RedisStore:
         self._cache_entries = state_cache_entries
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
-        self.redis = aioredis.Redis.from_url(
-            url,
+        options: dict[str, Any] = dict(
             retry=Retry(ExponentialBackoff(cap=0.2, base=0.02), retries=2),
             retry_on_error=[RedisConnectionError, RedisTimeoutError, ConnectionResetError],
             socket_timeout=socket_timeout_s,
             socket_connect_timeout=connect_timeout_s,
             health_check_interval=health_check_interval_s,
         )
+        scheme, sep, rest = url.partition("://")
+        self.cluster = scheme in CLUSTER_SCHEMES
+        self.redis: aioredis.Redis | aioredis.RedisCluster
+        if self.cluster:
+            # Any node of the cluster will do: the client learns the slot map from it and follows
+            # MOVED / ASK redirections when slots move.
+            self.redis = aioredis.RedisCluster.from_url(CLUSTER_SCHEMES[scheme] + sep + rest, **options)
+        else:
+            self.redis = aioredis.Redis.from_url(url, **options)
+        self._reserve = self.redis.register_script(_RESERVE)
         self._create = self.redis.register_script(_CREATE)
         self._commit = self.redis.register_script(_COMMIT)
         self._read = self.redis.register_script(_READ)
@@ -189,16 +209,19 @@ class RedisStore:
             raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
 
     async def _set_then_script(
-        self, blob_key: str, state: bytes, ttl_ms: int, script, keys: list, args: list
+        self, blob_key: str, state: bytes, ttl_ms: int, script, keys: list, args: list, then=None
     ):
-        """SET the blob and run `script` in one round trip. EVALSHA directly: redis-py's
-        pipelined scripts check SCRIPT EXISTS first, which costs a second round trip."""
+        """SET the blob and run `script` in one round trip (`then(pipe)` may queue more commands
+        after it). EVALSHA directly: redis-py's pipelined scripts check SCRIPT EXISTS first,
+        which costs a second round trip."""
         for attempt in (1, 2):
             async with self.redis.pipeline(transaction=False) as pipe:
                 pipe.set(blob_key, state, px=ttl_ms)
                 pipe.evalsha(script.sha, len(keys), *keys, *args)
+                if then is not None:
+                    then(pipe)
                 try:
-                    _, result = await self._call(pipe.execute())
+                    result = (await self._call(pipe.execute()))[1]
                     return result
                 except NoScriptError:  # Redis restarted and lost its script cache
                     if attempt == 2:
@@ -231,30 +254,21 @@ class RedisStore:
         blob_id = secrets.token_hex(8)
         blob_key = self._blob_prefix(sid) + blob_id
         now = _now_ms()
-        ok = await self._set_then_script(
-            blob_key,
-            bytes(state),
-            ttl_ms,
-            self._create,
-            [s, known, self._index, blob_key],
-            [
-                sid,
-                now,
-                ttl_ms,
-                self._grace_ms,
-                max_sessions,
-                seq,
-                json.dumps(meta),
-                json.dumps(last),
-                blob_id,
-            ],
-        )
-        if not ok:
+        reserved = await self._call(self._reserve(keys=[self._index], args=[sid, now, ttl_ms, max_sessions]))
+        if not reserved:
             raise ServiceError(
                 "too_many_sessions",
                 f"{max_sessions} sessions are open",
                 retry_after_s=max(1.0, ttl_ms / 1000),
             )
+        await self._set_then_script(
+            blob_key,
+            bytes(state),
+            ttl_ms,
+            self._create,
+            [s, known],
+            [ttl_ms, self._grace_ms, seq, json.dumps(meta), json.dumps(last), blob_id],
+        )
         self._remember(sid, 1, bytes(state))
         return SessionRecord(
             session_id=sid,
@@ -335,12 +349,13 @@ class RedisStore:
         s, lock, known = self._keys(sid)
         blob_id = token  # unique per writer, so racing writers never share a blob key
         blob_key = self._blob_prefix(sid) + blob_id
+        expires_ms = _now_ms() + ttl_ms
         result = await self._set_then_script(
             blob_key,
             bytes(state),
             ttl_ms,
             self._commit,
-            [s, lock, known, self._index, blob_key],
+            [s, lock, known, blob_key],
             [
                 token,
                 ver,
@@ -350,17 +365,18 @@ class RedisStore:
                 int(dropped),
                 ttl_ms,
                 self._grace_ms,
-                sid,
-                _now_ms(),
                 blob_id,
                 self._blob_prefix(sid),
             ],
+            # the index is in another slot (cluster): slide its score beside the script
+            then=lambda pipe: pipe.zadd(self._index, {sid: expires_ms}, xx=True, gt=True),
         )
         if result < 0:
             await self._call(self.redis.delete(blob_key))  # the losing writer's blob
         if result == -1:
             raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         if result == -2:
+            await self._call(self.redis.zrem(self._index, sid))  # gone: stop counting it
             raise await self._missing(sid)
         if result == -3:
             raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
@@ -371,10 +387,9 @@ class RedisStore:
         s, lock, known = self._keys(sid)
         self._cache.pop(sid, None)
         removed = await self._call(
-            self._delete(
-                keys=[s, lock, known, self._index], args=[sid, self._grace_ms, self._blob_prefix(sid)]
-            )
+            self._delete(keys=[s, lock, known], args=[self._grace_ms, self._blob_prefix(sid)])
         )
+        await self._call(self.redis.zrem(self._index, sid))
         if not removed:
             raise await self._missing(sid)
 

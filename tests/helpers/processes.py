@@ -6,6 +6,8 @@
   worker processes down at once, the way a container kill or a lost machine does.
 - `RedisServer`: a private `redis-server` on a free port, for tests that stop and restart Redis
   (the one on 6379 that the other tests use is never touched).
+- `RedisClusterServers`: a private 3-master Redis Cluster (`redis-server --cluster-enabled yes`,
+  joined by `redis-cli --cluster create`), for the store contract suite and `scripts/redis-cluster.sh`.
 """
 
 from __future__ import annotations
@@ -228,3 +230,75 @@ class RedisServer:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(timeout=10)
+
+
+class RedisClusterServers:
+    """A private Redis Cluster: `masters` redis-servers with `--cluster-enabled yes` on free
+    loopback ports (bus ports chosen too, so port + 10000 never has to be free), joined by
+    `redis-cli --cluster create --cluster-replicas 0`; persistence off like production.
+    `url` is the service's cluster URL (`redis+cluster://`), `node_url` a plain URL of one node."""
+
+    def __init__(self, masters: int = 3):
+        exe, cli = shutil.which("redis-server"), shutil.which("redis-cli")
+        if exe is None or cli is None:
+            pytest.skip("redis-server / redis-cli are not installed (apt-get install redis-server)")
+        self.dir = tempfile.TemporaryDirectory(prefix="redis-cluster-")
+        self.ports = [free_port() for _ in range(masters)]
+        self.procs: list[subprocess.Popen] = []
+        try:
+            for port in self.ports:
+                node_dir = Path(self.dir.name) / str(port)
+                node_dir.mkdir()
+                self.procs.append(
+                    subprocess.Popen(
+                        [
+                            *(exe, "--port", str(port), "--bind", "127.0.0.1"),
+                            *("--cluster-enabled", "yes", "--cluster-port", str(free_port())),
+                            *("--cluster-config-file", "nodes.conf", "--dir", str(node_dir)),
+                            *("--save", "", "--appendonly", "no"),
+                        ],
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL,
+                    )
+                )
+            self._wait(lambda r: r.ping())
+            nodes = [f"127.0.0.1:{port}" for port in self.ports]
+            subprocess.run(
+                [cli, "--cluster", "create", *nodes, "--cluster-replicas", "0", "--cluster-yes"],
+                check=True,
+                capture_output=True,
+                timeout=60,
+            )
+            self._wait(lambda r: r.cluster("info")["cluster_state"] == "ok")
+        except BaseException:
+            self.stop()
+            raise
+        self.url = f"redis+cluster://127.0.0.1:{self.ports[0]}"
+        self.node_url = f"redis://127.0.0.1:{self.ports[0]}"
+
+    def _wait(self, check, timeout_s: float = 30.0) -> None:
+        """Until `check(client)` holds on every node."""
+        import redis
+
+        deadline = time.monotonic() + timeout_s
+        pending = list(self.ports)
+        while pending:
+            port = pending[0]
+            try:
+                with redis.Redis(port=port, socket_connect_timeout=0.5, decode_responses=True) as r:
+                    if check(r):
+                        pending.pop(0)
+                        continue
+            except redis.exceptions.RedisError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"redis cluster node {port} not ready after {timeout_s} s")
+            time.sleep(0.05)
+
+    def stop(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+        self.procs = []
+        self.dir.cleanup()
