@@ -44,7 +44,8 @@ services:
     restart: unless-stopped
 
   nginx:
-    image: nginx:1.27-alpine
+    # >= 1.27.3: `server ... resolve` in the upstream (docker/nginx.conf)
+    image: nginx:1.28-alpine
     volumes:
       - ./docker/nginx.conf:/etc/nginx/nginx.conf:ro
     ports:

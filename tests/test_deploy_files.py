@@ -12,12 +12,13 @@ from pathlib import Path
 
 import pytest
 
+from helpers.nginx import NGINX_CONF, NginxProxy, local_conf
+
 yaml = pytest.importorskip("yaml", reason="PyYAML (dev extra) parses docker-compose.yml")
 
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = REPO / "docker-compose.yml"
 DOCKERFILE = REPO / "Dockerfile"  # at the top level, where `docker build .` looks
-NGINX_CONF = REPO / "docker" / "nginx.conf"
 DOCKERIGNORE = REPO / ".dockerignore"
 
 
@@ -337,13 +338,67 @@ def test_nginx_upstream_points_at_the_api_service(nginx_tree, compose):
     assert str(api_port) == port
 
 
+def test_nginx_keeps_a_session_on_one_replica(nginx_tree):
+    """Consistent hash on the session id taken from the path; other requests spread at random."""
+    upstream = next(children for _, args, children in _find(nginx_tree, "upstream") if args == ["api"])
+    assert [args for d, args, _ in upstream if d == "hash"] == [["$affinity_key", "consistent"]]
+    (_, (source, target), rules), *_ = [m for m in _find(nginx_tree, "map") if m[1][1] == "$affinity_key"]
+    assert (source, target) == ("$uri", "$affinity_key")
+    regexes = [(d[1:], args) for d, args, _ in rules if d.startswith("~")]
+    assert len(regexes) == 1 and regexes[0][1] == ["$sid"]
+    pattern = re.compile(regexes[0][0].replace("(?<", "(?P<"))  # nginx's PCRE names, in Python
+    for path in (
+        "/v1/sessions/s_1f3a",
+        "/v1/sessions/s_1f3a/frames",
+        "/v1/sessions/s_1f3a/frames:batch",
+        "/v1/sessions/s_1f3a/stream",
+        "/v1/sessions/s_1f3a/target",
+    ):
+        found = pattern.search(path)
+        assert found and found.group("sid") == "s_1f3a", path
+    assert pattern.search("/v1/sessions") is None and pattern.search("/v1/stream") is None
+    assert [args for d, args, _ in rules if d == "default"] == [["$request_id"]]
+
+
+def test_nginx_follows_the_replicas_and_fails_fast(nginx_tree):
+    """Re-resolves `api` every few seconds (Docker's DNS), gives up on a silent replica after a
+    short connect timeout and moves on to the next one; a frame (idempotent by seq) also when
+    it had been sent already."""
+    resolvers = [args for _, args, _ in _find(nginx_tree, "resolver")]
+    assert resolvers and resolvers[0][0] == "127.0.0.11"
+    valid = [a.split("=", 1)[1] for a in resolvers[0] if a.startswith("valid=")]
+    assert valid and _seconds(valid[0]) <= 10
+    upstream = next(children for _, args, children in _find(nginx_tree, "upstream") if args == ["api"])
+    servers = [args for d, args, _ in upstream if d == "server"]
+    assert servers and all("resolve" in args for args in servers)
+    assert any(d == "zone" for d, _, _ in upstream), "`resolve` needs the upstream in shared memory"
+    connect = [_seconds(args[0]) for _, args, _ in _find(nginx_tree, "proxy_connect_timeout")]
+    assert connect and max(connect) <= 0.5
+    assert {tuple(args[:2]) for _, args, _ in _find(nginx_tree, "proxy_next_upstream")} == {
+        ("error", "timeout")
+    }
+    frames = _location_for(nginx_tree, "/v1/sessions/s_1/frames")
+    assert ["error", "timeout", "non_idempotent"] in [a for d, a, _ in frames if d == "proxy_next_upstream"]
+    create = _location_for(nginx_tree, "/v1/sessions")
+    assert not any("non_idempotent" in a for d, a, _ in create if d == "proxy_next_upstream")
+
+
+def test_compose_nginx_image_supports_upstream_resolve(compose):
+    """`server ... resolve` in an upstream is in open-source nginx from 1.27.3 on."""
+    image = compose["services"]["nginx"]["image"]
+    found = re.fullmatch(r"nginx:(\d+)\.(\d+)(?:\.(\d+))?(-alpine)?", image)
+    assert found, image
+    major, minor, patch = (int(v or 0) for v in found.groups()[:3])
+    assert (major, minor, patch) >= (1, 27, 3), "nginx:1.27 alone could be a release before 1.27.3"
+
+
 @pytest.mark.skipif(
     shutil.which("nginx") is None, reason="nginx not installed; structural checks ran instead"
 )
 def test_nginx_t_accepts_the_config(tmp_path):
-    # `api` resolves only inside compose's network; the one change for this offline check is
-    # to point the upstream at a loopback address nginx can resolve.
-    conf = NGINX_CONF.read_text().replace("server api:8000;", "server 127.0.0.1:8000;")
+    # `api` resolves only inside compose's network (and Debian's nginx predates `resolve`):
+    # the one change for this offline check is a loopback upstream (helpers.nginx.local_conf).
+    conf = local_conf(["127.0.0.1:8000"])
     assert conf != NGINX_CONF.read_text()
     (tmp_path / "nginx.conf").write_text(conf)
     done = subprocess.run(
@@ -362,46 +417,28 @@ def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(
     tmp_path, service_factory, redis_url, redis_prefix, jpeg_sequence
 ):
     """Our nginx.conf in front of two real replicas sharing Redis, as compose runs them. Only the
-    upstream addresses and the listen port differ from the shipped file."""
-    import time
-
+    upstream addresses and the listen port differ from the shipped file. Every frame of a
+    session reaches the one replica the hash picks; different sessions use both."""
     import httpx
 
     from client import PayloadTooLargeError, TrackerClient, TrackerStream
 
+    from helpers.rest import FAST_CONFIG, create_sid, frame
+
     env = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": redis_prefix}
     replicas = [service_factory(env), service_factory(env)]
-    with __import__("socket").socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    servers = "\n".join(f"        server 127.0.0.1:{r.port};" for r in replicas)
-    conf = NGINX_CONF.read_text().replace("        server api:8000;", servers)
-    conf = conf.replace("listen 80;", f"listen 127.0.0.1:{port};")
-    (tmp_path / "nginx.conf").write_text(conf)
-    proxy = subprocess.Popen(
-        [
-            "nginx",
-            "-c",
-            str(tmp_path / "nginx.conf"),
-            "-p",
-            str(tmp_path),
-            "-g",
-            f"daemon off; pid {tmp_path / 'nginx.pid'};",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    url = f"http://127.0.0.1:{port}"
+    proxy = NginxProxy(tmp_path, [f"127.0.0.1:{r.port}" for r in replicas])
+    url = proxy.url
+
+    def processed() -> list[float]:
+        return [
+            _metric_total(httpx.get(r.url + "/metrics").text, "tracker_frames_processed_total")
+            for r in replicas
+        ]
+
     try:
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
         seq = jpeg_sequence
-        with TrackerClient(url) as client:  # round-robin: consecutive frames hit both replicas
+        with TrackerClient(url) as client:
             client.create_session(seq.frames[0], seq.first_box)
             results = [client.track(f) for f in seq.frames[1:8]]
             assert [r.seq for r in results] == list(range(1, 8)) and not any(r.recreated for r in results)
@@ -417,15 +454,18 @@ def test_nginx_config_proxies_rest_and_websocket_to_two_replicas(
             assert stream.track(seq.frames[4]).seq == 4
         page = httpx.get(url + "/")
         assert page.status_code == 200 and "demo.js" in page.text
-        processed = [
-            _metric_total(httpx.get(r.url + "/metrics").text, "tracker_frames_processed_total")
-            for r in replicas
-        ]
-        assert all(n > 0 for n in processed), f"nginx should spread frames over both replicas: {processed}"
+        served_by = []
+        for _ in range(16):
+            sid = create_sid(url, seq.frames[0], seq.first_box, FAST_CONFIG)
+            before = processed()
+            for n in (1, 2, 3):
+                assert frame(url, sid, n, seq.frames[n]).status_code == 200
+            delta = [after - b for after, b in zip(processed(), before, strict=True)]
+            assert sorted(delta) == [0, 3], f"{sid}: frames went to both replicas {delta}"
+            served_by.append(delta.index(3))
+        assert set(served_by) == {0, 1}, f"16 sessions should hash onto both replicas: {served_by}"
     finally:
-        proxy.terminate()
-        _, errors = proxy.communicate(timeout=10)
-    assert proxy.returncode == 0, errors.decode(errors="replace")[-2000:]
+        proxy.stop()
 
 
 def _metric_total(text: str, name: str) -> float:

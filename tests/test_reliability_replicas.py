@@ -1,5 +1,6 @@
 """Several replicas on one Redis: a replica killed mid-frame, two replicas racing on one session,
-sliding TTL kept alive by traffic, idle expiry, and a Redis restart mid-stream (docs/RELIABILITY.md).
+sliding TTL kept alive by traffic, idle expiry, a Redis restart mid-stream, and one of two replicas
+killed behind the shipped nginx config (docs/RELIABILITY.md).
 
 Replica A injects a step delay (TRACKER_TEST_STEP_DELAY_MS) so a frame is reliably "in flight" when the
 test acts; replica B runs at full speed. Both share the real Redis on 127.0.0.1:6379 under a key
@@ -15,6 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import pytest
 
+from helpers.nginx import NginxProxy, SilentServer, nginx_or_skip
 from helpers.processes import RedisServer, Replica
 from helpers.rest import FAST_CONFIG, assert_problem, create, create_sid, frame, info
 
@@ -206,3 +208,55 @@ def test_redis_restarted_mid_stream(jpeg_sequence):
         sdk.close()
         replica.stop()
         redis_server.stop()
+
+
+def test_replica_killed_behind_nginx_no_request_waits_over_a_second(
+    tmp_path, redis_url, module_redis_prefix, jpeg_sequence
+):
+    """docker/nginx.conf (real nginx) in front of two replicas and of an address gone silent (a
+    container that is gone while its address is still listed: only a connect timeout ends a
+    connect). Replica A is SIGKILLed between frames. Every request answers in under 1 s, with
+    no error, and every session goes on from where it was on B: none is lost or restarted."""
+    nginx_or_skip()
+    env = {"TRACKER_REDIS_URL": redis_url, "TRACKER_REDIS_PREFIX": module_redis_prefix}
+    with ThreadPoolExecutor(2) as ex:
+        a, b = ex.map(Replica, [env, env])
+    silent = SilentServer()
+    proxy = NginxProxy(tmp_path, [f"127.0.0.1:{a.port}", f"127.0.0.1:{b.port}", silent.address])
+    seq = jpeg_sequence
+    waits: list[tuple[float, str]] = []
+
+    def timed(what: str, call):
+        started = time.perf_counter()
+        r = call()
+        waits.append((time.perf_counter() - started, what))
+        assert r.status_code in (200, 201), (what, r.status_code, r.text)
+        return r
+
+    try:
+        sids = [
+            timed("create", lambda: create(proxy.url, seq.frames[0], seq.first_box, FAST_CONFIG)).json()[
+                "session_id"
+            ]
+            for _ in range(8)
+        ]
+        for n in (1, 2):
+            for sid in sids:
+                timed(f"{sid} seq {n}", lambda sid=sid, n=n: frame(proxy.url, sid, n, seq.frames[n]))
+        served_by_a = sum(v for k, v in a.metrics().items() if k.startswith("tracker_frames_processed_total"))
+        a.kill9()
+        for n in (3, 4, 5, 6):
+            for sid in sids:
+                r = timed(f"{sid} seq {n}", lambda sid=sid, n=n: frame(proxy.url, sid, n, seq.frames[n]))
+                assert r.json()["seq"] == n and "x-replayed" not in r.headers
+        for sid in sids:  # nothing lost: every frame applied once, in order, on the same session
+            body = timed(f"{sid} info", lambda sid=sid: info(proxy.url, sid)).json()
+            assert (body["version"], body["last_seq"]) == (7, 6), body
+    finally:
+        proxy.stop()
+        silent.close()
+        a.stop()
+        b.stop()
+    assert served_by_a > 0, "replica A served no session before the kill: the test proved nothing"
+    worst = max(waits)
+    assert worst[0] < 1.0, f"slowest request {worst[1]}: {worst[0]:.2f} s"
