@@ -8,8 +8,12 @@ STAMP  := $(VENV)/.installed-stamp
 MODELS := models
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
+# numba's compiled kernels for `make run`, filled once by `warm` (the image ships its own, built
+# the same way): a start then loads them instead of spending ~50 CPU-seconds compiling.
+NUMBA_CACHE := $(CURDIR)/.numba_cache
+WARM   := $(NUMBA_CACHE)/.warm-stamp
 
-.PHONY: install models run test lint redis browser nginx bench eval clean
+.PHONY: install models warm run test lint redis browser nginx bench eval clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,8 +27,15 @@ install: $(STAMP)
 models: $(STAMP)
 	$(BIN)/python -m core.deep.build --out $(MODELS)
 
-run: install models
-	$(BIN)/python -m api --host $(HOST) --port $(PORT)
+# numba checks each cached kernel against its source itself; the stamp only saves re-running this.
+$(WARM): $(STAMP) $(shell find core service -name '*.py')
+	NUMBA_CACHE_DIR=$(NUMBA_CACHE) $(BIN)/python -m service.warmup
+	touch $(WARM)
+
+warm: models $(WARM)
+
+run: install models warm
+	NUMBA_CACHE_DIR=$(NUMBA_CACHE) $(BIN)/python -m api --host $(HOST) --port $(PORT)
 
 redis:
 	bash scripts/ensure-redis.sh
@@ -54,4 +65,4 @@ eval: install models
 		--peer cv-CSRT --peer cv-KCF --jobs $(EVAL_JOBS) --out results/eval
 
 clean:
-	rm -rf $(VENV) $(MODELS) results build *.egg-info
+	rm -rf $(VENV) $(MODELS) $(NUMBA_CACHE) results build *.egg-info
