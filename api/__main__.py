@@ -7,11 +7,6 @@ import logging
 
 
 def main(argv: list[str] | None = None) -> None:
-    import uvicorn
-
-    from api.app import create_app
-    from api.settings import Settings
-
     parser = argparse.ArgumentParser(prog="python -m api", description=__doc__)
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)
@@ -20,9 +15,20 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    from api.settings import Settings
+    from service.pool import launch_worker
+
+    # The workers first: each spends seconds importing and warming the tracker, and they can do
+    # that while this process imports the app (which loads the tracker too), not after it.
     settings = Settings()
+    launched = [launch_worker(settings.max_pixels) for _ in range(settings.pool_size)]
+
+    import uvicorn
+
+    from api.app import create_app
+
     uvicorn.run(
-        create_app(settings),
+        create_app(settings, launched_workers=launched),
         host=args.host,
         port=args.port,
         workers=1,

@@ -16,6 +16,7 @@ from api.context import AppContext
 from api.faults import FaultInjection
 from api.metrics import ServiceMetrics
 from api.problems import install_problem_handlers
+from api.quota import KeyRateLimit
 from api.settings import Settings
 from api.ws import routes as ws_routes
 from api.ws.messages import CLOSE_GOING_AWAY
@@ -28,7 +29,13 @@ log = logging.getLogger(__name__)
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 
-def create_app(settings: Settings | None = None, faults: FaultInjection | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None,
+    faults: FaultInjection | None = None,
+    launched_workers: list | None = None,
+) -> FastAPI:
+    """`launched_workers`: worker processes `python -m api` started before importing this
+    (`service.pool.launch_worker`), for the pool to take instead of starting its own."""
     settings = settings or Settings()
     faults = faults or FaultInjection()
     metrics = ServiceMetrics()
@@ -53,7 +60,7 @@ def create_app(settings: Settings | None = None, faults: FaultInjection | None =
             queue_wait_s=settings.admission_wait_s,
             on_admission=metrics.observe_admission,
         )
-        await pool.start()
+        await pool.start(launched_workers)
         manager = SessionManager(store, pool, settings.session_limits(), step_delay_ms=faults.step_delay_ms)
         ctx = AppContext(
             settings=settings,
@@ -62,6 +69,7 @@ def create_app(settings: Settings | None = None, faults: FaultInjection | None =
             manager=manager,
             auth=ApiKeyAuth(settings.api_key_list),
             metrics=metrics,
+            rates=KeyRateLimit(settings.key_frame_rate, settings.key_frame_burst),
         )
         app.state.ctx = ctx
         log.info(

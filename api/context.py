@@ -8,6 +8,7 @@ from fastapi import Request
 
 from api.auth import ApiKeyAuth
 from api.metrics import ServiceMetrics
+from api.quota import KeyRateLimit
 from api.settings import Settings
 from service.pool import WorkerPool
 from service.sessions import SessionManager
@@ -22,6 +23,7 @@ class AppContext:
     manager: SessionManager
     auth: ApiKeyAuth
     metrics: ServiceMetrics
+    rates: KeyRateLimit
     streams: dict = field(default_factory=dict)  # session id -> live StreamConnection
     draining: bool = False
 

@@ -230,6 +230,7 @@ async def push_frame(
     jpeg = await read_jpeg_body(request, ctx.settings.max_image_bytes)
     t_start = time.perf_counter()
     ctx.metrics.frames_received.labels("rest").inc()
+    ctx.rates.take(owner)
     result, replayed = await ctx.manager.push_frame(session_id, seq, jpeg, owner=owner, t_start=t_start)
     _observe(ctx, result, replayed)
     return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
@@ -273,6 +274,7 @@ async def push_batch(
         jpeg = await part.read()
         ctx.metrics.frames_received.labels("rest").inc()
         try:
+            ctx.rates.take(owner)
             result, replayed = await ctx.manager.push_frame(
                 session_id, seq, jpeg, owner=owner, wait_for_pool=True
             )

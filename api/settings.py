@@ -6,10 +6,13 @@ for them. (Test-only fault injection is not a setting: `api.faults`.)"""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.sessions import SessionLimits
+if TYPE_CHECKING:
+    from service.sessions import SessionLimits
 
 MiB = 1024 * 1024
 
@@ -39,6 +42,11 @@ class Settings(BaseSettings):
     lease_ms: int = Field(5000, ge=10)
     lease_wait_ms: int = Field(1000, ge=0)
 
+    # fair sharing between API keys (no effect with auth off): 0 = no limit (api/quota.py)
+    key_max_sessions: int = Field(0, ge=0, description="live sessions per API key, over all replicas")
+    key_frame_rate: float = Field(0.0, ge=0, description="frames/s per API key, on each replica")
+    key_frame_burst: int = Field(0, ge=0, description="frames a key may send at once; 0 = 1 s of rate")
+
     # limits
     max_image_bytes: int = Field(4 * MiB, ge=1024)
     max_pixels: int = Field(3840 * 2160, ge=64)
@@ -61,6 +69,10 @@ class Settings(BaseSettings):
         return self.max_inflight or 2 * self.pool_size
 
     def session_limits(self) -> SessionLimits:
+        # Imported here: the session manager loads the tracker, and `python -m api` reads the
+        # settings before that to launch the workers early.
+        from service.sessions import SessionLimits
+
         return SessionLimits(
             max_sessions=self.max_sessions,
             session_ttl_s=self.session_ttl_s,
@@ -68,6 +80,7 @@ class Settings(BaseSettings):
             max_pixels=self.max_pixels,
             lease_ms=self.lease_ms,
             lease_wait_ms=self.lease_wait_ms,
+            key_max_sessions=self.key_max_sessions,
         )
 
     def public_limits(self) -> dict:
@@ -80,4 +93,6 @@ class Settings(BaseSettings):
             "session_ttl_s": self.session_ttl_s,
             "admission_queue": self.admission_queue,
             "admission_wait_s": self.admission_wait_s,
+            "key_max_sessions": self.key_max_sessions,
+            "key_frame_rate": self.key_frame_rate,
         }

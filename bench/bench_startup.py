@@ -1,7 +1,7 @@
 """Seconds from process start to ready, with a cold and a warm numba cache (issue 11, item 5).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_startup.py [--runs 3] [--pool-size 2]
-        [--replicas 1] [--cache-dir DIR] [--json out.json]
+        [--replicas 1] [--cache-dir DIR [--warm-only]] [--json out.json]
 
 Each run starts `python -m api` (tools/soak.py's Service: memory store, every other setting at
 its default) and polls `/readyz` every 20 ms until it answers 200; the time printed is from just
@@ -98,8 +98,11 @@ def main() -> None:
     parser.add_argument(
         "--cache-dir", default="", help="warm runs use this cache instead of the cold runs' one"
     )
+    parser.add_argument("--warm-only", action="store_true", help="skip the cold starts (needs --cache-dir)")
     parser.add_argument("--json", default="", help="write the numbers here too")
     args = parser.parse_args()
+    if args.warm_only and not args.cache_dir:
+        parser.error("--warm-only needs --cache-dir (a cache that is already warm)")
 
     print(
         f"cores: {os.cpu_count()}  pool_size: {args.pool_size}  replicas: {args.replicas}"
@@ -107,7 +110,7 @@ def main() -> None:
     )
     runs: dict[str, list[dict[str, float]]] = {"cold": [], "warm": []}
     with tempfile.TemporaryDirectory(prefix="bench-numba-") as scratch:
-        for i in range(args.runs):
+        for i in range(0 if args.warm_only else args.runs):
             cold_dir = Path(scratch) / f"cold-{i}"  # empty for every cold start
             runs["cold"].append(start_once(str(cold_dir), args.pool_size, args.replicas))
             print(
@@ -126,6 +129,7 @@ def main() -> None:
             "cpu_s_median": statistics.median(r["cpu_s"] for r in rs),
         }
         for kind, rs in runs.items()
+        if rs
     }
     for kind, s in summary.items():
         print(

@@ -28,6 +28,8 @@ PROBLEM_CODES: dict[str, tuple[int, str]] = {
     "invalid_box": (422, "Invalid box"),
     "invalid_config": (422, "Invalid config"),
     "too_many_sessions": (429, "Too many sessions"),
+    "session_quota_exceeded": (429, "Session quota exceeded"),
+    "rate_limited": (429, "Rate limited"),
     "internal": (500, "Internal error"),
     "overloaded": (503, "Overloaded"),
     "state_store_unavailable": (503, "State store unavailable"),

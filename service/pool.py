@@ -85,6 +85,20 @@ class _Worker:
         self.process.join(timeout=5)
 
 
+def launch_worker(max_pixels: int) -> tuple[multiprocessing.process.BaseProcess, socket.socket]:
+    """Start one worker process (spawn) and return it with the API process's end of its socket.
+    Only the standard library is needed, so `python -m api` launches the pool's workers before
+    it imports the app: their warm-up then runs while the API process imports (start-up,
+    docs/BENCHMARKS.md), instead of after."""
+    ours, theirs = socket.socketpair()
+    process = multiprocessing.get_context("spawn").Process(
+        target=worker_main, args=(theirs, max_pixels), daemon=True, name="tracker-worker"
+    )
+    process.start()
+    theirs.close()
+    return process, ours
+
+
 class WorkerPool:
     def __init__(
         self,
@@ -129,13 +143,9 @@ class WorkerPool:
 
     # ------------------------------------------------------------------ lifecycle
 
-    async def _spawn(self) -> _Worker:
-        ours, theirs = socket.socketpair()
-        process = multiprocessing.get_context("spawn").Process(
-            target=worker_main, args=(theirs, self.max_pixels), daemon=True, name="tracker-worker"
-        )
-        process.start()
-        theirs.close()
+    async def _spawn(self, launched=None) -> _Worker:
+        """Launch a worker (or take one `launch_worker` started) and wait until it is ready."""
+        process, ours = launched or launch_worker(self.max_pixels)
         reader, writer = await asyncio.open_unix_connection(sock=ours, limit=2**20)
         worker = _Worker(process, reader, writer)
         try:
@@ -148,9 +158,12 @@ class WorkerPool:
             raise WorkerDied(f"worker {worker.pid} said {header!r} instead of ready")
         return worker
 
-    async def start(self) -> None:
-        """Start every worker and wait until each has imported and warmed the tracker."""
-        workers = await asyncio.gather(*(self._spawn() for _ in range(self.size)))
+    async def start(self, launched: list | None = None) -> None:
+        """Start every worker and wait until each has imported and warmed the tracker. `launched`:
+        workers already started by `launch_worker` (with this pool's max_pixels), used first."""
+        early = list(launched or [])[: self.size]
+        early += [None] * (self.size - len(early))
+        workers = await asyncio.gather(*(self._spawn(w) for w in early))
         for worker in workers:
             self._workers.add(worker)
             self._release(worker)

@@ -39,6 +39,7 @@ class SessionLimits:
     max_pixels: int
     lease_ms: int
     lease_wait_ms: int
+    key_max_sessions: int  # live sessions per API key (owner); 0 = no limit
 
     @property
     def ttl_ms(self) -> int:
@@ -228,6 +229,7 @@ class SessionManager:
             seq=seq,
             ttl_ms=self.limits.ttl_ms,
             max_sessions=self.limits.max_sessions,
+            max_per_owner=self.limits.key_max_sessions,
         )
         self.pool.committed(sid, rec.ver)
         result["latency_ms"]["state_io"] = round((time.perf_counter() - t_io) * 1000.0, 3)

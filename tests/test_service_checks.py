@@ -126,6 +126,8 @@ def test_problem_codes_cover_the_contract():
         "invalid_box": 422,
         "invalid_config": 422,
         "too_many_sessions": 429,
+        "session_quota_exceeded": 429,
+        "rate_limited": 429,
         "overloaded": 503,
         "state_store_unavailable": 503,
     }

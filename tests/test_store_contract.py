@@ -320,3 +320,48 @@ async def test_cluster_spreads_sessions_over_its_masters_and_counts_them_all(red
     finally:
         await raw.aclose()
         await store.close()
+
+
+async def _create_for(store, sid, owner, *, ttl_ms=TTL_MS, max_per_owner=2):
+    return await store.create(
+        sid,
+        meta={"frame_size": {"w": 4, "h": 3}, "owner": owner},
+        state=b"s",
+        last={"seq": 0},
+        seq=0,
+        ttl_ms=ttl_ms,
+        max_sessions=100,
+        max_per_owner=max_per_owner,
+    )
+
+
+async def test_per_key_quota_counts_each_keys_live_sessions(store):
+    """`max_per_owner` caps one API key's live sessions; other keys and anonymous sessions are
+    not affected; an expired or deleted session frees its place."""
+    await _create_for(store, "a1", "key-a")
+    await _create_for(store, "a2", "key-a", ttl_ms=150)
+    with pytest.raises(ServiceError) as err:
+        await _create_for(store, "a3", "key-a")
+    assert (err.value.code, err.value.status) == ("session_quota_exceeded", 429)
+    assert err.value.retry_after_s >= 1
+    await _create_for(store, "b1", "key-b")  # another key has its own quota
+    for sid in ("n1", "n2", "n3"):  # no key (auth off): no quota
+        await _create_for(store, sid, None)
+    await asyncio.sleep(0.2)  # a2 expired
+    await _create_for(store, "a3", "key-a")
+    await store.read("a1")
+    await store.delete("a1")
+    await _create_for(store, "a4", "key-a")
+    with pytest.raises(ServiceError):
+        await _create_for(store, "a5", "key-a")
+
+
+async def test_per_key_quota_follows_the_sliding_ttl(store):
+    """A session kept alive by commits keeps its place in its key's quota past its first TTL."""
+    await _create_for(store, "c1", "key-c", ttl_ms=300, max_per_owner=1)
+    token, rec = await store.acquire_read("c1", 2000)
+    await store.commit("c1", token=token, ver=rec.ver, seq=1, state=b"s", last={}, ttl_ms=TTL_MS)
+    await asyncio.sleep(0.4)  # past the create's TTL, well within the commit's
+    with pytest.raises(ServiceError) as err:
+        await _create_for(store, "c2", "key-c", max_per_owner=1)
+    assert err.value.code == "session_quota_exceeded"

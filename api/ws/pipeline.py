@@ -190,6 +190,7 @@ class StreamConnection:
             dropped, self.dropped_pending = self.dropped_pending, 0
             try:
                 if item.kind == "frame":
+                    self.ctx.rates.take(self.owner)
                     result, replayed = await manager.push_frame(
                         self.sid,
                         item.seq,
@@ -216,7 +217,7 @@ class StreamConnection:
                 if err.code in FATAL_CLOSE_CODES:
                     await self.emit(error_message(err.code, err.detail, item.seq))
                     return FATAL_CLOSE_CODES[err.code], err.code
-                if not lossless and err.code in ("overloaded", "session_busy"):
+                if not lossless and err.code in ("overloaded", "session_busy", "rate_limited"):
                     self.dropped_pending += 1
                     m.frames_dropped.labels(err.code).inc()
                     self.emit_if_room({"type": "dropped", "seq": item.seq, "reason": err.code})

@@ -37,9 +37,20 @@ class SessionStore(Protocol):
     kind: str  # "memory" | "redis"
 
     async def create(
-        self, sid: str, *, meta: dict, state: bytes, last: dict, seq: int, ttl_ms: int, max_sessions: int
+        self,
+        sid: str,
+        *,
+        meta: dict,
+        state: bytes,
+        last: dict,
+        seq: int,
+        ttl_ms: int,
+        max_sessions: int,
+        max_per_owner: int = 0,
     ) -> SessionRecord:
-        """Store a new session at ver 1; ServiceError too_many_sessions when full."""
+        """Store a new session at ver 1; ServiceError too_many_sessions when full, and
+        session_quota_exceeded when `max_per_owner` > 0 and `meta["owner"]` (an API key's
+        fingerprint) already has that many live sessions."""
 
     async def acquire(self, sid: str, lease_ms: int) -> str | None:
         """Take the per-session lease; return its token, or None when someone else holds it."""
@@ -87,6 +98,17 @@ def expired_error(sid: str, reason: str):
 
     what = "was deleted" if reason == "deleted" else "expired (idle longer than its TTL)"
     return ServiceError("session_expired", f"session {sid} {what}", session_id=sid, reason=reason)
+
+
+def quota_error(max_per_owner: int, ttl_ms: int):
+    from service.errors import ServiceError
+
+    # A place frees when one of the key's sessions is deleted or expires: the TTL bounds that.
+    return ServiceError(
+        "session_quota_exceeded",
+        f"this API key already has {max_per_owner} live sessions (TRACKER_KEY_MAX_SESSIONS)",
+        retry_after_s=max(1.0, ttl_ms / 1000),
+    )
 
 
 def not_found_error(sid: str):

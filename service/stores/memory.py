@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, replace
 
 from service.errors import ServiceError
-from service.stores.base import SessionRecord, expired_error, not_found_error
+from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
 
 
 def _now_ms() -> int:
@@ -57,13 +57,18 @@ class MemoryStore:
         self._known.pop(sid, None)
         return not_found_error(sid)
 
-    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
+    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions, max_per_owner=0):
         if await self.count() >= max_sessions:
             raise ServiceError(
                 "too_many_sessions",
                 f"{max_sessions} sessions are open",
                 retry_after_s=max(1.0, ttl_ms / 1000),
             )
+        owner = meta.get("owner")
+        if max_per_owner > 0 and owner is not None:
+            # count() just dropped the expired records
+            if sum(r.meta.get("owner") == owner for r in self._records.values()) >= max_per_owner:
+                raise quota_error(max_per_owner, ttl_ms)
         now = _now_ms()
         rec = SessionRecord(
             session_id=sid,

@@ -6,15 +6,19 @@ Keys (hash-tagged on the session id so each per-session script stays in one clus
     {p}:{sid}:b:<id>   string the tracker state blob that `blob` names (one per committed version)
     {p}:{sid}:lock     string lease token, PX = lease
     {p}:{sid}:known    string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
-    {p}:sessions       zset   sid -> expiry (ms); counts live sessions for max_sessions
+    {p}:{p}:sessions   zset   sid -> expiry (ms); counts live sessions for max_sessions
+    {p}:{p}:owner:<f>  zset   the same for the sessions of one API key (fingerprint f), for
+                              max_per_owner (TRACKER_KEY_MAX_SESSIONS)
 
 On a Redis Cluster (URL scheme `redis+cluster://`, or `rediss+cluster://`) every per-session key
-lands in the slot of its `{sid}` tag, so each Lua script below runs on one node. The index is the
-one cross-session key: it lives in its own slot, so no script touches it together with a
-session's keys. Create reserves a place in it first (`_RESERVE`, the max_sessions check), a commit
-slides its score in the same pipelined round trip (ZADD XX GT: never re-adds a deleted session),
-and a delete removes it after the session's keys. A create that fails after its reservation
-leaves an entry that expires with the TTL. Single Redis runs the same code.
+lands in the slot of its `{sid}` tag, so each Lua script below runs on one node. The indexes are
+the only cross-session keys: they share the slot of the `{p}` tag, so no script touches them
+together with a session's keys. Create reserves a place in them first (`_RESERVE`: the
+max_sessions and per-key checks, atomically), a commit slides their scores in the same pipelined
+round trip (ZADD XX GT: never re-adds a deleted session), and a delete removes the session from
+them after its keys. A create that fails after its reservation leaves entries that expire with the
+TTL. The owner of a session is remembered from its last create / read on this replica (a commit
+always follows a read). Single Redis runs the same code.
 
 A commit writes the new blob under a fresh key with a plain SET, then runs a small Lua
 compare-and-set (lease token and `ver`, the fencing token) that points the hash at it, deletes
@@ -45,14 +49,22 @@ from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from service.errors import ServiceError
-from service.stores.base import SessionRecord, expired_error, not_found_error
+from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
 
-# KEYS: index   ARGV: sid, now_ms, ttl_ms, max_sessions. Drops expired entries, then takes a
-# place for sid unless max_sessions are live: 1 taken, 0 full.
+# KEYS: index, owner index   ARGV: sid, now_ms, ttl_ms, max_sessions, max_per_owner (0 = no
+# per-key limit: the owner index is left alone). Drops expired entries, then takes a place for
+# sid: 1 taken, 0 max_sessions are live, -1 the owner has max_per_owner live sessions.
 _RESERVE = """
+local expires = tonumber(ARGV[2]) + tonumber(ARGV[3])
+local per_owner = tonumber(ARGV[5])
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[2])
 if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[4]) then return 0 end
-redis.call('ZADD', KEYS[1], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
+if per_owner > 0 then
+  redis.call('ZREMRANGEBYSCORE', KEYS[2], '-inf', ARGV[2])
+  if redis.call('ZCARD', KEYS[2]) >= per_owner then return -1 end
+  redis.call('ZADD', KEYS[2], expires, ARGV[1])
+end
+redis.call('ZADD', KEYS[1], expires, ARGV[1])
 return 1
 """
 
@@ -153,6 +165,9 @@ class RedisStore:
         # so a hit is exact; a miss (another replica committed since) just fetches the blob.
         self._cache: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
         self._cache_entries = state_cache_entries
+        # sid -> owner fingerprint, from this replica's last create / read of the session: which
+        # per-key index a commit slides and a delete leaves
+        self._owners: OrderedDict[str, str] = OrderedDict()
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
         options: dict[str, Any] = dict(
@@ -193,7 +208,19 @@ class RedisStore:
 
     @property
     def _index(self) -> str:
-        return f"{self.prefix}:sessions"
+        return f"{self.prefix}:{{{self.prefix}}}:sessions"
+
+    def _owner_index(self, owner: str | None) -> str:
+        return f"{self.prefix}:{{{self.prefix}}}:owner:{owner or '-'}"
+
+    def _note_owner(self, sid: str, meta: dict) -> None:
+        owner = meta.get("owner")
+        if owner is None:
+            return
+        self._owners[sid] = owner
+        self._owners.move_to_end(sid)
+        while len(self._owners) > max(self._cache_entries, 1024):
+            self._owners.popitem(last=False)
 
     async def _call(self, coro):
         """Run one Redis operation; turn every transport failure into a 503."""
@@ -249,18 +276,27 @@ class RedisStore:
 
     # ------------------------------------------------------------------ the interface
 
-    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
+    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions, max_per_owner=0):
         s, _lock, known = self._keys(sid)
         blob_id = secrets.token_hex(8)
         blob_key = self._blob_prefix(sid) + blob_id
         now = _now_ms()
-        reserved = await self._call(self._reserve(keys=[self._index], args=[sid, now, ttl_ms, max_sessions]))
-        if not reserved:
+        owner = meta.get("owner")
+        per_owner = max_per_owner if owner is not None else 0
+        reserved = await self._call(
+            self._reserve(
+                keys=[self._index, self._owner_index(owner)], args=[sid, now, ttl_ms, max_sessions, per_owner]
+            )
+        )
+        if reserved == 0:
             raise ServiceError(
                 "too_many_sessions",
                 f"{max_sessions} sessions are open",
                 retry_after_s=max(1.0, ttl_ms / 1000),
             )
+        if reserved == -1:
+            raise quota_error(max_per_owner, ttl_ms)
+        self._note_owner(sid, meta)
         await self._set_then_script(
             blob_key,
             bytes(state),
@@ -333,11 +369,13 @@ class RedisStore:
             state = cached[1]  # our cached copy is the current version
         else:
             self._remember(sid, ver, state)
+        meta = json.loads(meta)
+        self._note_owner(sid, meta)
         return SessionRecord(
             session_id=sid,
             ver=ver,
             seq=int(seq),
-            meta=json.loads(meta),
+            meta=meta,
             state=state,
             last=json.loads(last) if last else None,
             processed=int(processed or 0),
@@ -350,6 +388,14 @@ class RedisStore:
         blob_id = token  # unique per writer, so racing writers never share a blob key
         blob_key = self._blob_prefix(sid) + blob_id
         expires_ms = _now_ms() + ttl_ms
+        owner = self._owners.get(sid)
+
+        def slide_indexes(pipe) -> None:
+            # the indexes are in another slot (cluster): their scores slide beside the script
+            pipe.zadd(self._index, {sid: expires_ms}, xx=True, gt=True)
+            if owner is not None:
+                pipe.zadd(self._owner_index(owner), {sid: expires_ms}, xx=True, gt=True)
+
         result = await self._set_then_script(
             blob_key,
             bytes(state),
@@ -368,15 +414,14 @@ class RedisStore:
                 blob_id,
                 self._blob_prefix(sid),
             ],
-            # the index is in another slot (cluster): slide its score beside the script
-            then=lambda pipe: pipe.zadd(self._index, {sid: expires_ms}, xx=True, gt=True),
+            then=slide_indexes,
         )
         if result < 0:
             await self._call(self.redis.delete(blob_key))  # the losing writer's blob
         if result == -1:
             raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         if result == -2:
-            await self._call(self.redis.zrem(self._index, sid))  # gone: stop counting it
+            await self._drop_from_indexes(sid)  # gone: stop counting it
             raise await self._missing(sid)
         if result == -3:
             raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
@@ -389,9 +434,18 @@ class RedisStore:
         removed = await self._call(
             self._delete(keys=[s, lock, known], args=[self._grace_ms, self._blob_prefix(sid)])
         )
-        await self._call(self.redis.zrem(self._index, sid))
+        await self._drop_from_indexes(sid)
         if not removed:
             raise await self._missing(sid)
+
+    async def _drop_from_indexes(self, sid: str) -> None:
+        """Remove sid from the session index, and from its owner's when known."""
+        async with self.redis.pipeline(transaction=False) as pipe:
+            pipe.zrem(self._index, sid)
+            owner = self._owners.pop(sid, None)
+            if owner is not None:
+                pipe.zrem(self._owner_index(owner), sid)
+            await self._call(pipe.execute())
 
     async def count(self):
         await self._call(self.redis.zremrangebyscore(self._index, "-inf", _now_ms()))
