@@ -53,6 +53,6 @@ USER tracker
 EXPOSE 8000
 # Liveness only (never touches Redis); readiness is /readyz. The port opens only once the worker
 # pool is warm, so the start period covers the measured start (docs/BENCHMARKS.md, Start-up).
-HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
+HEALTHCHECK --interval=10s --timeout=3s --start-period=40s --retries=3 \
   CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
 CMD ["python", "-m", "api", "--host", "0.0.0.0", "--port", "8000"]

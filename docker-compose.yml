@@ -39,7 +39,10 @@ services:
       interval: 10s
       timeout: 3s
       retries: 3
-      start_period: 20s
+      # Longer than the slowest warm start measured: 24.5 s for two replicas at once on 2 cores
+      # shared with other jobs (load average 8; docs/BENCHMARKS.md, Start-up). The image ships
+      # its numba kernels compiled; without them a start took 90-110 s.
+      start_period: 40s
     stop_grace_period: 25s
     restart: unless-stopped
 

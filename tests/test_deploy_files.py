@@ -477,3 +477,31 @@ def _metric_total(text: str, name: str) -> float:
             if metric == name or metric.startswith(name + "{"):
                 total += float(value)
     return total
+
+
+# ------------------------------------------------------------------ start-up
+def test_image_and_make_run_start_from_a_warm_numba_cache(compose):
+    """The kernels are compiled once, at image build time (and by `make warm` for `make run`),
+    into the cache the service then reads: a fresh replica loads them instead of compiling."""
+    instructions = _dockerfile_instructions()
+    runs = [args for word, args in instructions if word == "RUN"]
+    warm = [r for r in runs if "python -m service.warmup" in r]
+    assert warm, "the image build runs the warm-up"
+    built = re.search(r"NUMBA_CACHE_DIR=(\S+)", warm[0]).group(1)
+    envs = " ".join(args for word, args in instructions if word == "ENV")
+    assert f"NUMBA_CACHE_DIR={built}" in envs, "the runtime reads the cache the build filled"
+    copies = [args for word, args in instructions if word == "COPY" and "--from=build" in args]
+    assert any(args.split()[-2:] == [built, built] for args in copies), "the cache is copied into the image"
+    makefile = (REPO / "Makefile").read_text()
+    assert re.search(r"^run: .*\bwarm\b", makefile, re.M) and "-m service.warmup" in makefile
+    run_recipe = makefile.split("\nrun:", 1)[1].split("\n\n", 1)[0]
+    assert "NUMBA_CACHE_DIR=$(NUMBA_CACHE)" in run_recipe
+
+
+def test_health_start_period_covers_the_start_and_agrees(compose):
+    """Compose and the image give a replica the same start period, longer than the slowest warm
+    start measured for two replicas at once on 2 cores (docs/BENCHMARKS.md, Start-up)."""
+    compose_period = _seconds(compose["services"]["api"]["healthcheck"]["start_period"])
+    health = next(args for word, args in _dockerfile_instructions() if word == "HEALTHCHECK")
+    image_period = _seconds(re.search(r"--start-period=(\w+)", health).group(1))
+    assert compose_period == image_period >= 30
