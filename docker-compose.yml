@@ -39,12 +39,16 @@ services:
       interval: 10s
       timeout: 3s
       retries: 3
-      start_period: 20s
+      # Longer than the slowest warm start measured: 24.5 s for two replicas at once on 2 cores
+      # shared with other jobs (load average 8; docs/BENCHMARKS.md, Start-up). The image ships
+      # its numba kernels compiled; without them a start took 90-110 s.
+      start_period: 40s
     stop_grace_period: 25s
     restart: unless-stopped
 
   nginx:
-    image: nginx:1.27-alpine
+    # >= 1.27.3: `server ... resolve` in the upstream (docker/nginx.conf)
+    image: nginx:1.28-alpine
     volumes:
       - ./docker/nginx.conf:/etc/nginx/nginx.conf:ro
     ports:
