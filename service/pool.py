@@ -23,6 +23,7 @@ import socket
 import struct
 import time
 from collections import OrderedDict
+from dataclasses import dataclass
 
 from service.admission import Admission, Observer
 from service.errors import ServiceError
@@ -38,6 +39,16 @@ HOLDERS_MAX = 4096  # sessions whose worker affinity is remembered
 
 class WorkerDied(Exception):
     pass
+
+
+@dataclass(frozen=True)
+class TargetStep:
+    """One target's part of a frame: its id, its step params ({op, box, config}) and its
+    committed state blob (None for an init)."""
+
+    tid: str
+    params: dict
+    state: bytes | None
 
 
 def _retrieve(task: asyncio.Task) -> None:
@@ -111,11 +122,11 @@ class WorkerPool:
         self._idle: list[_Worker] = []
         self._idle_changed = asyncio.Event()
         self._workers: set[_Worker] = set()
-        # Session affinity: sid -> (worker, tag, ver) when that worker holds, under `tag`, the
-        # tracker of the state committed as version `ver`; `_pending` has the same for frames
-        # not yet committed (`committed()` promotes them).
-        self._holders: OrderedDict[str, tuple[_Worker, str, int]] = OrderedDict()
-        self._pending: dict[str, tuple[_Worker, str, int]] = {}
+        # Session affinity: sid -> (ver, {target id: (worker, tag)}) when those workers hold,
+        # under `tag`, the trackers of the state committed as version `ver`; `_pending` has the
+        # same for frames not yet committed (`committed()` promotes them).
+        self._holders: OrderedDict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = OrderedDict()
+        self._pending: dict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = {}
         self._replacing: set[asyncio.Task] = set()  # held so the tasks are not collected
         self._closed = False
         self.inflight = 0
@@ -171,7 +182,7 @@ class WorkerPool:
             return
         self._workers.discard(worker)
         for table in (self._holders, self._pending):
-            for sid in [sid for sid, held in table.items() if held[0] is worker]:
+            for sid in [sid for sid, held in table.items() if any(w is worker for w, _ in held[1].values())]:
                 del table[sid]
         worker.kill()
         if self._closed:
@@ -291,40 +302,133 @@ class WorkerPool:
         wait: bool = False,
         session: tuple[str, int] | None = None,
     ):
-        """step(state, jpeg, params) in a worker -> (new state, result dict).
-
-        `session=(sid, ver)` names the session and the version `state` belongs to: a worker that
-        holds exactly that committed state gets the frame without the blob. Call
-        `committed(sid, new_ver)` after the store accepted the result."""
-        params = {**params, "submitted": time.perf_counter()}
-        state = state or b""
+        """step(state, jpeg, params) in a worker -> (new state, result dict): `step_frame` for a
+        session of one target (target id "t0"), with that target's result as the frame's."""
         sid, ver = session if session is not None else (None, None)
+        frame_params = {k: v for k, v in params.items() if k in ("delay_ms",)}
+        states, results, frame = await self.step_frame(
+            jpeg, [TargetStep("t0", params, state or None)], frame_params, wait=wait, sid=sid, ver=ver
+        )
+        if results is None:
+            return None, frame
+        out = results[0]
+        out["frame_size"] = frame["frame_size"]
+        out["latency_ms"] = {**frame["latency_ms"], **out["latency_ms"]}
+        return (states["t0"] or None), out
+
+    async def step_frame(
+        self,
+        jpeg: bytes,
+        targets: list[TargetStep],
+        params: dict,
+        *,
+        wait: bool = False,
+        sid: str | None = None,
+        ver: int | None = None,
+    ):
+        """One frame of a session for `targets` -> ({target id: new state}, [result per target, in
+        order], frame dict {frame_size, latency_ms}); on a failure (None, None, {"error": ...}).
+
+        The targets are split over as many workers as are idle now (at least one request, at
+        most one per target), so a frame's targets are tracked in parallel when cores are free;
+        each request decodes the JPEG once. `sid`, `ver` name the session and the committed
+        version the states belong to: a worker that holds a target's tracker of exactly that
+        version gets it without the blob. Call `committed(sid, new_ver)` after the store
+        accepted the frame."""
+        params = {**params, "submitted": time.perf_counter()}
+        t0 = time.perf_counter()
+        held = self._holders.get(sid) if sid is not None else None
+        held_targets = held[1] if held is not None and held[0] == ver else {}
+        k = max(1, min(len(targets), self.size, len(self._idle)))
+        chunks = [targets[i::k] for i in range(k)]
+        live = [t.tid for t in targets]
+        replies = await asyncio.gather(
+            *(
+                self._step_chunk(jpeg, chunk, params, held_targets, live, wait=wait, sid=sid)
+                for chunk in chunks
+            ),
+            return_exceptions=True,
+        )
+        if sid is not None:
+            self._holders.pop(sid, None)  # whatever was held is superseded by this frame
+        for reply in replies:
+            if isinstance(reply, BaseException):
+                raise reply
+        for reply in replies:
+            if "error" in reply[0]:
+                return None, None, {"error": reply[0]["error"]}
+        states: dict[str, bytes] = {}
+        by_tid: dict[str, dict] = {}
+        pending: dict[str, tuple[_Worker, str]] = {}
+        latency = {"queue": 0.0, "decode": 0.0, "worker": 0.0}
+        frame_size = None
+        for chunk, (header, payload, worker) in zip(chunks, replies):
+            offset = 0
+            for target, out, n in zip(chunk, header["results"], header["lens"]):
+                states[target.tid] = payload[offset : offset + n]
+                offset += n
+                by_tid[target.tid] = out
+                if target.tid in header.get("tags", {}):
+                    pending[target.tid] = (worker, header["tags"][target.tid])
+            frame = header["frame"]
+            frame_size = frame["frame_size"]
+            lat = frame["latency_ms"]
+            latency["queue"] = max(latency["queue"], lat["queue"])
+            latency["decode"] += lat["decode"]  # one decode per request
+            latency["worker"] = max(latency["worker"], lat["worker"])  # the requests ran side by side
+        if sid is not None:
+            self._pending[sid] = ((ver or 0) + 1, pending)
+        # the way back from the workers: their reply on the socket, the event loop
+        pool_ms = (time.perf_counter() - t0) * 1000.0
+        latency["return"] = max(0.0, pool_ms - latency["queue"] - latency["worker"])
+        return states, [by_tid[t.tid] for t in targets], {"frame_size": frame_size, "latency_ms": latency}
+
+    async def _step_chunk(self, jpeg, chunk, params, held_targets, live, *, wait, sid):
+        """One worker request for `chunk` (some targets of one frame): (header, payload, worker)."""
 
         def full_request():
-            return {"op": "step", "params": params, "state_len": len(state), "sid": sid}, state + jpeg
+            blobs = [t.state or b"" for t in chunk]
+            header = {
+                "op": "frame",
+                "sid": sid,
+                "params": params,
+                "live": live,
+                "targets": [
+                    {"tid": t.tid, "params": t.params, "state_len": len(b)} for t, b in zip(chunk, blobs)
+                ],
+            }
+            return header, b"".join(blobs) + jpeg
 
-        held = self._holders.get(sid) if sid is not None else None
-        if held is not None and held[2] == ver and state:
-            request = ({"op": "step", "params": params, "state_len": 0, "sid": sid, "cached": held[1]}, jpeg)
-            prefer = held[0]
+        holders = {held_targets[t.tid][0] for t in chunk if t.tid in held_targets and t.state}
+        cached = len(holders) == 1 and all(t.tid in held_targets and t.state for t in chunk)
+        if cached:
+            prefer = holders.pop()
+            header = {
+                "op": "frame",
+                "sid": sid,
+                "params": params,
+                "live": live,
+                "targets": [
+                    {"tid": t.tid, "params": t.params, "state_len": 0, "cached": held_targets[t.tid][1]}
+                    for t in chunk
+                ],
+            }
+            request = (header, jpeg)
         else:
             request, prefer = full_request(), None
-        header, new_state, worker = await self.call(*request, wait=wait, prefer=prefer, fallback=full_request)
+        header, payload, worker = await self.call(*request, wait=wait, prefer=prefer, fallback=full_request)
         if not header.get("ok"):
             raise ServiceError("internal", f"worker refused the request: {header.get('error')}")
         if header.get("cached_hit"):
             self.affinity_hits += 1
-        if sid is not None:
-            self._holders.pop(sid, None)  # whatever was held is superseded by this frame
-            if header.get("tag"):
-                self._pending[sid] = (worker, header["tag"], (ver or 0) + 1)
-        return (new_state or None), header["result"]
+        return header, payload, worker
 
     def committed(self, sid: str, ver: int) -> None:
         """The store accepted the frame just stepped for `sid` as version `ver`."""
         pending = self._pending.pop(sid, None)
-        if pending is not None and pending[2] == ver and pending[0] in self._workers:
-            self._holders[sid] = pending
+        if pending is not None and pending[0] == ver:
+            alive = {tid: held for tid, held in pending[1].items() if held[0] in self._workers}
+            self._holders[sid] = (ver, alive)
             self._holders.move_to_end(sid)
             while len(self._holders) > HOLDERS_MAX:
                 self._holders.popitem(last=False)

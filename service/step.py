@@ -11,6 +11,9 @@ results and state bytes (tests/test_service_pool.py). Only bytes and plain dicts
 strings cross the process boundary; failures come back as `{"error": {"code", "detail"}}` data
 (with a stable problem code) instead of exception objects.
 
+A session with several targets steps them on one frame together (`advance_frame`): the JPEG is
+decoded once, then each target's tracker runs on it.
+
 params:
     op        "init" | "update" | "reinit"
     box       [x, y, w, h]           (init, reinit)
@@ -48,11 +51,53 @@ def advance(state, jpeg: bytes, params: dict):
     state it produced last, which spares `from_state`). Returns (state blob, result, tracker);
     on failure (None, {"error": ...}, None). A tracker passed in may be left half-updated by a
     failure: callers must not reuse it then."""
+    outs, frame = advance_frame(jpeg, [(state, params)], params)
+    if outs is None:
+        return None, frame, None
+    new_state, out, tracker = outs[0]
+    out["frame_size"] = frame["frame_size"]
+    out["latency_ms"] = {**frame["latency_ms"], **out["latency_ms"]}
+    return new_state, out, tracker
+
+
+def advance_frame(jpeg: bytes, targets: list[tuple[object, dict]], params: dict):
+    """Several targets of one session on one frame, the JPEG decoded once: `targets` is a list
+    of (state blob | live Tracker | None, target params {op, box, config}); `params` the frame's
+    (submitted, delay_ms). Returns ([(state blob, result, tracker)] in order, frame dict with
+    `frame_size` and `latency_ms` {queue, decode, worker}); on failure of the frame or of any
+    target (None, {"error": ...}): nothing of a frame is applied unless all of it is."""
     started = time.perf_counter()
     queue_ms = (started - params["submitted"]) * 1000.0 if "submitted" in params else 0.0
     if params.get("delay_ms"):
         time.sleep(params["delay_ms"] / 1000.0)
+    t0 = time.perf_counter()
+    try:
+        frame = decode_jpeg(jpeg)
+    except cv2.error as exc:  # e.g. over OPENCV_IO_MAX_IMAGE_PIXELS
+        return None, _error("image_too_large", f"decoder refused the image: {exc}")[1]
+    if frame is None:
+        return None, _error("invalid_image", "the JPEG could not be decoded (truncated or corrupt)")[1]
+    decode_ms = (time.perf_counter() - t0) * 1000.0
+    outs = []
+    for state, target_params in targets:
+        new_state, out, tracker = _advance_target(frame, state, target_params)
+        if new_state is None:
+            return None, out
+        outs.append((new_state, out, tracker))
+    info = {
+        "frame_size": {"w": int(frame.shape[1]), "h": int(frame.shape[0])},
+        "latency_ms": {
+            "queue": queue_ms,
+            "decode": decode_ms,
+            "worker": (time.perf_counter() - started) * 1000.0,
+        },
+    }
+    return outs, info
 
+
+def _advance_target(frame, state, params: dict):
+    """One target's init / update / reinit on a decoded frame: (state blob, result, tracker),
+    or (None, {"error": ...}, None)."""
     from pydantic import ValidationError
 
     from core import Tracker, TrackerConfig
@@ -64,15 +109,6 @@ def advance(state, jpeg: bytes, params: dict):
         TrackerError,
     )
     from core.result import TrackState
-
-    t0 = time.perf_counter()
-    try:
-        frame = decode_jpeg(jpeg)
-    except cv2.error as exc:  # e.g. over OPENCV_IO_MAX_IMAGE_PIXELS
-        return _error("image_too_large", f"decoder refused the image: {exc}")
-    if frame is None:
-        return _error("invalid_image", "the JPEG could not be decoded (truncated or corrupt)")
-    decode_ms = (time.perf_counter() - t0) * 1000.0
 
     op = params["op"]
     codec_ms = 0.0
@@ -125,14 +161,7 @@ def advance(state, jpeg: bytes, params: dict):
     out = result.to_dict()
     if op == "reinit":
         out["state"] = str(TrackState.REINITIALIZED)
-    out["frame_size"] = {"w": int(frame.shape[1]), "h": int(frame.shape[0])}
-    out["latency_ms"] = {
-        "queue": queue_ms,
-        "decode": decode_ms,
-        "track": track_ms,
-        "state_codec": codec_ms,
-        "worker": (time.perf_counter() - started) * 1000.0,
-    }
+    out["latency_ms"] = {"track": track_ms, "state_codec": codec_ms}
     out["state_bytes"] = len(new_state)
     if config_out is not None:
         out["config"] = config_out

@@ -7,8 +7,10 @@ and without pickle: every message is
 
 (`service.framing` for the part after the first length). A step request carries the tracker
 state blob and the JPEG as the payload; the reply carries the new state blob. The worker serves
-one request at a time, so a session's state is only ever touched by one process at once.
-It keeps the trackers it produced last (`TrackerCache`), so the next frame of a session that
+one request at a time, so a session's state is only ever touched by one process at once. A
+request names a session's frame and some of its targets (a several-target frame may be split
+across workers): the JPEG is decoded once per request, whatever the number of targets. The
+worker keeps the trackers it produced last (`TrackerCache`), so the next frame of a target that
 comes back to it needs neither the state blob on the socket nor `Tracker.from_state`.
 """
 
@@ -65,53 +67,83 @@ def _recv_message(sock: socket.socket) -> tuple[dict, bytes]:
 
 
 class TrackerCache:
-    """The live trackers this worker produced last, by session, each under a fresh tag.
+    """The live trackers this worker produced last, by (session, target), each under a fresh tag.
 
-    The API process sends a frame without its state blob when it knows this worker holds the
-    committed state of that session (it names the tag); a miss is answered with `cache_miss` and
-    the request comes again with the blob. An entry is taken out while a frame runs on it, so a
-    failure half-way can never leave a half-updated tracker behind.
+    The API process sends a frame without the state blobs when it knows this worker holds the
+    committed state of those targets (it names the tags); a miss is answered with `cache_miss`
+    and the request comes again with the blobs. An entry is taken out while a frame runs on it,
+    so a failure half-way can never leave a half-updated tracker behind.
     """
 
-    def __init__(self, entries: int = 64):
+    def __init__(self, entries: int = 128):
         self._entries = entries
-        self._trackers: OrderedDict[str, tuple[str, object]] = OrderedDict()
+        self._trackers: OrderedDict[tuple[str, str], tuple[str, object]] = OrderedDict()
 
-    def take(self, sid: str, tag: str):
-        entry = self._trackers.pop(sid, None)
+    def take(self, sid: str, tid: str, tag: str):
+        entry = self._trackers.pop((sid, tid), None)
         return entry[1] if entry is not None and entry[0] == tag else None
 
-    def put(self, sid: str, tracker) -> str:
+    def put(self, sid: str, tid: str, tracker) -> str:
         tag = secrets.token_hex(8)
-        self._trackers[sid] = (tag, tracker)
+        self._trackers[(sid, tid)] = (tag, tracker)
         while len(self._trackers) > self._entries:
             self._trackers.popitem(last=False)
         return tag
 
+    def keep_only(self, sid: str, live: set[str]) -> None:
+        """Free the trackers of `sid`'s targets that are gone (removed since)."""
+        for key in [key for key in self._trackers if key[0] == sid and key[1] not in live]:
+            del self._trackers[key]
+
+
+def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
+    """One frame of one session for some of its targets: `targets` is a list of {tid, params,
+    state_len, cached}; the payload is their state blobs (those not cached) and then the JPEG."""
+    from service.step import advance_frame
+
+    sid, targets = header.get("sid"), header["targets"]
+    if sid and "live" in header:
+        cache.keep_only(sid, set(header["live"]))
+    states, offset, hit = [], 0, False
+    for target in targets:
+        tag = target.get("cached")
+        if tag and sid:
+            tracker = cache.take(sid, target["tid"], tag)
+            if tracker is None:
+                return {"ok": False, "error": "cache_miss"}, b""
+            states.append(tracker)
+            hit = True
+        else:
+            n = target["state_len"]
+            states.append(payload[offset : offset + n] if n else None)
+            offset += n
+            if sid:
+                cache.take(sid, target["tid"], "")  # whatever this worker held is superseded
+    jpeg = payload[offset:]
+    outs, frame = advance_frame(jpeg, [(st, t["params"]) for st, t in zip(states, targets)], header["params"])
+    if outs is None:
+        return {"ok": True, "error": frame["error"], "cached_hit": hit}, b""
+    results, tags, blobs = [], {}, []
+    for target, (new_state, out, tracker) in zip(targets, outs):
+        results.append(out)
+        blobs.append(new_state)
+        if sid:
+            tags[target["tid"]] = cache.put(sid, target["tid"], tracker)
+    reply = {
+        "ok": True,
+        "frame": frame,
+        "results": results,
+        "lens": [len(b) for b in blobs],
+        "tags": tags,
+        "cached_hit": hit,
+    }
+    return reply, b"".join(blobs)
+
 
 def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
-    from service.step import advance
-
     op = header.get("op")
-    if op == "step":
-        sid, tag = header.get("sid"), header.get("cached")
-        if tag and sid:
-            state = cache.take(sid, tag)
-            if state is None:
-                return {"ok": False, "error": "cache_miss"}, b""
-            jpeg = payload
-        else:
-            state_len = header["state_len"]
-            state = payload[:state_len] if state_len else None
-            jpeg = payload[state_len:]
-            if sid:
-                cache.take(sid, "")  # whatever this worker held for sid is superseded
-        new_state, result, tracker = advance(state, jpeg, header["params"])
-        new_state = new_state or b""
-        reply = {"ok": True, "result": result, "state_len": len(new_state), "cached_hit": bool(tag)}
-        if sid and tracker is not None:
-            reply["tag"] = cache.put(sid, tracker)
-        return reply, new_state
+    if op == "frame":
+        return _step_frame(header, payload, cache)
     if op == "ping":  # also says what the worker set for itself (tests, debugging)
         env = {name: os.environ.get(name) for name in (*THREAD_ENV, PIXEL_CAP_ENV)}
         return {"ok": True, "pid": os.getpid(), "env": env}, b""

@@ -50,7 +50,7 @@ async def _create(store, sid="s1", ttl_ms=TTL_MS, max_sessions=100):
     return await store.create(
         sid,
         meta={"frame_size": {"w": 4, "h": 3}},
-        state=b"\x00state-0",
+        states={"t0": b"\x00state-0"},
         last={"seq": 0},
         seq=0,
         ttl_ms=ttl_ms,
@@ -62,10 +62,10 @@ async def test_create_read_roundtrip(store):
     rec = await _create(store)
     assert rec.ver == 1
     got = await store.read("s1")
-    assert (got.ver, got.seq, got.state, got.last, got.meta) == (
+    assert (got.ver, got.seq, got.states, got.last, got.meta) == (
         1,
         0,
-        b"\x00state-0",
+        {"t0": b"\x00state-0"},
         {"seq": 0},
         {"frame_size": {"w": 4, "h": 3}},
     )
@@ -78,11 +78,11 @@ async def test_commit_bumps_version_and_releases_lease(store):
     assert token
     assert await store.acquire("s1", 2000) is None  # lease held
     new_ver = await store.commit(
-        "s1", token=token, ver=1, seq=1, state=b"state-1", last={"seq": 1}, ttl_ms=TTL_MS, dropped=2
+        "s1", token=token, ver=1, seq=1, states={"t0": b"state-1"}, last={"seq": 1}, ttl_ms=TTL_MS, dropped=2
     )
     assert new_ver == 2
     rec = await store.read("s1")
-    assert (rec.ver, rec.seq, rec.state, rec.dropped, rec.processed) == (2, 1, b"state-1", 2, 2)
+    assert (rec.ver, rec.seq, rec.states, rec.dropped, rec.processed) == (2, 1, {"t0": b"state-1"}, 2, 2)
     assert await store.acquire("s1", 2000) is not None  # commit released the lease
 
 
@@ -90,9 +90,9 @@ async def test_commit_with_stale_version_is_refused(store):
     await _create(store)
     token = await store.acquire("s1", 2000)
     with pytest.raises(ServiceError) as err:
-        await store.commit("s1", token=token, ver=7, seq=1, state=b"x", last={}, ttl_ms=TTL_MS)
+        await store.commit("s1", token=token, ver=7, seq=1, states={"t0": b"x"}, last={}, ttl_ms=TTL_MS)
     assert err.value.code == "session_busy"
-    assert (await store.read("s1")).state == b"\x00state-0"
+    assert (await store.read("s1")).states["t0"] == b"\x00state-0"
 
 
 async def test_commit_after_lease_expired_is_refused(store):
@@ -102,11 +102,14 @@ async def test_commit_after_lease_expired_is_refused(store):
     await asyncio.sleep(0.12)
     fast = await store.acquire("s1", 2000)
     assert fast is not None
-    assert await store.commit("s1", token=fast, ver=1, seq=1, state=b"fast", last={}, ttl_ms=TTL_MS) == 2
+    assert (
+        await store.commit("s1", token=fast, ver=1, seq=1, states={"t0": b"fast"}, last={}, ttl_ms=TTL_MS)
+        == 2
+    )
     with pytest.raises(ServiceError) as err:
-        await store.commit("s1", token=slow, ver=1, seq=1, state=b"slow", last={}, ttl_ms=TTL_MS)
+        await store.commit("s1", token=slow, ver=1, seq=1, states={"t0": b"slow"}, last={}, ttl_ms=TTL_MS)
     assert err.value.code == "session_busy"
-    assert (await store.read("s1")).state == b"fast"
+    assert (await store.read("s1")).states["t0"] == b"fast"
 
 
 async def test_release_only_own_lease(store):
@@ -158,7 +161,7 @@ async def test_idle_session_expires_to_410_and_traffic_slides_ttl(store):
         await asyncio.sleep(0.15)
         token = await store.acquire("s1", 1000)
         rec = await store.read("s1")
-        await store.commit("s1", token=token, ver=rec.ver, seq=seq, state=b"s", last={}, ttl_ms=300)
+        await store.commit("s1", token=token, ver=rec.ver, seq=seq, states={"t0": b"s"}, last={}, ttl_ms=300)
     await asyncio.sleep(0.4)
     with pytest.raises(ServiceError) as err:
         await store.read("s1")
@@ -204,10 +207,16 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
             rec = await writer.read("s1")
             token = await writer.acquire("s1", 2000)
             await writer.commit(
-                "s1", token=token, ver=rec.ver, seq=i, state=f"v{i}".encode(), last={"seq": i}, ttl_ms=TTL_MS
+                "s1",
+                token=token,
+                ver=rec.ver,
+                seq=i,
+                states={"t0": f"v{i}".encode()},
+                last={"seq": i},
+                ttl_ms=TTL_MS,
             )
             got = await reader.read("s1")
-            assert (got.ver, got.state, got.seq) == (i + 1, f"v{i}".encode(), i)
+            assert (got.ver, got.states, got.seq) == (i + 1, {"t0": f"v{i}".encode()}, i)
     finally:
         await a.close()
         await b.close()
@@ -227,16 +236,17 @@ async def _store_and_raw_client(redis_url, prefix):
         await store.close()
 
 
-async def test_redis_keeps_one_blob_per_session(redis_url, redis_prefix):
-    """Committed, refused and deleted writes leave no orphan state blobs behind."""
+async def test_redis_keeps_one_blob_per_target(redis_url, redis_prefix):
+    """Committed, refused and deleted writes leave no orphan state blobs behind (here: one
+    target, so one blob)."""
     async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
         await _create(store)
         for i in range(1, 4):
             token = await store.acquire("s1", 2000)
-            await store.commit("s1", token=token, ver=i, seq=i, state=b"s", last={}, ttl_ms=TTL_MS)
+            await store.commit("s1", token=token, ver=i, seq=i, states={"t0": b"s"}, last={}, ttl_ms=TTL_MS)
         token = await store.acquire("s1", 2000)
         with pytest.raises(ServiceError):
-            await store.commit("s1", token=token, ver=1, seq=9, state=b"x", last={}, ttl_ms=TTL_MS)
+            await store.commit("s1", token=token, ver=1, seq=9, states={"t0": b"x"}, last={}, ttl_ms=TTL_MS)
         blobs = [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")]
         assert len(blobs) == 1
         assert await raw.pttl(blobs[0]) > 0
@@ -251,7 +261,10 @@ async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url,
         await _create(store)
         await raw.script_flush()
         token = await store.acquire("s1", 2000)
-        assert await store.commit("s1", token=token, ver=1, seq=1, state=b"s", last={}, ttl_ms=TTL_MS) == 2
+        assert (
+            await store.commit("s1", token=token, ver=1, seq=1, states={"t0": b"s"}, last={}, ttl_ms=TTL_MS)
+            == 2
+        )
 
 
 async def test_acquire_read_takes_lease_and_record_together(store):
@@ -259,11 +272,11 @@ async def test_acquire_read_takes_lease_and_record_together(store):
     got = await store.acquire_read("s1", 2000)
     assert got is not None
     token, rec = got
-    assert (rec.ver, rec.state) == (1, b"\x00state-0")
+    assert (rec.ver, rec.states) == (1, {"t0": b"\x00state-0"})
     assert await store.acquire_read("s1", 2000) is None  # the lease is held
-    await store.commit("s1", token=token, ver=1, seq=1, state=b"n", last={}, ttl_ms=TTL_MS)
+    await store.commit("s1", token=token, ver=1, seq=1, states={"t0": b"n"}, last={}, ttl_ms=TTL_MS)
     token2, rec2 = await store.acquire_read("s1", 2000)
-    assert (rec2.ver, rec2.state) == (2, b"n")
+    assert (rec2.ver, rec2.states) == (2, {"t0": b"n"})
     await store.release("s1", token2)
     with pytest.raises(ServiceError) as err:
         await store.acquire_read("nope", 2000)
@@ -272,3 +285,135 @@ async def test_acquire_read_takes_lease_and_record_together(store):
     with pytest.raises(ServiceError) as err:
         await store.acquire_read("s1", 2000)
     assert err.value.code == "session_expired"
+
+
+# ---------------------------------------------------------------- several targets in one session
+
+
+async def _create_three(store, sid="m1"):
+    return await store.create(
+        sid,
+        meta={"targets": ["a", "b", "c"]},
+        states={"a": b"a0", "b": b"b0", "c": b"c0"},
+        last={"seq": 0},
+        seq=0,
+        ttl_ms=TTL_MS,
+        max_sessions=100,
+    )
+
+
+async def test_several_targets_round_trip_as_one_record(store):
+    rec = await _create_three(store)
+    assert rec.states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+    got = await store.read("m1")
+    assert got.states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+
+
+async def test_a_frame_commits_every_target_and_seq_together(store):
+    await _create_three(store)
+    token, rec = await store.acquire_read("m1", 2000)
+    states = {"a": b"a1", "b": b"b1", "c": b"c1"}
+    assert (
+        await store.commit(
+            "m1", token=token, ver=rec.ver, seq=1, states=states, last={"seq": 1}, ttl_ms=TTL_MS
+        )
+        == 2
+    )
+    got = await store.read("m1")
+    assert (got.ver, got.seq, got.states, got.last) == (2, 1, states, {"seq": 1})
+
+
+async def test_a_refused_frame_leaves_every_target_as_it_was(store):
+    """All-or-nothing: a writer whose lease is gone changes no target at all (not the first
+    ones it wrote, not the seq)."""
+    await _create_three(store)
+    slow = await store.acquire("m1", 50)
+    await asyncio.sleep(0.12)
+    with pytest.raises(ServiceError) as err:
+        await store.commit(
+            "m1", token=slow, ver=1, seq=1, states={"a": b"X", "b": b"X", "c": b"X"}, last={}, ttl_ms=TTL_MS
+        )
+    assert err.value.code == "session_busy"
+    got = await store.read("m1")
+    assert (got.ver, got.seq, got.states) == (1, 0, {"a": b"a0", "b": b"b0", "c": b"c0"})
+
+
+async def test_commit_keeps_adds_and_removes_targets(store):
+    await _create_three(store)
+    token, rec = await store.acquire_read("m1", 2000)
+    # b kept as stored, c removed, d added; nothing tracked (processed + 0)
+    await store.commit(
+        "m1",
+        token=token,
+        ver=rec.ver,
+        seq=0,
+        states={"a": b"a1", "b": None, "d": b"d0"},
+        last={},
+        ttl_ms=TTL_MS,
+        processed=0,
+    )
+    got = await store.read("m1")
+    assert (got.ver, got.seq, got.processed) == (2, 0, 1)
+    assert got.states == {"a": b"a1", "b": b"b0", "d": b"d0"}
+
+
+async def test_commit_cannot_keep_a_target_the_session_does_not_have(store):
+    await _create_three(store)
+    token, rec = await store.acquire_read("m1", 2000)
+    with pytest.raises(ServiceError) as err:
+        await store.commit("m1", token=token, ver=rec.ver, seq=1, states={"zz": None}, last={}, ttl_ms=TTL_MS)
+    assert err.value.code == "internal"
+    assert (await store.read("m1")).states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+
+
+async def test_redis_frees_a_removed_targets_blob_at_once(redis_url, redis_prefix):
+    """One blob per live target, none left behind by a removal, a refused frame or a delete."""
+    async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
+
+        async def blob_keys():
+            return sorted([k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")])
+
+        await _create_three(store)
+        assert len(await blob_keys()) == 3
+        token, rec = await store.acquire_read("m1", 2000)
+        await store.commit(
+            "m1", token=token, ver=rec.ver, seq=1, states={"a": b"a1", "b": b"b1"}, last={}, ttl_ms=TTL_MS
+        )
+        keys = await blob_keys()
+        assert len(keys) == 2 and not any(b":c." in k for k in keys)
+        token, rec = await store.acquire_read("m1", 2000)
+        await store.commit("m1", token=token, ver=rec.ver, seq=1, states={"a": None}, last={}, ttl_ms=TTL_MS)
+        assert len(await blob_keys()) == 1
+        token = await store.acquire("m1", 2000)
+        with pytest.raises(ServiceError):
+            await store.commit(
+                "m1", token=token, ver=1, seq=9, states={"a": b"x", "q": b"y"}, last={}, ttl_ms=TTL_MS
+            )
+        assert len(await blob_keys()) == 1
+        for key in await blob_keys():
+            assert await raw.pttl(key) > 0
+        await store.delete("m1")
+        assert await blob_keys() == []
+
+
+async def test_two_redis_replicas_agree_on_kept_and_removed_targets(redis_url, redis_prefix):
+    """A replica whose cached version is stale reads every target again, including the ones
+    another replica kept without rewriting them."""
+    a, b = _redis_store(redis_url, redis_prefix), _redis_store(redis_url, redis_prefix)
+    try:
+        await _create_three(a)
+        assert (await b.read("m1")).states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+        token, rec = await a.acquire_read("m1", 2000)
+        await a.commit(
+            "m1", token=token, ver=rec.ver, seq=1, states={"a": b"a1", "c": None}, last={}, ttl_ms=TTL_MS
+        )
+        assert (await b.read("m1")).states == {"a": b"a1", "c": b"c0"}
+        token, rec = await b.acquire_read("m1", 2000)
+        await b.commit(
+            "m1", token=token, ver=rec.ver, seq=2, states={"a": None, "c": b"c2"}, last={}, ttl_ms=TTL_MS
+        )
+        assert (await a.read("m1")).states == {"a": b"a1", "c": b"c2"}
+        assert (await b.read("m1")).states == {"a": b"a1", "c": b"c2"}
+    finally:
+        await a.close()
+        await b.close()

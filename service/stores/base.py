@@ -1,8 +1,9 @@
 """The interface every session store implements.
 
 A session is one record: `ver` (rises by one per commit; the fencing token), `seq` (last applied
-client frame counter), `meta` (config, frame size, owner, created), `state` (tracker state blob),
-`last` (last result, for idempotent replay) and counters. Writers follow one protocol:
+client frame counter), `meta` (config, frame size, owner, created, the targets), `states` (one
+tracker state blob per target, by target id), `last` (last result, for idempotent replay) and
+counters. Writers follow one protocol:
 
     token, rec = await store.acquire_read(sid, lease_ms)  # None: another writer holds the lease
                                                       # 404 / 410 raised as ServiceError
@@ -11,7 +12,9 @@ client frame counter), `meta` (config, frame size, owner, created), `state` (tra
     await store.release(sid, token)                   # on failure paths (commit releases itself)
 
 The commit checks the version at the store, so a writer that lost its lease (paused past the
-lease, or crashed and came back) can never overwrite newer state.
+lease, or crashed and came back) can never overwrite newer state. A commit writes every target's
+blob of a frame and the new `seq` at once, or nothing: a frame is never half applied, whatever
+happens to the writer in between.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ class SessionRecord:
     ver: int
     seq: int
     meta: dict
-    state: bytes
+    states: dict[str, bytes]  # target id -> tracker state blob
     last: dict | None
     processed: int
     dropped: int
@@ -37,7 +40,15 @@ class SessionStore(Protocol):
     kind: str  # "memory" | "redis"
 
     async def create(
-        self, sid: str, *, meta: dict, state: bytes, last: dict, seq: int, ttl_ms: int, max_sessions: int
+        self,
+        sid: str,
+        *,
+        meta: dict,
+        states: dict[str, bytes],
+        last: dict,
+        seq: int,
+        ttl_ms: int,
+        max_sessions: int,
     ) -> SessionRecord:
         """Store a new session at ver 1; ServiceError too_many_sessions when full."""
 
@@ -61,14 +72,20 @@ class SessionStore(Protocol):
         token: str,
         ver: int,
         seq: int,
-        state: bytes,
+        states: dict[str, bytes | None],
         last: dict,
         ttl_ms: int,
         meta: dict | None = None,
         dropped: int = 0,
+        processed: int = 1,
     ) -> int:
         """Compare-and-set write: lease token still ours and ver unchanged -> ver + 1, sliding TTL
-        refreshed, lease released. Otherwise ServiceError session_busy (nothing written)."""
+        refreshed, lease released. Otherwise ServiceError session_busy (nothing written).
+
+        `states` is the session's whole set of targets after this commit: a blob replaces that
+        target's state, None keeps the stored one, and a stored target left out is removed (its
+        blob freed in the same step). `processed`: frames this commit counts (0 for a target
+        removal, which tracks nothing)."""
 
     async def delete(self, sid: str) -> None:
         """Remove the session and leave a tombstone (later calls answer 410)."""

@@ -40,7 +40,9 @@ class MemoryStore:
     @staticmethod
     def _copy(rec: SessionRecord) -> SessionRecord:
         """Callers get their own copy, as they would from Redis: no aliasing of stored dicts."""
-        return replace(rec, meta=copy.deepcopy(rec.meta), last=copy.deepcopy(rec.last))
+        return replace(
+            rec, meta=copy.deepcopy(rec.meta), states=dict(rec.states), last=copy.deepcopy(rec.last)
+        )
 
     def _live(self, sid: str) -> SessionRecord | None:
         rec = self._records.get(sid)
@@ -57,7 +59,7 @@ class MemoryStore:
         self._known.pop(sid, None)
         return not_found_error(sid)
 
-    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
+    async def create(self, sid, *, meta, states, last, seq, ttl_ms, max_sessions):
         if await self.count() >= max_sessions:
             raise ServiceError(
                 "too_many_sessions",
@@ -70,7 +72,7 @@ class MemoryStore:
             ver=1,
             seq=seq,
             meta=copy.deepcopy(meta),
-            state=bytes(state),
+            states={tid: bytes(blob) for tid, blob in states.items()},
             last=copy.deepcopy(last),
             processed=1,
             dropped=0,
@@ -107,7 +109,7 @@ class MemoryStore:
             raise self._missing(sid)
         return self._copy(rec)
 
-    async def commit(self, sid, *, token, ver, seq, state, last, ttl_ms, meta=None, dropped=0):
+    async def commit(self, sid, *, token, ver, seq, states, last, ttl_ms, meta=None, dropped=0, processed=1):
         now = _now_ms()
         lease = self._leases.get(sid)
         if lease is None or lease.token != token or lease.until_ms <= now:
@@ -117,13 +119,17 @@ class MemoryStore:
             raise self._missing(sid)
         if rec.ver != ver:
             raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
+        unknown = [tid for tid, blob in states.items() if blob is None and tid not in rec.states]
+        if unknown:
+            raise ServiceError("internal", f"commit keeps targets the session does not have: {unknown}")
         rec.ver += 1
         rec.seq = seq
-        rec.state = bytes(state)
+        # One assignment of the whole target set: kept blobs carried over, left-out ones gone.
+        rec.states = {tid: rec.states[tid] if blob is None else bytes(blob) for tid, blob in states.items()}
         rec.last = copy.deepcopy(last)
         if meta is not None:
             rec.meta = copy.deepcopy(meta)
-        rec.processed += 1
+        rec.processed += processed
         rec.dropped += dropped
         rec.expires_at_ms = now + ttl_ms
         self._known[sid] = ("created", now + ttl_ms + self._grace_ms)

@@ -2,21 +2,24 @@
 
 Keys (hash-tagged on the session id so each per-session script stays in one cluster slot):
 
-    {p}:{sid}:s        hash   ver, seq, meta (JSON), last (JSON), processed, dropped, blob (id)
-    {p}:{sid}:b:<id>   string the tracker state blob that `blob` names (one per committed version)
+    {p}:{sid}:s        hash   ver, seq, meta (JSON), last (JSON), processed, dropped,
+                              blobs (JSON: target id -> blob id)
+    {p}:{sid}:b:<id>   string one target's tracker state blob (one per target and committed version)
     {p}:{sid}:lock     string lease token, PX = lease
     {p}:{sid}:known    string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
     {p}:sessions       zset   sid -> expiry (ms); counts live sessions for max_sessions
 
-A commit writes the new blob under a fresh key with a plain SET, then runs a small Lua
-compare-and-set (lease token and `ver`, the fencing token) that points the hash at it, deletes
-the previous blob and slides the TTL of every key; both go in one pipelined round trip. Passing a
+A commit writes each target's new blob under a fresh key with a plain SET, then runs a small Lua
+compare-and-set (lease token and `ver`, the fencing token) that points the hash at all of them
+at once, deletes the blobs they replace (and those of removed targets) and slides the TTL of
+every key; both go in one pipelined round trip. So a frame of a several-target session is
+applied whole or not at all: until the script runs, the hash names the old blobs only. Passing a
 half-megabyte blob through a Lua script as an argument costs about twice a plain SET, hence the
-indirection (commit 1.7 -> 1.1 ms, docs/BENCHMARKS.md, Service). A losing writer's blob is deleted
-(and would expire anyway).
+indirection (commit 1.7 -> 1.1 ms, docs/BENCHMARKS.md, Service). A losing writer's blobs are
+deleted (and would expire anyway).
 
-Each replica keeps the last state blob it saw per session, keyed by `ver`: a read then fetches
-the blob only when another replica has committed since. `ver` names one immutable state, so the
+Each replica keeps the last state blobs it saw per session, keyed by `ver`: a read then fetches
+the blobs only when another replica has committed since. `ver` names one immutable state, so the
 cache is exact, never stale (read 0.64 -> 0.14 ms, same section). Connection errors become 503 state_store_unavailable; the client retries with backoff,
 has timeouts and health checks, so it reconnects by itself after a Redis restart.
 """
@@ -38,66 +41,94 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error
 
-# KEYS: s, known, index, blob   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, seq, meta,
-# last, blob_id
+# KEYS: s, known, index, blob keys...   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, seq,
+# meta, last, blobs (JSON target id -> blob id)
 _CREATE = """
 redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[2])
 if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[5]) then
-  redis.call('DEL', KEYS[4])
+  for i = 4, #KEYS do redis.call('DEL', KEYS[i]) end
   return 0
 end
 redis.call('HSET', KEYS[1], 'ver', 1, 'seq', ARGV[6], 'meta', ARGV[7], 'last', ARGV[8],
-           'processed', 1, 'dropped', 0, 'blob', ARGV[9])
+           'processed', 1, 'dropped', 0, 'blobs', ARGV[9])
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[3]) + tonumber(ARGV[4]))
 redis.call('ZADD', KEYS[3], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
 return 1
 """
 
-# KEYS: s, lock, known, index, new blob   ARGV: token, ver, seq, last, meta ('' = keep),
-# dropped, ttl_ms, grace_ms, sid, now_ms, new blob id, blob key prefix
+# KEYS: s, lock, known, index, new blob keys...   ARGV: token, ver, seq, last, meta ('' = keep),
+# dropped, ttl_ms, grace_ms, sid, now_ms, blobs (JSON target id -> new blob id, '' = keep the
+# stored one; targets left out are removed), blob key prefix, processed increment.
+# Every check comes before the first write, so a refused commit changes nothing.
 _COMMIT = """
 if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
-local f = redis.call('HMGET', KEYS[1], 'ver', 'blob')
+local f = redis.call('HMGET', KEYS[1], 'ver', 'blobs')
 if not f[1] then return -2 end
 if tonumber(f[1]) ~= tonumber(ARGV[2]) then return -3 end
+local old = cjson.decode(f[2])
+local new = cjson.decode(ARGV[11])
+for tid, id in pairs(new) do
+  if id == '' then
+    if not old[tid] then return -4 end
+    new[tid] = old[tid]
+  end
+end
 local new_ver = tonumber(f[1]) + 1
-redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'last', ARGV[4], 'blob', ARGV[11])
+for tid, id in pairs(old) do
+  if new[tid] ~= id then redis.call('DEL', ARGV[12] .. id) end
+end
+redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'last', ARGV[4],
+           'blobs', cjson.encode(new))
 if ARGV[5] ~= '' then redis.call('HSET', KEYS[1], 'meta', ARGV[5]) end
-redis.call('HINCRBY', KEYS[1], 'processed', 1)
+redis.call('HINCRBY', KEYS[1], 'processed', ARGV[13])
 redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[6])
-if f[2] and f[2] ~= ARGV[11] then redis.call('DEL', ARGV[12] .. f[2]) end
 redis.call('PEXPIRE', KEYS[1], ARGV[7])
-redis.call('PEXPIRE', KEYS[5], ARGV[7])
+for _, id in pairs(new) do redis.call('PEXPIRE', ARGV[12] .. id, ARGV[7]) end
 redis.call('SET', KEYS[3], 'created', 'PX', tonumber(ARGV[7]) + tonumber(ARGV[8]))
 redis.call('ZADD', KEYS[4], tonumber(ARGV[10]) + tonumber(ARGV[7]), ARGV[9])
 redis.call('DEL', KEYS[2])
 return new_ver
 """
 
-# KEYS: s, known   ARGV: version of the state blob the caller already holds ('' = none), blob
-# key prefix. One round trip; the blob only travels when the caller's copy is out of date.
-_READ = """
-local f = redis.call('HMGET', KEYS[1], 'ver', 'seq', 'meta', 'last', 'processed', 'dropped',
-                     'blob')
-if not f[1] then return {false, redis.call('GET', KEYS[2])} end
-local state = false
-if f[1] ~= ARGV[1] then state = redis.call('GET', ARGV[2] .. f[7]) end
-return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', KEYS[1]), state}
+# The record's fields, then the blobs as {target id, blob, ...} only when the caller's cached
+# version (ARGV[1] of _READ, ARGV[3] of _ACQUIRE_READ) is another one; a blob that has expired
+# comes back as false.
+_RECORD = """
+local function record(s, cached_ver, prefix)
+  local f = redis.call('HMGET', s, 'ver', 'seq', 'meta', 'last', 'processed', 'dropped', 'blobs')
+  local blobs = false
+  if f[1] ~= cached_ver then
+    blobs = {}
+    for tid, id in pairs(cjson.decode(f[7])) do
+      table.insert(blobs, tid)
+      table.insert(blobs, redis.call('GET', prefix .. id))
+    end
+  end
+  return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', s), blobs}
+end
 """
+
+# KEYS: s, known   ARGV: cached ver ('' = none), blob key prefix. One round trip.
+_READ = (
+    _RECORD
+    + """
+if redis.call('EXISTS', KEYS[1]) == 0 then return {false, redis.call('GET', KEYS[2])} end
+return record(KEYS[1], ARGV[1], ARGV[2])
+"""
+)
 
 # KEYS: s, known, lock   ARGV: token, lease_ms, cached ver ('' = none), blob key prefix.
 # _READ plus the lease, in one round trip: {0} when someone else holds the lease; no lease is
 # taken for a session that is gone.
-_ACQUIRE_READ = """
-local f = redis.call('HMGET', KEYS[1], 'ver', 'seq', 'meta', 'last', 'processed', 'dropped',
-                     'blob')
-if not f[1] then return {false, redis.call('GET', KEYS[2])} end
+_ACQUIRE_READ = (
+    _RECORD
+    + """
+if redis.call('EXISTS', KEYS[1]) == 0 then return {false, redis.call('GET', KEYS[2])} end
 if not redis.call('SET', KEYS[3], ARGV[1], 'NX', 'PX', ARGV[2]) then return {0} end
-local state = false
-if f[1] ~= ARGV[3] then state = redis.call('GET', ARGV[4] .. f[7]) end
-return {f[1], f[2], f[3], f[4], f[5], f[6], redis.call('PTTL', KEYS[1]), state}
+return record(KEYS[1], ARGV[3], ARGV[4])
 """
+)
 
 # KEYS: lock   ARGV: token
 _RELEASE = """
@@ -107,9 +138,10 @@ return 0
 
 # KEYS: s, lock, known, index   ARGV: sid, grace_ms, blob key prefix
 _DELETE = """
-local blob = redis.call('HGET', KEYS[1], 'blob')
-if not blob then return 0 end
-redis.call('DEL', KEYS[1], KEYS[2], ARGV[3] .. blob)
+local blobs = redis.call('HGET', KEYS[1], 'blobs')
+if not blobs then return 0 end
+for _, id in pairs(cjson.decode(blobs)) do redis.call('DEL', ARGV[3] .. id) end
+redis.call('DEL', KEYS[1], KEYS[2])
 redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[2])
 redis.call('ZREM', KEYS[4], ARGV[1])
 return 1
@@ -138,9 +170,10 @@ class RedisStore:
         (`open_store` passes them); the rest are how this client talks to Redis."""
         self.prefix = prefix
         self._grace_ms = tombstone_grace_ms
-        # sid -> (ver, state) this replica wrote or read last. `ver` names one immutable state,
-        # so a hit is exact; a miss (another replica committed since) just fetches the blob.
-        self._cache: OrderedDict[str, tuple[int, bytes]] = OrderedDict()
+        # sid -> (ver, {target id: blob}) this replica wrote or read last. `ver` names one
+        # immutable state, so a hit is exact; a miss (another replica committed since) just
+        # fetches the blobs.
+        self._cache: OrderedDict[str, tuple[int, dict[str, bytes]]] = OrderedDict()
         self._cache_entries = state_cache_entries
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
@@ -188,27 +221,26 @@ class RedisStore:
         except RedisError as exc:
             raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
 
-    async def _set_then_script(
-        self, blob_key: str, state: bytes, ttl_ms: int, script, keys: list, args: list
-    ):
-        """SET the blob and run `script` in one round trip. EVALSHA directly: redis-py's
-        pipelined scripts check SCRIPT EXISTS first, which costs a second round trip."""
+    async def _set_then_script(self, blobs: dict[str, bytes], ttl_ms: int, script, keys: list, args: list):
+        """SET the blobs (key -> bytes) and run `script` in one round trip. EVALSHA directly:
+        redis-py's pipelined scripts check SCRIPT EXISTS first, which costs a second round trip."""
         for attempt in (1, 2):
             async with self.redis.pipeline(transaction=False) as pipe:
-                pipe.set(blob_key, state, px=ttl_ms)
+                for key, blob in blobs.items():
+                    pipe.set(key, blob, px=ttl_ms)
                 pipe.evalsha(script.sha, len(keys), *keys, *args)
                 try:
-                    _, result = await self._call(pipe.execute())
-                    return result
+                    replies = await self._call(pipe.execute())
+                    return replies[-1]
                 except NoScriptError:  # Redis restarted and lost its script cache
                     if attempt == 2:
                         raise
                     await self._call(self.redis.script_load(script.script))
 
-    def _remember(self, sid: str, ver: int, state: bytes) -> None:
+    def _remember(self, sid: str, ver: int, states: dict[str, bytes]) -> None:
         if self._cache_entries <= 0:
             return
-        self._cache[sid] = (ver, state)
+        self._cache[sid] = (ver, states)
         self._cache.move_to_end(sid)
         while len(self._cache) > self._cache_entries:
             self._cache.popitem(last=False)
@@ -226,17 +258,17 @@ class RedisStore:
 
     # ------------------------------------------------------------------ the interface
 
-    async def create(self, sid, *, meta, state, last, seq, ttl_ms, max_sessions):
+    async def create(self, sid, *, meta, states, last, seq, ttl_ms, max_sessions):
         s, _lock, known = self._keys(sid)
-        blob_id = secrets.token_hex(8)
-        blob_key = self._blob_prefix(sid) + blob_id
+        states = {tid: bytes(blob) for tid, blob in states.items()}
+        ids = {tid: f"{tid}.{secrets.token_hex(8)}" for tid in states}
+        blobs = {self._blob_prefix(sid) + ids[tid]: blob for tid, blob in states.items()}
         now = _now_ms()
         ok = await self._set_then_script(
-            blob_key,
-            bytes(state),
+            blobs,
             ttl_ms,
             self._create,
-            [s, known, self._index, blob_key],
+            [s, known, self._index, *blobs],
             [
                 sid,
                 now,
@@ -246,7 +278,7 @@ class RedisStore:
                 seq,
                 json.dumps(meta),
                 json.dumps(last),
-                blob_id,
+                json.dumps(ids),
             ],
         )
         if not ok:
@@ -255,13 +287,13 @@ class RedisStore:
                 f"{max_sessions} sessions are open",
                 retry_after_s=max(1.0, ttl_ms / 1000),
             )
-        self._remember(sid, 1, bytes(state))
+        self._remember(sid, 1, states)
         return SessionRecord(
             session_id=sid,
             ver=1,
             seq=seq,
             meta=meta,
-            state=bytes(state),
+            states=dict(states),
             last=last,
             processed=1,
             dropped=0,
@@ -310,37 +342,43 @@ class RedisStore:
             if marker == b"created":
                 raise expired_error(sid, "expired")
             raise not_found_error(sid)
-        ver, seq, meta, last, processed, dropped, pttl, state = reply
+        ver, seq, meta, last, processed, dropped, pttl, flat = reply
         ver = int(ver)
-        if state is None:
+        if flat is None:
             if cached is None or cached[0] != ver:
-                # the blob expired a moment before its hash: the session is ending anyway
+                # the blobs changed a moment after the script looked: the session is ending anyway
                 raise expired_error(sid, "expired")
-            state = cached[1]  # our cached copy is the current version
+            states = dict(cached[1])  # our cached copy is the current version
         else:
-            self._remember(sid, ver, state)
+            states = {flat[i].decode(): flat[i + 1] for i in range(0, len(flat), 2)}
+            if any(blob is None for blob in states.values()):
+                # a blob expired a moment before its hash: the session is ending anyway
+                raise expired_error(sid, "expired")
+            self._remember(sid, ver, dict(states))
         return SessionRecord(
             session_id=sid,
             ver=ver,
             seq=int(seq),
             meta=json.loads(meta),
-            state=state,
+            states=states,
             last=json.loads(last) if last else None,
             processed=int(processed or 0),
             dropped=int(dropped or 0),
             expires_at_ms=_now_ms() + max(int(pttl), 0),
         )
 
-    async def commit(self, sid, *, token, ver, seq, state, last, ttl_ms, meta=None, dropped=0):
+    async def commit(self, sid, *, token, ver, seq, states, last, ttl_ms, meta=None, dropped=0, processed=1):
         s, lock, known = self._keys(sid)
-        blob_id = token  # unique per writer, so racing writers never share a blob key
-        blob_key = self._blob_prefix(sid) + blob_id
+        # The token is unique per writer, so racing writers never share a blob key.
+        ids = {tid: "" if blob is None else f"{tid}.{token}" for tid, blob in states.items()}
+        blobs = {
+            self._blob_prefix(sid) + ids[tid]: bytes(blob) for tid, blob in states.items() if blob is not None
+        }
         result = await self._set_then_script(
-            blob_key,
-            bytes(state),
+            blobs,
             ttl_ms,
             self._commit,
-            [s, lock, known, self._index, blob_key],
+            [s, lock, known, self._index, *blobs],
             [
                 token,
                 ver,
@@ -352,19 +390,33 @@ class RedisStore:
                 self._grace_ms,
                 sid,
                 _now_ms(),
-                blob_id,
+                json.dumps(ids),
                 self._blob_prefix(sid),
+                int(processed),
             ],
         )
-        if result < 0:
-            await self._call(self.redis.delete(blob_key))  # the losing writer's blob
+        if result < 0 and blobs:
+            await self._call(self.redis.delete(*blobs))  # the losing writer's blobs
         if result == -1:
             raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         if result == -2:
             raise await self._missing(sid)
         if result == -3:
             raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
-        self._remember(sid, int(result), bytes(state))
+        if result == -4:
+            raise ServiceError("internal", "commit keeps targets the session does not have")
+        cached = self._cache.get(sid)
+        if cached is not None and cached[0] == ver:
+            kept = cached[1]
+            self._remember(
+                sid,
+                int(result),
+                {tid: kept[tid] if blob is None else bytes(blob) for tid, blob in states.items()},
+            )
+        elif all(blob is not None for blob in states.values()):
+            self._remember(sid, int(result), {tid: bytes(blob) for tid, blob in states.items()})
+        else:
+            self._cache.pop(sid, None)  # kept blobs this replica has not seen: read them next time
         return int(result)
 
     async def delete(self, sid):
