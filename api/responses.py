@@ -28,13 +28,12 @@ class SizeModel(BaseModel):
     h: int
 
 
-class ResultModel(BaseModel):
-    """One tracked frame (REST body; WebSocket `{"type": "result", ...}`)."""
+class TargetModel(BaseModel):
+    """One target's part of a tracked frame."""
 
-    session_id: str
-    seq: int
+    target_id: str
+    label: str | None = None
     box: BoxModel
-    frame_size: SizeModel
     confidence: float
     psr: float
     state: TrackState
@@ -43,6 +42,25 @@ class ResultModel(BaseModel):
     scale: float
     model_updated: bool | None = None
     frames_since_confident: int
+
+
+class ResultModel(BaseModel):
+    """One tracked frame (REST body; WebSocket `{"type": "result", ...}`): `targets`, one entry
+    per live target; for a one-target session that target's fields at the top level too (v1)."""
+
+    session_id: str
+    seq: int
+    box: BoxModel | None = None
+    frame_size: SizeModel
+    confidence: float | None = None
+    psr: float | None = None
+    state: TrackState | None = None
+    lost: bool | None = None
+    age: int | None = None
+    scale: float | None = None
+    model_updated: bool | None = None
+    frames_since_confident: int | None = None
+    targets: list[TargetModel]
     dropped_since_last: int
     latency_ms: dict[str, float]
 

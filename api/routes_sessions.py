@@ -1,4 +1,5 @@
-"""REST: /v1/sessions create / info / delete, frames, frames:batch, target re-init."""
+"""REST: /v1/sessions create / info / delete, frames, frames:batch, targets (add, re-init,
+remove)."""
 
 from __future__ import annotations
 
@@ -34,11 +35,69 @@ _MULTIPART_DOC = {
                             "example": "10,20,40,60",
                             "description": "x,y,w,h in pixels, 0-based, top-left origin",
                         },
+                    },
+                }
+            }
+        },
+    }
+}
+_BOX = {
+    "type": "string",
+    "example": "10,20,40,60",
+    "description": "x,y,w,h in pixels, 0-based, top-left origin",
+}
+_CREATE_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image"],
+                    "properties": {
+                        "image": {"type": "string", "format": "binary", "description": "JPEG file"},
+                        "box": {
+                            "type": "array",
+                            "items": _BOX,
+                            "description": "one target's box; give the field once per target",
+                        },
+                        "boxes": {
+                            "type": "string",
+                            "example": "[[10, 20, 40, 60], [200, 80, 30, 30]]",
+                            "description": "instead of `box`: a JSON list of [x, y, w, h], one per target",
+                        },
+                        "labels": {
+                            "type": "string",
+                            "example": '["person", "bag"]',
+                            "description": "optional JSON list of strings, one per target",
+                        },
                         "config": {
                             "type": "string",
                             "example": '{"preset": "full"}',
-                            "description": "JSON object of TrackerConfig fields",
+                            "description": "JSON object of TrackerConfig fields (one config for every target)",
                         },
+                    },
+                }
+            }
+        },
+    }
+}
+_ADD_TARGET_DOC = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image", "box"],
+                    "properties": {
+                        "image": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "JPEG file of frame `seq`",
+                        },
+                        "box": _BOX,
+                        "label": {"type": "string", "example": "person", "description": "optional"},
                     },
                 }
             }
@@ -135,6 +194,33 @@ def _box_field(form) -> str:
     return box
 
 
+def _json_list_field(form, name: str) -> list | None:
+    raw = form.get(name)
+    if raw is None or raw == "":
+        return None
+    try:
+        value = json.loads(raw) if isinstance(raw, str) else None
+    except json.JSONDecodeError as exc:
+        raise ServiceError("bad_request", f"`{name}` is not JSON: {exc}") from None
+    if not isinstance(value, list):
+        raise ServiceError("bad_request", f"`{name}` must be a JSON list")
+    return value
+
+
+def _targets_fields(form) -> tuple[str | None, list | None, list | None]:
+    """(box, boxes, labels) of a create: `box` once (v1), `box` more than once, or `boxes`."""
+    given = [b for b in form.getlist("box") if isinstance(b, str)]
+    boxes = _json_list_field(form, "boxes")
+    labels = _json_list_field(form, "labels")
+    if boxes is not None and given:
+        raise ServiceError("bad_request", "give `box` (once per target) or `boxes`, not both")
+    if boxes is None and not given:
+        raise ServiceError("bad_request", 'multipart field `box` ("x,y,w,h") is missing')
+    if boxes is None and len(given) == 1:
+        return given[0], None, labels
+    return None, boxes if boxes is not None else given, labels
+
+
 def _config_field(form) -> dict | None:
     raw = form.get("config")
     if raw is None or raw == "":
@@ -159,9 +245,9 @@ def _observe(ctx: AppContext, result: dict, replayed: bool, transport="rest") ->
     "",
     status_code=201,
     response_model=CreatedModel,
-    openapi_extra=_MULTIPART_DOC,
+    openapi_extra=_CREATE_DOC,
     responses=problem_responses(400, 401, 413, 415, 422, 429, 503),
-    summary="Create a session from a first frame and a box",
+    summary="Create a session from a first frame and one box or several",
 )
 async def create_session(
     request: Request, ctx: AppContext = Depends(get_ctx), owner: str | None = Depends(caller)
@@ -170,9 +256,10 @@ async def create_session(
     cap = ctx.settings.max_image_bytes
     form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
     jpeg = await _image_part(form)
-    box, config = _box_field(form), _config_field(form)
+    box, boxes, labels = _targets_fields(form)
+    config = _config_field(form)
     ctx.metrics.frames_received.labels("rest").inc()
-    rec, result = await ctx.manager.create(jpeg, box, config, owner=owner)
+    rec, result = await ctx.manager.create(jpeg, box, config, owner=owner, boxes=boxes, labels=labels)
     ctx.metrics.sessions_created.inc()
     _observe(ctx, result, False)
     sid = rec.session_id
@@ -312,3 +399,77 @@ async def put_target(
     result, replayed = await ctx.manager.reinit(session_id, seq, jpeg, box, owner=owner, t_start=t_start)
     _observe(ctx, result, replayed)
     return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+
+
+@router.post(
+    "/{session_id}/targets",
+    response_model=ResultModel,
+    openapi_extra=_ADD_TARGET_DOC,
+    responses=problem_responses(*_COMMON),
+    summary="Add a target on frame seq (the other targets are tracked on it)",
+)
+async def add_target(
+    session_id: str,
+    request: Request,
+    seq: int = Query(..., ge=0, le=MAX_SEQ),
+    ctx: AppContext = Depends(get_ctx),
+    owner: str | None = Depends(caller),
+):
+    cap = ctx.settings.max_image_bytes
+    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
+    jpeg = await _image_part(form)
+    box = _box_field(form)
+    label = form.get("label")
+    if label is not None and not isinstance(label, str):
+        raise ServiceError("bad_request", "`label` must be a text field")
+    t_start = time.perf_counter()
+    ctx.metrics.frames_received.labels("rest").inc()
+    result, replayed = await ctx.manager.add_target(
+        session_id, seq, jpeg, box, owner=owner, label=label or None, t_start=t_start
+    )
+    _observe(ctx, result, replayed)
+    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+
+
+@router.put(
+    "/{session_id}/targets/{target_id}",
+    response_model=ResultModel,
+    openapi_extra=_MULTIPART_DOC,
+    responses=problem_responses(*_COMMON),
+    summary="Re-initialise one target on frame seq (the others are tracked on it)",
+)
+async def put_one_target(
+    session_id: str,
+    target_id: str,
+    request: Request,
+    seq: int = Query(..., ge=0, le=MAX_SEQ),
+    ctx: AppContext = Depends(get_ctx),
+    owner: str | None = Depends(caller),
+):
+    cap = ctx.settings.max_image_bytes
+    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
+    jpeg = await _image_part(form)
+    box = _box_field(form)
+    t_start = time.perf_counter()
+    ctx.metrics.frames_received.labels("rest").inc()
+    result, replayed = await ctx.manager.reinit(
+        session_id, seq, jpeg, box, owner=owner, target_id=target_id, t_start=t_start
+    )
+    _observe(ctx, result, replayed)
+    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+
+
+@router.delete(
+    "/{session_id}/targets/{target_id}",
+    status_code=204,
+    summary="Remove one target (its state is freed at once)",
+    responses=problem_responses(401, 403, 404, 409, 410, 503),
+)
+async def delete_target(
+    session_id: str,
+    target_id: str,
+    ctx: AppContext = Depends(get_ctx),
+    owner: str | None = Depends(caller),
+):
+    await ctx.manager.remove_target(session_id, target_id, owner=owner)
+    return Response(status_code=204)

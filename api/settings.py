@@ -34,6 +34,7 @@ class Settings(BaseSettings):
 
     # sessions
     max_sessions: int = Field(64, ge=1)
+    max_targets_per_session: int = Field(16, ge=1, le=256)
     session_ttl_s: float = Field(300.0, gt=0)
     tombstone_grace_s: float = Field(3600.0, ge=0)
     lease_ms: int = Field(5000, ge=10)
@@ -63,6 +64,7 @@ class Settings(BaseSettings):
     def session_limits(self) -> SessionLimits:
         return SessionLimits(
             max_sessions=self.max_sessions,
+            max_targets_per_session=self.max_targets_per_session,
             session_ttl_s=self.session_ttl_s,
             max_image_bytes=self.max_image_bytes,
             max_pixels=self.max_pixels,
@@ -77,6 +79,7 @@ class Settings(BaseSettings):
             "ws_max_message_bytes": self.ws_max_message_bytes,
             "max_batch_frames": self.max_batch_frames,
             "max_sessions": self.max_sessions,
+            "max_targets_per_session": self.max_targets_per_session,
             "session_ttl_s": self.session_ttl_s,
             "admission_queue": self.admission_queue,
             "admission_wait_s": self.admission_wait_s,

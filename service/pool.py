@@ -325,6 +325,7 @@ class WorkerPool:
         wait: bool = False,
         sid: str | None = None,
         ver: int | None = None,
+        keep: list[str] | None = None,
     ):
         """One frame of a session for `targets` -> ({target id: new state}, [result per target, in
         order], frame dict {frame_size, latency_ms}); on a failure (None, None, {"error": ...}).
@@ -333,7 +334,8 @@ class WorkerPool:
         most one per target), so a frame's targets are tracked in parallel when cores are free;
         each request decodes the JPEG once. `sid`, `ver` name the session and the committed
         version the states belong to: a worker that holds a target's tracker of exactly that
-        version gets it without the blob. Call `committed(sid, new_ver)` after the store
+        version gets it without the blob. `keep`: the session's other live targets, not stepped
+        on this frame (their trackers stay where they are). Call `committed(sid, new_ver)` after the store
         accepted the frame."""
         params = {**params, "submitted": time.perf_counter()}
         t0 = time.perf_counter()
@@ -341,7 +343,8 @@ class WorkerPool:
         held_targets = held[1] if held is not None and held[0] == ver else {}
         k = max(1, min(len(targets), self.size, len(self._idle)))
         chunks = [targets[i::k] for i in range(k)]
-        live = [t.tid for t in targets]
+        keep = keep or []
+        live = [t.tid for t in targets] + keep
         replies = await asyncio.gather(
             *(
                 self._step_chunk(jpeg, chunk, params, held_targets, live, wait=wait, sid=sid)
@@ -351,18 +354,20 @@ class WorkerPool:
         )
         if sid is not None:
             self._holders.pop(sid, None)  # whatever was held is superseded by this frame
+        done: list[tuple[dict, bytes, _Worker]] = []
         for reply in replies:
             if isinstance(reply, BaseException):
                 raise reply
-        for reply in replies:
-            if "error" in reply[0]:
-                return None, None, {"error": reply[0]["error"]}
+            done.append(reply)
+        for header, _, _ in done:
+            if "error" in header:
+                return None, None, {"error": header["error"]}
         states: dict[str, bytes] = {}
         by_tid: dict[str, dict] = {}
-        pending: dict[str, tuple[_Worker, str]] = {}
+        pending = {tid: held_targets[tid] for tid in keep if tid in held_targets}
         latency = {"queue": 0.0, "decode": 0.0, "worker": 0.0}
         frame_size = None
-        for chunk, (header, payload, worker) in zip(chunks, replies):
+        for chunk, (header, payload, worker) in zip(chunks, done):
             offset = 0
             for target, out, n in zip(chunk, header["results"], header["lens"]):
                 states[target.tid] = payload[offset : offset + n]
@@ -432,6 +437,14 @@ class WorkerPool:
             self._holders.move_to_end(sid)
             while len(self._holders) > HOLDERS_MAX:
                 self._holders.popitem(last=False)
+
+    def carried(self, sid: str, ver: int, new_ver: int) -> None:
+        """The store committed `new_ver` for `sid` without stepping it (a target removed): the
+        trackers held for `ver` are those of `new_ver`. (The worker frees a removed target's
+        tracker at the session's next frame, which lists the live targets.)"""
+        held = self._holders.get(sid)
+        if held is not None and held[0] == ver:
+            self._holders[sid] = (new_ver, held[1])
 
     def forget(self, sid: str) -> None:
         self._holders.pop(sid, None)

@@ -20,7 +20,7 @@ from core.errors import InvalidBoxError
 from core.result import Box, TrackState
 from service.errors import ServiceError
 from service.jpeg import JpegInfo, check_frame_size, check_jpeg
-from service.pool import WorkerPool
+from service.pool import TargetStep, WorkerPool
 from service.step import validate_config
 from service.stores.base import SessionRecord, SessionStore
 
@@ -34,6 +34,7 @@ class SessionLimits:
     defaults) are the settings' (`api.settings.Settings.session_limits`)."""
 
     max_sessions: int
+    max_targets_per_session: int
     session_ttl_s: float
     max_image_bytes: int
     max_pixels: int
@@ -80,6 +81,45 @@ def check_box_in_frame(box: Box, info: JpegInfo) -> None:
         raise ServiceError("invalid_box", str(exc)) from None
 
 
+def target_box(box, info: JpegInfo, name: str) -> Box:
+    """`parse_box` + `check_box_in_frame` for the target called `name` (an index at create, a
+    target id later): the error says which target's box it is."""
+    try:
+        parsed = parse_box(box)
+        check_box_in_frame(parsed, info)
+    except ServiceError as err:
+        raise ServiceError("invalid_box", f"target {name}: {err.detail}", target=name) from None
+    return parsed
+
+
+MAX_LABEL_CHARS = 64
+
+
+def check_label(label, name: str) -> str | None:
+    if label is None:
+        return None
+    if not isinstance(label, str) or len(label) > MAX_LABEL_CHARS:
+        raise ServiceError(
+            "bad_request", f"target {name}: label must be a string of at most {MAX_LABEL_CHARS} characters"
+        )
+    return label
+
+
+@dataclass(frozen=True)
+class TargetChange:
+    """What a frame does to the session's targets besides tracking them: `add` a target (box,
+    label), or `reinit` one (target id, None = the first; box)."""
+
+    kind: str  # "add" | "reinit"
+    box: object
+    target_id: str | None = None
+    label: str | None = None
+
+    def key(self, box: Box) -> list:
+        """Identifies the operation, so that the same call again (a retry) is a replay."""
+        return [self.kind, self.target_id, list(box), self.label]
+
+
 class SessionManager:
     def __init__(
         self, store: SessionStore, pool: WorkerPool, limits: SessionLimits, *, step_delay_ms: int = 0
@@ -124,38 +164,59 @@ class SessionManager:
             pause = min(pause * 2, 0.05)
 
     async def _compute(
-        self, state, jpeg, params, *, wait: bool, session: tuple[str, int]
-    ) -> tuple[bytes, dict]:
-        if self.step_delay_ms:
-            params = {**params, "delay_ms": self.step_delay_ms}
-        t0 = time.perf_counter()
-        new_state, out = await self.pool.step(state, jpeg, params, wait=wait, session=session)
-        if "error" in out:
-            raise ServiceError(out["error"]["code"], out["error"]["detail"])
-        lat = out["latency_ms"]
-        # the way back from the worker: result pickling, pipe, executor thread, event loop
-        pool_ms = (time.perf_counter() - t0) * 1000.0
-        lat["return"] = max(0.0, pool_ms - lat["queue"] - lat["worker"])
-        return new_state, out
+        self, jpeg: bytes, steps: list[TargetStep], *, wait: bool, sid: str, ver: int, keep: list[str]
+    ) -> tuple[dict[str, bytes], dict[str, dict], dict]:
+        """Step `steps` (some or all targets) on one frame: ({tid: state}, {tid: result}, frame)."""
+        params = {"delay_ms": self.step_delay_ms} if self.step_delay_ms else {}
+        states, results, frame = await self.pool.step_frame(
+            jpeg, steps, params, wait=wait, sid=sid, ver=ver, keep=keep
+        )
+        if results is None:
+            raise ServiceError(frame["error"]["code"], frame["error"]["detail"])
+        return states, {st.tid: out for st, out in zip(steps, results)}, frame
+
+    def _too_many(self, n: int) -> None:
+        limit = self.limits.max_targets_per_session
+        if n > limit:
+            raise ServiceError("too_many_targets", f"{n} targets, at most {limit} per session", limit=limit)
 
     @staticmethod
-    def _result(sid: str, seq: int, out: dict, *, dropped: int, lease_ms: float, t_start: float) -> dict:
-        """The result document; the caller fills in `state_io` once the store has answered. The
-        tracker's own fields (box, state, frames_since_confident, ...) come as they are."""
-        worker = out["latency_ms"]
-        result = {
-            "session_id": sid,
-            "seq": seq,
-            **{k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes")},
-            "lost": TrackState(out["state"]) is TrackState.LOST,
-            "dropped_since_last": dropped,
-        }
+    def _result(
+        sid: str,
+        seq: int,
+        targets: list[dict],
+        results: dict[str, dict],
+        frame: dict,
+        *,
+        dropped: int,
+        lease_ms: float,
+        t_start: float,
+    ) -> dict:
+        """The result document for a frame: one `targets` entry per live target (`results` by
+        target id; a target not stepped on this frame already has its entry there), and for a
+        one-target session that target's fields at the top level too, as v1 has them. The caller
+        fills in `state_io` once the store has answered."""
+        entries = []
+        for target in targets:
+            out = results[target["target_id"]]
+            entry = {"target_id": target["target_id"], "label": target.get("label")}
+            entry.update({k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes")})
+            entry["lost"] = TrackState(out["state"]) is TrackState.LOST
+            entries.append(entry)
+        result: dict = {"session_id": sid, "seq": seq}
+        if len(entries) == 1:
+            result.update({k: v for k, v in entries[0].items() if k not in ("target_id", "label")})
+        stepped = [out["latency_ms"] for out in results.values() if "latency_ms" in out]
+        lat = frame["latency_ms"]
+        result["frame_size"] = frame["frame_size"]
+        result["targets"] = entries
+        result["dropped_since_last"] = dropped
         result["latency_ms"] = {
-            "queue": round(worker["queue"], 3),
-            "decode": round(worker["decode"], 3),
-            "track": round(worker["track"], 3),
-            "state_codec": round(worker["state_codec"], 3),
-            "return": round(worker["return"], 3),
+            "queue": round(lat.get("queue", 0.0), 3),
+            "decode": round(lat.get("decode", 0.0), 3),
+            "track": round(sum(t["track"] for t in stepped), 3),
+            "state_codec": round(sum(t["state_codec"] for t in stepped), 3),
+            "return": round(lat.get("return", 0.0), 3),
             "lease_wait": round(lease_ms, 3),
             "state_io": 0.0,
             "total": round((time.perf_counter() - t_start) * 1000.0, 3),
@@ -169,6 +230,7 @@ class SessionManager:
             "config": meta["config"],
             "frame_size": meta["frame_size"],
             "init_box": meta.get("init_box"),
+            "targets": meta["targets"],
             "last_seq": rec.seq,
             "version": rec.ver,
             "last_result": rec.last,
@@ -181,12 +243,34 @@ class SessionManager:
     # ------------------------------------------------------------------ operations
 
     async def create(
-        self, jpeg: bytes, box, config: dict | None, *, owner: str | None, seq: int = 0
+        self,
+        jpeg: bytes,
+        box,
+        config: dict | None,
+        *,
+        owner: str | None,
+        seq: int = 0,
+        boxes: list | None = None,
+        labels: list | None = None,
     ) -> tuple[SessionRecord, dict]:
+        """A session with one target (`box`) or several (`boxes`, optional `labels`)."""
         t_start = time.perf_counter()
         info = self._check_jpeg(jpeg)
-        box = parse_box(box)
-        check_box_in_frame(box, info)
+        wanted = [box] if boxes is None else list(boxes)
+        if not wanted or (boxes is not None and box is not None):
+            raise ServiceError("bad_request", "give one `box`, or `boxes` (a list of [x, y, w, h])")
+        self._too_many(len(wanted))
+        labels = [None] * len(wanted) if labels is None else list(labels)
+        if len(labels) != len(wanted):
+            raise ServiceError("bad_request", f"{len(wanted)} boxes but {len(labels)} labels")
+        targets = [
+            {
+                "target_id": f"t{i}",
+                "label": check_label(label, str(i)),
+                "init_box": list(target_box(b, info, str(i))),
+            }
+            for i, (b, label) in enumerate(zip(wanted, labels))
+        ]
         effective = validate_config(config)
         # The session limit (429) is decided here, before any tracker work, counting the creates
         # already on their way, so a burst larger than the room is refused at once instead of
@@ -202,28 +286,32 @@ class SessionManager:
         sid = "s_" + secrets.token_hex(12)
         self._creating += 1
         try:
-            return await self._create(sid, jpeg, box, effective, owner=owner, seq=seq, t_start=t_start)
+            return await self._create(sid, jpeg, targets, effective, owner=owner, seq=seq, t_start=t_start)
         finally:
             self._creating -= 1
 
-    async def _create(self, sid, jpeg, box, effective, *, owner, seq, t_start):
-        state, out = await self._compute(
-            None, jpeg, {"op": "init", "box": list(box), "config": effective}, wait=True, session=(sid, 0)
-        )
+    async def _create(self, sid, jpeg, targets, effective, *, owner, seq, t_start):
+        steps = [
+            TargetStep(t["target_id"], {"op": "init", "box": t["init_box"], "config": effective}, None)
+            for t in targets
+        ]
+        states, results, frame = await self._compute(jpeg, steps, wait=True, sid=sid, ver=0, keep=[])
         now_ms = int(time.time() * 1000)
         meta = {
-            "config": out.get("config", effective),
-            "frame_size": out["frame_size"],
-            "init_box": list(box),
+            "config": results[steps[0].tid].get("config", effective),
+            "frame_size": frame["frame_size"],
+            "init_box": targets[0]["init_box"],
+            "targets": targets,
+            "next_target": len(targets),
             "created_at_ms": now_ms,
             "owner": owner,
         }
         t_io = time.perf_counter()
-        result = self._result(sid, seq, out, dropped=0, lease_ms=0.0, t_start=t_start)
+        result = self._result(sid, seq, targets, results, frame, dropped=0, lease_ms=0.0, t_start=t_start)
         rec = await self.store.create(
             sid,
             meta=meta,
-            state=state,
+            states=states,
             last=result,
             seq=seq,
             ttl_ms=self.limits.ttl_ms,
@@ -245,12 +333,12 @@ class SessionManager:
         dropped: int = 0,
         t_start: float | None = None,
     ) -> tuple[dict, bool]:
-        """Track one frame; returns (result, replayed) where replayed means `seq` was the last
-        applied one and the stored result came back (every field but latency_ms identical).
-        wait_for_pool=False (realtime streams): 503 at once when no worker slot is free,
-        instead of waiting in the admission queue."""
+        """Track one frame, every target of the session on it; returns (result, replayed) where
+        replayed means `seq` was the last applied one and the stored result came back (every
+        field but latency_ms identical). wait_for_pool=False (realtime streams): 503 at once
+        when no worker slot is free, instead of waiting in the admission queue."""
         return await self._apply(
-            sid, seq, jpeg, owner=owner, box=None, wait=wait_for_pool, dropped=dropped, t_start=t_start
+            sid, seq, jpeg, owner=owner, change=None, wait=wait_for_pool, dropped=dropped, t_start=t_start
         )
 
     async def reinit(
@@ -261,27 +349,69 @@ class SessionManager:
         box,
         *,
         owner: str | None,
+        target_id: str | None = None,
         wait_for_pool: bool = True,
         t_start: float | None = None,
     ) -> tuple[dict, bool]:
+        """Re-initialise one target (`target_id`; None = the first, v1's `PUT /target`) on
+        frame `seq`; the other targets are tracked on it."""
+        change = TargetChange("reinit", box, target_id=target_id)
         return await self._apply(
-            sid, seq, jpeg, owner=owner, box=box, wait=wait_for_pool, dropped=0, t_start=t_start
+            sid, seq, jpeg, owner=owner, change=change, wait=wait_for_pool, dropped=0, t_start=t_start
         )
 
-    async def _apply(self, sid, seq, jpeg, *, owner, box, wait, dropped, t_start):
+    async def add_target(
+        self,
+        sid: str,
+        seq: int,
+        jpeg: bytes,
+        box,
+        *,
+        owner: str | None,
+        label: str | None = None,
+        wait_for_pool: bool = True,
+        t_start: float | None = None,
+    ) -> tuple[dict, bool]:
+        """A new target on frame `seq`; the other targets are tracked on it (or, when `seq` is
+        the frame already applied, kept as they are)."""
+        change = TargetChange("add", box, label=label)
+        return await self._apply(
+            sid, seq, jpeg, owner=owner, change=change, wait=wait_for_pool, dropped=0, t_start=t_start
+        )
+
+    async def _apply(self, sid, seq, jpeg, *, owner, change: TargetChange | None, wait, dropped, t_start):
         t_start = t_start if t_start is not None else time.perf_counter()
         if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq <= MAX_SEQ:
             raise ServiceError("bad_request", "seq must be an integer in [0, 2**53 - 1]")
         info = self._check_jpeg(jpeg)
-        if box is not None:
-            box = parse_box(box)
-            check_box_in_frame(box, info)
+        box: Box = (0.0, 0.0, 0.0, 0.0)  # the change's box (only read when there is a change)
+        if change is not None:
+            name = "new" if change.kind == "add" else (change.target_id or "t0")
+            box = target_box(change.box, info, name)
+            check_label(change.label, name)
         token, rec, lease_ms, io_ms = await self._acquire_read(sid)
         committed = False
         try:
             self._check_owner(rec, owner)
+            meta = rec.meta
+            targets = list(meta["targets"])
+            changed: str | None = None  # the id of the target a re-init is about
+            if change is not None and change.kind == "reinit":
+                wanted = change.target_id or (targets[0]["target_id"] if targets else None)
+                changed = next((t["target_id"] for t in targets if t["target_id"] == wanted), None)
+                if changed is None:
+                    raise ServiceError(
+                        "target_not_found",
+                        f"no target {wanted} in session {sid}",
+                        session_id=sid,
+                        target=wanted,
+                    )
+            same_frame = False
             if seq == rec.seq and rec.last is not None:
-                return rec.last, True  # idempotent replay: the stored result, not tracked twice
+                op_at = meta.get("op_at")
+                if change is None or op_at == {"seq": seq, "key": change.key(box)}:
+                    return rec.last, True  # idempotent replay: the stored result, not tracked twice
+                same_frame = True  # add / re-init on the frame already applied: the others stay
             if seq < rec.seq:
                 raise ServiceError(
                     "stale_frame",
@@ -290,27 +420,63 @@ class SessionManager:
                     seq=seq,
                     last_seq=rec.seq,
                 )
-            meta = rec.meta
-            if box is None:
+            # A lone target's re-init may change the resolution; otherwise every target is on
+            # frames of the session's size.
+            resize = changed is not None and len(targets) == 1
+            if not resize:
                 check_frame_size(info, meta["frame_size"])
-                params = {"op": "update"}
-            else:
-                params = {"op": "reinit", "box": list(box), "config": meta["config"]}
-            state, out = await self._compute(rec.state, jpeg, params, wait=wait, session=(sid, rec.ver))
-            new_meta = None
-            if box is not None:
-                new_meta = {**meta, "frame_size": out["frame_size"], "init_box": list(box)}
-            result = self._result(sid, seq, out, dropped=dropped, lease_ms=lease_ms, t_start=t_start)
+            steps, keep = [], []
+            for t in targets:
+                if t["target_id"] == changed:
+                    params = {"op": "reinit", "box": list(box), "config": meta["config"]}
+                    steps.append(TargetStep(t["target_id"], params, rec.states[t["target_id"]]))
+                elif same_frame:
+                    keep.append(t["target_id"])
+                else:
+                    steps.append(TargetStep(t["target_id"], {"op": "update"}, rec.states[t["target_id"]]))
+            new_meta: dict = {}  # the meta to store when the change alters it, {} = unchanged
+            if change is not None:
+                new_meta = {**meta, "op_at": {"seq": seq, "key": change.key(box)}}
+                if change.kind == "add":
+                    self._too_many(len(targets) + 1)
+                    tid = f"t{meta['next_target']}"
+                    targets.append({"target_id": tid, "label": change.label, "init_box": list(box)})
+                    new_meta["next_target"] = meta["next_target"] + 1
+                    steps.append(
+                        TargetStep(tid, {"op": "init", "box": list(box), "config": meta["config"]}, None)
+                    )
+                else:
+                    targets = [
+                        {**t, "init_box": list(box)} if t["target_id"] == changed else t for t in targets
+                    ]
+                new_meta["targets"] = targets
+                if changed is not None and targets[0]["target_id"] == changed:
+                    new_meta["init_box"] = list(box)
+            if steps:
+                states, results, frame = await self._compute(
+                    jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep
+                )
+            else:  # nothing to track (no targets left): the frame is only counted
+                states, results = {}, {}
+                frame = {"frame_size": meta["frame_size"], "latency_ms": {}}
+            if resize:
+                new_meta["frame_size"] = frame["frame_size"]
+            previous = {e["target_id"]: e for e in (rec.last or {}).get("targets", [])}
+            for tid in keep:
+                results[tid] = previous[tid]
+            result = self._result(
+                sid, seq, targets, results, frame, dropped=dropped, lease_ms=lease_ms, t_start=t_start
+            )
             t_io = time.perf_counter()
             new_ver = await self.store.commit(
                 sid,
                 token=token,
                 ver=rec.ver,
                 seq=seq,
-                state=state,
+                states={t["target_id"]: states.get(t["target_id"]) for t in targets},
                 last=result,
                 ttl_ms=self.limits.ttl_ms,
-                meta=new_meta,
+                meta=new_meta or None,
                 dropped=dropped,
             )
             committed = True
@@ -326,6 +492,42 @@ class SessionManager:
                     await self.store.release(sid, token)
                 except ServiceError:
                     pass  # the store is down; the lease expires on its own
+
+    async def remove_target(self, sid: str, target_id: str, *, owner: str | None) -> None:
+        """Remove one target: its state blob is freed in the same commit; nothing is tracked,
+        `seq` and the stored last result stay (a replay of that frame answers as it did)."""
+        token, rec, _, _ = await self._acquire_read(sid)
+        committed = False
+        try:
+            self._check_owner(rec, owner)
+            targets = rec.meta["targets"]
+            if not any(t["target_id"] == target_id for t in targets):
+                raise ServiceError(
+                    "target_not_found",
+                    f"no target {target_id} in session {sid}",
+                    session_id=sid,
+                    target=target_id,
+                )
+            left = [t for t in targets if t["target_id"] != target_id]
+            new_ver = await self.store.commit(
+                sid,
+                token=token,
+                ver=rec.ver,
+                seq=rec.seq,
+                states={t["target_id"]: None for t in left},
+                last=rec.last or {},
+                ttl_ms=self.limits.ttl_ms,
+                meta={**rec.meta, "targets": left},
+                processed=0,
+            )
+            committed = True
+            self.pool.carried(sid, rec.ver, new_ver)
+        finally:
+            if not committed:
+                try:
+                    await self.store.release(sid, token)
+                except ServiceError:
+                    pass
 
     async def info(self, sid: str, *, owner: str | None) -> dict:
         rec = await self.store.read(sid)

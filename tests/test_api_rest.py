@@ -44,10 +44,12 @@ def test_ops_endpoints(service_url):
         "/v1/sessions/{session_id}/frames",
         "/v1/sessions/{session_id}/frames:batch",
         "/v1/sessions/{session_id}/target",
+        "/v1/sessions/{session_id}/targets",
+        "/v1/sessions/{session_id}/targets/{target_id}",
     ):
         assert path in spec["paths"]
-    # the result's `state` is core's TrackState, so the document lists every state a client can get
-    result_state = spec["components"]["schemas"]["ResultModel"]["properties"]["state"]
+    # a target's `state` is core's TrackState, so the document lists every state a client can get
+    result_state = spec["components"]["schemas"]["TargetModel"]["properties"]["state"]
     assert spec["components"]["schemas"][result_state["$ref"].rsplit("/", 1)[1]]["enum"] == [
         s.value for s in TrackState
     ]

@@ -47,30 +47,51 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class FrameItem:
-    kind: str  # "frame" | "reinit"
+    kind: str  # "frame" | "reinit" | "add_target" | "remove_target"
     seq: int
     jpeg: bytes
     box: list | None
     received: float  # perf_counter() when the message arrived
+    target_id: str | None = None  # reinit (None = the first target), remove_target
+    label: str | None = None  # add_target
+
+
+# Messages that change the session's targets: never superseded by a newer frame in realtime mode
+# (a dropped frame only costs a box; a dropped add or remove would change what the client tracks).
+TARGET_KINDS = ("add_target", "remove_target", "reinit")
 
 
 class RealtimeInbox:
-    """One slot: the newest frame wins; `put` returns the frame it replaced (if any)."""
+    """One slot for frames: the newest frame wins; `put` returns the frame it replaced (if any).
+    Target changes queue in order ahead of it instead (few, and each one matters)."""
 
     def __init__(self) -> None:
         self._item: FrameItem | None = None
+        self._changes: list[FrameItem] = []
         self._ready = asyncio.Event()
         self._closed = False
 
     async def put(self, item: FrameItem) -> FrameItem | None:
+        if item.kind in TARGET_KINDS:
+            # A change of an older frame than the waiting one goes first; a frame waiting from
+            # before the change is superseded by it (it has the newer seq or none).
+            self._changes.append(item)
+            self._ready.set()
+            replaced = self._item if self._item is not None and self._item.seq <= item.seq else None
+            if replaced is not None:
+                self._item = None
+            return replaced
         replaced, self._item = self._item, item
         self._ready.set()
         return replaced
 
     async def get(self) -> FrameItem | None:
         await self._ready.wait()
-        item, self._item = self._item, None
-        if not self._closed:
+        if self._changes:
+            item: FrameItem | None = self._changes.pop(0)
+        else:
+            item, self._item = self._item, None
+        if not self._closed and not self._changes and self._item is None:
             self._ready.clear()
         return item
 
@@ -150,11 +171,16 @@ class StreamConnection:
                     msg = None
                 if isinstance(msg, dict) and msg.get("type") == "close":
                     return "close"
+                if isinstance(msg, dict) and msg.get("type") == "remove_target":
+                    removal = self._remove_item(msg, time.perf_counter())
+                    if removal is not None:
+                        await self.inbox.put(removal)
+                    continue
                 await self.emit(
                     error_message(
                         "bad_request",
-                        'text messages: only {"type": "close"}; frames are '
-                        "binary [u32 len][JSON header][JPEG]",
+                        'text messages: {"type": "close"} or {"type": "remove_target", ...}; frames '
+                        "are binary [u32 len][JSON header][JPEG]",
                     )
                 )
 
@@ -168,15 +194,39 @@ class StreamConnection:
         kind, seq = header.get("type"), header.get("seq")
         valid_seq = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= MAX_SEQ
         echo = seq if valid_seq else None  # never echo arbitrary client JSON back
-        if kind not in ("frame", "reinit"):
+        if kind == "remove_target":
+            return self._remove_item(header, received)
+        if kind not in ("frame", "reinit", "add_target"):
             await self.emit(
-                error_message("bad_request", f"header type must be frame or reinit, got {kind!r:.80}", echo)
+                error_message(
+                    "bad_request",
+                    f"header type must be frame, reinit, add_target or remove_target, got {kind!r:.80}",
+                    echo,
+                )
             )
             return None
         if not isinstance(seq, int) or not valid_seq:
             await self.emit(error_message("bad_request", "header needs an integer seq in [0, 2**53 - 1]"))
             return None
-        return FrameItem(kind, seq, jpeg, header.get("box"), received)
+        target_id, label = header.get("target_id"), header.get("label")
+        return FrameItem(
+            kind,
+            seq,
+            jpeg,
+            header.get("box"),
+            received,
+            target_id=target_id if isinstance(target_id, str) else None,
+            label=label if isinstance(label, str) else None,
+        )
+
+    def _remove_item(self, header: dict, received: float) -> FrameItem | None:
+        """A `remove_target` message (binary without a JPEG, or text): it has no frame, and
+        takes effect after the frames already received."""
+        target_id = header.get("target_id")
+        if not isinstance(target_id, str):
+            self.emit_if_room(error_message("bad_request", "remove_target needs a string target_id"))
+            return None
+        return FrameItem("remove_target", -1, b"", None, received, target_id=target_id)
 
     async def processor(self) -> tuple[int, str] | None:
         """Track frames in order; returns (close code, reason) on a fatal problem, None when the
@@ -187,9 +237,24 @@ class StreamConnection:
             item = await self.inbox.get()
             if item is None:
                 return None
+            if item.kind == "remove_target":
+                await self._remove(item)
+                continue
             dropped, self.dropped_pending = self.dropped_pending, 0
             try:
-                if item.kind == "frame":
+                if item.kind == "add_target":
+                    result, replayed = await manager.add_target(
+                        self.sid,
+                        item.seq,
+                        item.jpeg,
+                        item.box,
+                        owner=self.owner,
+                        label=item.label,
+                        wait_for_pool=True,  # a change is never dropped for a busy pool
+                        t_start=item.received,
+                    )
+                    self.dropped_pending += dropped
+                elif item.kind == "frame":
                     result, replayed = await manager.push_frame(
                         self.sid,
                         item.seq,
@@ -206,7 +271,8 @@ class StreamConnection:
                         item.jpeg,
                         item.box,
                         owner=self.owner,
-                        wait_for_pool=lossless,
+                        target_id=item.target_id,
+                        wait_for_pool=True,  # a change is never dropped for a busy pool
                         t_start=item.received,
                     )
                     self.dropped_pending += dropped
@@ -216,7 +282,7 @@ class StreamConnection:
                 if err.code in FATAL_CLOSE_CODES:
                     await self.emit(error_message(err.code, err.detail, item.seq))
                     return FATAL_CLOSE_CODES[err.code], err.code
-                if not lossless and err.code in ("overloaded", "session_busy"):
+                if not lossless and item.kind == "frame" and err.code in ("overloaded", "session_busy"):
                     self.dropped_pending += 1
                     m.frames_dropped.labels(err.code).inc()
                     self.emit_if_room({"type": "dropped", "seq": item.seq, "reason": err.code})
@@ -226,6 +292,16 @@ class StreamConnection:
             if not replayed:
                 m.observe_result(result, "ws")
             await self.emit({"type": "result", **result})
+
+    async def _remove(self, item: FrameItem) -> None:
+        """remove_target: answered with `{"type": "target_removed", "target_id"}`, or an error."""
+        try:
+            await self.ctx.manager.remove_target(self.sid, item.target_id or "", owner=self.owner)
+        except ServiceError as err:
+            self.ctx.metrics.errors.labels(err.code).inc()
+            await self.emit(service_error_message(err))
+            return
+        await self.emit({"type": "target_removed", "target_id": item.target_id})
 
     async def sender(self) -> None:
         timeout = self.ctx.settings.ws_send_timeout_s

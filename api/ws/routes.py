@@ -71,7 +71,14 @@ async def inband_stream(ws: WebSocket):
         if header.get("type") != "init":
             raise ServiceError("bad_request", "first message must have header type init")
         ctx.metrics.frames_received.labels("ws").inc()
-        rec, result = await ctx.manager.create(jpeg, header.get("box"), header.get("config"), owner=owner)
+        boxes, labels = header.get("boxes"), header.get("labels")
+        if boxes is not None and not isinstance(boxes, list):
+            raise ServiceError("bad_request", "boxes must be a list of [x, y, w, h]")
+        if labels is not None and not isinstance(labels, list):
+            raise ServiceError("bad_request", "labels must be a list of strings")
+        rec, result = await ctx.manager.create(
+            jpeg, header.get("box"), header.get("config"), owner=owner, boxes=boxes, labels=labels
+        )
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
         await ws.send_text(to_text(service_error_message(err, 0)))
