@@ -206,3 +206,67 @@ def test_redis_restarted_mid_stream(jpeg_sequence):
         sdk.close()
         replica.stop()
         redis_server.stop()
+
+
+def test_replica_killed_mid_multi_target_frame(replicas, redis_url, module_redis_prefix, jpeg_sequence):
+    """kill -9 of a replica while it tracks a frame of a three-target session (its targets split
+    over two workers): no target is advanced (ver, seq and every blob as before), and the retry
+    on B applies the frame once, each target equal to the library."""
+    from helpers.reference import library_results
+
+    _a, b = replicas
+    seq = jpeg_sequence
+    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0)]
+    # A replica of its own (the module's A is killed by another test), two workers, delayed steps
+    victim = Replica(
+        {
+            "TRACKER_REDIS_URL": redis_url,
+            "TRACKER_REDIS_PREFIX": module_redis_prefix,
+            "TRACKER_LEASE_MS": LEASE_MS,
+            "TRACKER_POOL_SIZE": 2,
+            "TRACKER_TEST_STEP_DELAY_MS": DELAY_MS,
+        }
+    )
+    try:
+        r = httpx.post(
+            f"{b.url}/v1/sessions",
+            files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
+            data={"box": [",".join(map(str, bx)) for bx in boxes], "config": '{"preset": "baseline"}'},
+            timeout=60,
+        )
+        assert r.status_code == 201, r.text
+        sid = r.json()["session_id"]
+        import redis
+
+        raw = redis.Redis.from_url(redis_url)
+        before = raw.hgetall(f"{module_redis_prefix}:{{{sid}}}:s")
+        outcome = {}
+
+        def send_to_victim():
+            try:
+                outcome["a"] = frame(victim.url, sid, 1, seq.frames[1], timeout=20)
+            except httpx.HTTPError as exc:
+                outcome["a"] = exc
+
+        sender = threading.Thread(target=send_to_victim)
+        sender.start()
+        time.sleep(0.6)  # the victim holds the lease; both workers are inside the delayed step
+        victim.kill9()
+        sender.join(timeout=20)
+        assert isinstance(outcome["a"], httpx.HTTPError), outcome
+        after = raw.hgetall(f"{module_redis_prefix}:{{{sid}}}:s")
+        for field in (b"ver", b"seq", b"blobs", b"last"):
+            assert after[field] == before[field], field  # not one target advanced
+        raw.close()
+
+        r, answers = _post_until_applied(b.url, sid, 1, seq.frames[1])
+        assert r.status_code == 200 and "x-replayed" not in r.headers, (answers, r.text)
+        assert frame(b.url, sid, 1, seq.frames[1]).headers.get("x-replayed") == "true"
+        got = r.json()["targets"]
+        for entry, box in zip(got, boxes):
+            want = library_results(seq.frames[:2], box, FAST_CONFIG)[1]
+            assert entry["box"] == pytest.approx(want["box"], abs=0.01) and entry["age"] == 1
+        body = info(b.url, sid).json()
+        assert (body["version"], body["last_seq"], body["counters"]["processed"]) == (2, 1, 2)
+    finally:
+        victim.stop()
