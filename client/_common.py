@@ -27,6 +27,8 @@ class SessionBook:
     session_id: str | None = None
     last_seq: int = -1
     last_box: Box | None = None
+    # every live target's last box and label, to re-create a several-target session
+    last_targets: list[tuple[Box, str | None]] = field(default_factory=list)
     config: dict[str, Any] | None = None
     expires_at: Any = None
     stream_url: str | None = None
@@ -43,7 +45,10 @@ class SessionBook:
 
     def remember(self, result: FrameResult) -> None:
         self.last_seq = max(self.last_seq, result.seq)
-        self.last_box = result.box
+        if result.box is not None:
+            self.last_box = result.box
+        if result.targets:
+            self.last_targets = [(t.box, t.label) for t in result.targets]
         if result.session_id:
             self.session_id = result.session_id
 
@@ -55,10 +60,23 @@ def auth_headers(api_key: str | None) -> dict[str, str]:
     return headers
 
 
-def session_form(image: ImageLike, box, config: dict[str, Any] | None) -> tuple[dict, dict]:
-    """multipart parts for create / re-init: `image` as a JPEG file, `box`, optional `config`."""
+def session_form(
+    image: ImageLike,
+    box,
+    config: dict[str, Any] | None,
+    *,
+    boxes=None,
+    labels=None,
+    label: str | None = None,
+) -> tuple[dict, dict]:
+    """multipart parts for create / re-init / add target: `image` as a JPEG file, `box` (or
+    `box` once per target for `boxes`), optional `labels` (create), `label` (add) and `config`."""
     files = {"image": ("frame.jpg", to_jpeg(image), "image/jpeg")}
-    data = {"box": box_to_form(box)}
+    data: dict[str, Any] = {"box": box_to_form(box) if boxes is None else [box_to_form(b) for b in boxes]}
+    if labels is not None:
+        data["labels"] = json.dumps(list(labels))
+    if label is not None:
+        data["label"] = label
     if config:
         data["config"] = json.dumps(config)
     return files, data
@@ -95,6 +113,7 @@ def read_created(book: SessionBook, body: dict[str, Any], config, recreated: boo
     result = FrameResult.from_json(result_body, recreated=recreated)
     book.last_seq = result.seq
     book.last_box = result.box
+    book.last_targets = [(t.box, t.label) for t in result.targets]
     return result
 
 

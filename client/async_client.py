@@ -48,12 +48,19 @@ class AsyncTrackerClient(RestClientBase):
 
     # -- sessions -------------------------------------------------------------------------
     async def create_session(
-        self, image: ImageLike, box: Box, config: dict[str, Any] | None = None
+        self,
+        image: ImageLike,
+        box: Box | None = None,
+        config: dict[str, Any] | None = None,
+        *,
+        boxes: list[Box] | None = None,
+        labels: list[str | None] | None = None,
     ) -> FrameResult:
-        return await self._create(image, box, config, recreated=False)
+        """A session with one target (`box`) or several (`boxes`, optional `labels`)."""
+        return await self._create(image, box, config, recreated=False, boxes=boxes, labels=labels)
 
-    async def _create(self, image, box, config, recreated: bool) -> FrameResult:
-        body = await self._send(self._create_request(image, box, config))
+    async def _create(self, image, box, config, recreated: bool, boxes=None, labels=None) -> FrameResult:
+        body = await self._send(self._create_request(image, box, config, boxes, labels))
         return self._read_created(body, config, recreated)
 
     async def track(self, frame: ImageLike) -> FrameResult:
@@ -64,11 +71,23 @@ class AsyncTrackerClient(RestClientBase):
         except TrackerAPIError as exc:
             if not self._should_recreate(exc):
                 raise
-            return await self._create(jpeg, self.session.last_box, self.session.config, recreated=True)
+            box, boxes, labels = self._recreate_args()
+            return await self._create(
+                jpeg, box, self.session.config, recreated=True, boxes=boxes, labels=labels
+            )
         return self._read_result(body)
 
-    async def reinit(self, image: ImageLike, box: Box) -> FrameResult:
-        return self._read_result(await self._send(self._reinit_request(image, box)))
+    async def reinit(self, image: ImageLike, box: Box, target_id: str | None = None) -> FrameResult:
+        """Re-initialise the target (`target_id` of a several-target session) on a new frame."""
+        return self._read_result(await self._send(self._reinit_request(image, box, target_id)))
+
+    async def add_target(self, image: ImageLike, box: Box, label: str | None = None) -> FrameResult:
+        """A new target on this frame (the next seq); the other targets are tracked on it."""
+        return self._read_result(await self._send(self._add_target_request(image, box, label)))
+
+    async def remove_target(self, target_id: str) -> None:
+        """Remove one target; its state is freed on the server at once."""
+        await self._send(self._remove_target_request(target_id))
 
     async def info(self) -> dict[str, Any]:
         """GET /v1/sessions/{id}: config, frame size, last seq and result, counters."""

@@ -1,7 +1,11 @@
-"""`astabscf-track`: track one object through a video file or an image folder, from a first box.
+"""`astabscf-track`: track objects through a video file or an image folder, from first boxes.
 
     astabscf-track bag.avi --box 300,120,80,110 --out boxes.csv --video-out annotated.mp4
     astabscf-track sequences/Basketball --box 197,213,34,81 --local --preset full
+    astabscf-track street.mp4 --box 10,20,40,80 --label person --box 200,90,60,40 --label car
+
+Several `--box` track several targets (one session on the service): one row per target per
+frame, with `target` and `label` columns, and each box in its own colour in `--video-out`.
 
 By default the frames go to a running service (REST, or `--ws` for one lossless WebSocket
 stream); `--local` runs the tracker in this process instead, without any server.
@@ -26,37 +30,68 @@ DEFAULT_SERVER = os.environ.get("ASTABSCF_SERVER", "http://127.0.0.1:8000")
 
 
 class Backend(Protocol):
+    """Tracks the targets of one stream: `init` with every first box, then `update`; each
+    returns one row per target, in the order of the boxes."""
+
     name: str
 
-    def init(self, frame: Frame, box: tuple[float, ...]) -> dict[str, Any]: ...
-    def update(self, frame: Frame) -> dict[str, Any]: ...
+    def init(self, frame: Frame, boxes: list[tuple[float, ...]], labels: list[str | None]) -> list[dict]: ...
+    def update(self, frame: Frame) -> list[dict[str, Any]]: ...
     def close(self) -> None: ...
 
 
-def _row(index: int, box, confidence: float, state: str) -> dict[str, Any]:
+def _row(index: int, box, confidence: float, state: str, target: str = "t0", label=None) -> dict[str, Any]:
     x, y, w, h = (float(v) for v in box)
-    return {"frame": index, "x": x, "y": y, "w": w, "h": h, "confidence": float(confidence), "state": state}
+    return {
+        "frame": index,
+        "target": target,
+        "label": label or "",
+        "x": x,
+        "y": y,
+        "w": w,
+        "h": h,
+        "confidence": float(confidence),
+        "state": state,
+    }
+
+
+def _rows(index: int, result) -> list[dict[str, Any]]:
+    """One row per target of a client `FrameResult`."""
+    return [_row(index, t.box, t.confidence, t.state, t.target_id, t.label) for t in result.targets]
 
 
 class LocalBackend:
-    """core.Tracker in this process."""
+    """core.Tracker in this process, one per target."""
 
     def __init__(self, config: dict[str, Any]):
-        from core import Tracker, TrackerConfig
-
         self.name = "local"
-        self.tracker = Tracker(TrackerConfig(**config))
+        self.config = config
+        self.trackers: list = []
+        self.labels: list[str | None] = []
 
-    def _as_row(self, index: int, result) -> dict[str, Any]:
+    @staticmethod
+    def _as_row(index: int, i: int, label, result) -> dict[str, Any]:
         data = result.to_dict()
         b = data["box"]
-        return _row(index, (b["x"], b["y"], b["w"], b["h"]), data["confidence"], data["state"])
+        return _row(
+            index, (b["x"], b["y"], b["w"], b["h"]), data["confidence"], data["state"], f"t{i}", label
+        )
 
-    def init(self, frame: Frame, box) -> dict[str, Any]:
-        return self._as_row(frame.index, self.tracker.init(frame.image, tuple(box)))
+    def init(self, frame: Frame, boxes, labels) -> list[dict[str, Any]]:
+        from core import Tracker, TrackerConfig
 
-    def update(self, frame: Frame) -> dict[str, Any]:
-        return self._as_row(frame.index, self.tracker.update(frame.image))
+        self.trackers = [Tracker(TrackerConfig(**self.config)) for _ in boxes]
+        self.labels = list(labels)
+        return [
+            self._as_row(frame.index, i, label, t.init(frame.image, tuple(box)))
+            for i, (t, box, label) in enumerate(zip(self.trackers, boxes, labels))
+        ]
+
+    def update(self, frame: Frame) -> list[dict[str, Any]]:
+        return [
+            self._as_row(frame.index, i, label, t.update(frame.image))
+            for i, (t, label) in enumerate(zip(self.trackers, self.labels))
+        ]
 
     def close(self) -> None:
         pass
@@ -76,13 +111,17 @@ class RestBackend:
         self.config = config
         self.client = TrackerClient(server, api_key, retry=retry)
 
-    def init(self, frame: Frame, box) -> dict[str, Any]:
-        r = self.client.create_session(_jpeg(frame), tuple(box), self.config or None)
-        return _row(frame.index, r.box, r.confidence, r.state)
+    def init(self, frame: Frame, boxes, labels) -> list[dict[str, Any]]:
+        if len(boxes) == 1 and labels[0] is None:
+            r = self.client.create_session(_jpeg(frame), tuple(boxes[0]), self.config or None)
+        else:
+            r = self.client.create_session(
+                _jpeg(frame), None, self.config or None, boxes=boxes, labels=labels
+            )
+        return _rows(frame.index, r)
 
-    def update(self, frame: Frame) -> dict[str, Any]:
-        r = self.client.track(_jpeg(frame))
-        return _row(frame.index, r.box, r.confidence, r.state)
+    def update(self, frame: Frame) -> list[dict[str, Any]]:
+        return _rows(frame.index, self.client.track(_jpeg(frame)))
 
     def close(self) -> None:
         try:
@@ -93,7 +132,7 @@ class RestBackend:
 
 
 class StreamBackend:
-    """One lossless WebSocket stream: every frame is tracked, in order."""
+    """One lossless WebSocket stream: every frame is tracked, in order (one target)."""
 
     def __init__(self, server: str, api_key: str | None, config: dict[str, Any], retry: RetryPolicy):
         from .stream import TrackerStream
@@ -102,13 +141,15 @@ class StreamBackend:
         self.config = config
         self.stream = TrackerStream(server, api_key, mode="lossless", retry=retry)
 
-    def init(self, frame: Frame, box) -> dict[str, Any]:
-        r = self.stream.start(_jpeg(frame), tuple(box), self.config or None)
-        return _row(frame.index, r.box, r.confidence, r.state)
+    def init(self, frame: Frame, boxes, labels) -> list[dict[str, Any]]:
+        if len(boxes) != 1:
+            raise ValueError("several --box: use REST (the default) or --local; --ws streams one target")
+        r = self.stream.start(_jpeg(frame), tuple(boxes[0]), self.config or None)
+        return [_row(frame.index, r.box, r.confidence, r.state, label=labels[0])]
 
-    def update(self, frame: Frame) -> dict[str, Any]:
+    def update(self, frame: Frame) -> list[dict[str, Any]]:
         r = self.stream.track(_jpeg(frame))
-        return _row(frame.index, r.box, r.confidence, r.state)
+        return [_row(frame.index, r.box, r.confidence, r.state)]
 
     def close(self) -> None:
         self.stream.close()
@@ -130,11 +171,18 @@ def parse_box(text: str) -> tuple[float, float, float, float]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="astabscf-track",
-        description="Track one object through a video or an image folder, starting from a box.",
+        description="Track objects through a video or an image folder, starting from first boxes.",
     )
     parser.add_argument("source", help="video file, or a folder of images (name order; OTB SEQ/img works)")
     parser.add_argument(
-        "--box", required=True, type=parse_box, help="first-frame box x,y,w,h in 0-based pixels"
+        "--box",
+        required=True,
+        type=parse_box,
+        action="append",
+        help="first-frame box x,y,w,h in 0-based pixels; once per target",
+    )
+    parser.add_argument(
+        "--label", action="append", default=None, help="a target's label, in the order of the --box options"
     )
     where = parser.add_mutually_exclusive_group()
     where.add_argument(
@@ -208,12 +256,23 @@ def make_backend(args: argparse.Namespace) -> Backend:
     return backend(server, args.api_key, config, retry_policy(args))
 
 
-def write_boxes(path: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
+def csv_columns(several: bool) -> list[str]:
+    """One target: v1's columns; several: `target` and `label` after `frame`."""
+    return ["frame", *(["target", "label"] if several else []), "x", "y", "w", "h", "confidence", "state"]
+
+
+def csv_values(r: dict[str, Any], columns: list[str]) -> list:
+    text = {**r, **{k: f"{r[k]:.2f}" for k in ("x", "y", "w", "h")}, "confidence": f"{r['confidence']:.4f}"}
+    return [text[c] for c in columns]
+
+
+def write_boxes(path: Path, rows: list[dict[str, Any]], meta: dict[str, Any], several: bool = False) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".json":
         frames = [
             {
                 "frame": r["frame"],
+                **({"target": r["target"], "label": r["label"]} if several else {}),
                 "box": {k: r[k] for k in ("x", "y", "w", "h")},
                 "confidence": r["confidence"],
                 "state": r["state"],
@@ -222,28 +281,28 @@ def write_boxes(path: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) ->
         ]
         path.write_text(json.dumps({**meta, "frames": frames}, indent=1))
         return
+    columns = csv_columns(several)
     with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=["frame", "x", "y", "w", "h", "confidence", "state"])
-        writer.writeheader()
+        writer = csv.writer(handle)
+        writer.writerow(columns)
         for r in rows:
-            writer.writerow(
-                {
-                    **r,
-                    **{k: f"{r[k]:.2f}" for k in ("x", "y", "w", "h")},
-                    "confidence": f"{r['confidence']:.4f}",
-                }
-            )
+            writer.writerow(csv_values(r, columns))
+
+
+# One colour per target (BGR), in the order of the boxes; the state shows in the text.
+TARGET_COLOURS = [(0, 220, 0), (255, 128, 0), (255, 0, 255), (0, 200, 255), (255, 255, 0), (128, 0, 255)]
 
 
 class AnnotatedVideo:
-    """Writes each frame with its box, state and confidence drawn on it."""
+    """Writes each frame with every target's box drawn on it, each target in its own colour,
+    with its label, state and confidence (one target: green / orange / red by state, as before)."""
 
     def __init__(self, path: Path, fps: float):
         self.path = path
         self.fps = fps
         self.writer = None
 
-    def write(self, frame: Frame, row: dict[str, Any]) -> None:
+    def write(self, frame: Frame, rows: list[dict[str, Any]]) -> None:
         import cv2
 
         image = frame.image.copy()
@@ -253,17 +312,29 @@ class AnnotatedVideo:
             self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
             if not self.writer.isOpened():
                 raise RuntimeError(f"OpenCV cannot write the video {self.path}")
-        colour = (
-            (0, 0, 255)
-            if row["state"] == "lost"
-            else (0, 200, 255)
-            if row["state"] == "uncertain"
-            else (0, 220, 0)
-        )
-        x, y, w, h = (int(round(row[k])) for k in ("x", "y", "w", "h"))
-        cv2.rectangle(image, (x, y), (x + w, y + h), colour, 2)
-        label = f"#{frame.index} {row['state']} {row['confidence']:.2f}"
-        cv2.putText(image, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2, cv2.LINE_AA)
+        if len(rows) == 1:
+            row = rows[0]
+            colour = (
+                (0, 0, 255)
+                if row["state"] == "lost"
+                else (0, 200, 255)
+                if row["state"] == "uncertain"
+                else (0, 220, 0)
+            )
+            x, y, w, h = (int(round(row[k])) for k in ("x", "y", "w", "h"))
+            cv2.rectangle(image, (x, y), (x + w, y + h), colour, 2)
+            label = f"#{frame.index} {row['state']} {row['confidence']:.2f}"
+            cv2.putText(image, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2, cv2.LINE_AA)
+        else:
+            cv2.putText(image, f"#{frame.index}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+            for i, row in enumerate(rows):
+                colour = TARGET_COLOURS[i % len(TARGET_COLOURS)]
+                x, y, w, h = (int(round(row[k])) for k in ("x", "y", "w", "h"))
+                cv2.rectangle(image, (x, y), (x + w, y + h), colour, 1 if row["state"] == "lost" else 2)
+                text = f"{row['label'] or row['target']} {row['state']} {row['confidence']:.2f}"
+                cv2.putText(
+                    image, text, (x, max(12, y - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA
+                )
         self.writer.write(image)
 
     def close(self) -> None:
@@ -274,6 +345,12 @@ class AnnotatedVideo:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    boxes = args.box
+    labels = list(args.label or [])
+    if len(labels) > len(boxes):
+        raise ValueError(f"{len(labels)} --label for {len(boxes)} --box")
+    labels += [None] * (len(boxes) - len(labels))
+    several = len(boxes) > 1
     source = FrameSource(args.source, args.max_frames)
     backend = make_backend(args)
     video = AnnotatedVideo(args.video_out, source.fps) if args.video_out else None
@@ -288,11 +365,12 @@ def run(args: argparse.Namespace) -> int:
             desc=f"tracking ({backend.name})",
         ) as bar:
             for frame in source:
-                row = backend.init(frame, args.box) if frame.index == 0 else backend.update(frame)
-                rows.append(row)
+                got = backend.init(frame, boxes, labels) if frame.index == 0 else backend.update(frame)
+                rows.extend(got)
                 if video is not None:
-                    video.write(frame, row)
-                bar.set_postfix(state=row["state"], conf=f"{row['confidence']:.2f}", refresh=False)
+                    video.write(frame, got)
+                if got:
+                    bar.set_postfix(state=got[0]["state"], conf=f"{got[0]['confidence']:.2f}", refresh=False)
                 bar.update(1)
     finally:
         backend.close()
@@ -302,34 +380,30 @@ def run(args: argparse.Namespace) -> int:
     if not rows:
         print(f"{args.source}: no frames", file=sys.stderr)
         return 1
-    fps = len(rows) / elapsed if elapsed > 0 else 0.0
+    frames_tracked = len({r["frame"] for r in rows})
+    fps = frames_tracked / elapsed if elapsed > 0 else 0.0
     meta = {
         "source": str(args.source),
         "backend": backend.name,
-        "first_box": list(args.box),
-        "frames_tracked": len(rows),
+        "first_box": list(boxes[0]),
+        **({"first_boxes": [list(b) for b in boxes], "labels": labels} if several else {}),
+        "frames_tracked": frames_tracked,
         "fps": round(fps, 2),
     }
     if args.out:
-        write_boxes(args.out, rows, meta)
+        write_boxes(args.out, rows, meta, several)
     last = rows[-1]
     print(
-        f"{len(rows)} frames in {elapsed:.1f} s ({fps:.1f} fps) via {backend.name}; last box "
+        f"{frames_tracked} frames in {elapsed:.1f} s ({fps:.1f} fps) via {backend.name}; last box "
         f"{last['x']:.1f},{last['y']:.1f},{last['w']:.1f},{last['h']:.1f} ({last['state']})",
         file=sys.stderr,
     )
     if not args.out:
         writer = csv.writer(sys.stdout)
-        writer.writerow(["frame", "x", "y", "w", "h", "confidence", "state"])
+        columns = csv_columns(several)
+        writer.writerow(columns)
         for r in rows:
-            writer.writerow(
-                [
-                    r["frame"],
-                    *(f"{r[k]:.2f}" for k in ("x", "y", "w", "h")),
-                    f"{r['confidence']:.4f}",
-                    r["state"],
-                ]
-            )
+            writer.writerow(csv_values(r, columns))
     return 0
 
 

@@ -71,8 +71,10 @@ class RestClientBase:
 
     # -- what to send ---------------------------------------------------------------------
     @staticmethod
-    def _create_request(image: ImageLike, box: Box, config: dict[str, Any] | None) -> Request:
-        files, data = session_form(image, box, config)
+    def _create_request(
+        image: ImageLike, box: Box | None, config: dict[str, Any] | None, boxes=None, labels=None
+    ) -> Request:
+        files, data = session_form(image, box, config, boxes=boxes, labels=labels)
         # not idempotent: after a broken connection the session may exist already
         return Request("POST", "/v1/sessions", {"files": files, "data": data}, idempotent=False)
 
@@ -88,14 +90,34 @@ class RestClientBase:
             },
         )
 
-    def _reinit_request(self, image: ImageLike, box: Box) -> Request:
+    def _reinit_request(self, image: ImageLike, box: Box, target_id: str | None = None) -> Request:
         session_id = self.session.require_session()
         files, data = session_form(image, box, None)
+        path = f"/v1/sessions/{session_id}/target" + ("" if target_id is None else f"s/{target_id}")
         return Request(
-            "PUT",
-            f"/v1/sessions/{session_id}/target",
+            "PUT", path, {"params": {"seq": self.session.next_seq()}, "files": files, "data": data}
+        )
+
+    def _add_target_request(self, image: ImageLike, box: Box, label: str | None) -> Request:
+        session_id = self.session.require_session()
+        files, data = session_form(image, box, None, label=label)
+        # a retry of the same add on the same seq is a replay on the server, never a second target
+        return Request(
+            "POST",
+            f"/v1/sessions/{session_id}/targets",
             {"params": {"seq": self.session.next_seq()}, "files": files, "data": data},
         )
+
+    def _remove_target_request(self, target_id: str) -> Request:
+        path = f"/v1/sessions/{self.session.require_session()}/targets/{target_id}"
+        return Request("DELETE", path, {}, idempotent=False)  # a repeat would answer 404
+
+    def _recreate_args(self) -> tuple[Box | None, list | None, list | None]:
+        """(box, boxes, labels) that re-create the session as it last was."""
+        if len(self.session.last_targets) > 1:
+            boxes = [b for b, _ in self.session.last_targets]
+            return None, boxes, [label for _, label in self.session.last_targets]
+        return self.session.last_box, None, None
 
     def _session_request(self, method: str) -> Request:
         # A DELETE repeated after a lost answer would get 410 for the delete that worked.

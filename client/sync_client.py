@@ -45,11 +45,20 @@ class TrackerClient(RestClientBase):
         self.close()
 
     # -- sessions -------------------------------------------------------------------------
-    def create_session(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
-        return self._create(image, box, config, recreated=False)
+    def create_session(
+        self,
+        image: ImageLike,
+        box: Box | None = None,
+        config: dict[str, Any] | None = None,
+        *,
+        boxes: list[Box] | None = None,
+        labels: list[str | None] | None = None,
+    ) -> FrameResult:
+        """A session with one target (`box`) or several (`boxes`, optional `labels`)."""
+        return self._create(image, box, config, recreated=False, boxes=boxes, labels=labels)
 
-    def _create(self, image, box, config, recreated: bool) -> FrameResult:
-        body = self._send(self._create_request(image, box, config))
+    def _create(self, image, box, config, recreated: bool, boxes=None, labels=None) -> FrameResult:
+        body = self._send(self._create_request(image, box, config, boxes, labels))
         return self._read_created(body, config, recreated)
 
     def track(self, frame: ImageLike) -> FrameResult:
@@ -60,11 +69,21 @@ class TrackerClient(RestClientBase):
         except TrackerAPIError as exc:
             if not self._should_recreate(exc):
                 raise
-            return self._create(jpeg, self.session.last_box, self.session.config, recreated=True)
+            box, boxes, labels = self._recreate_args()
+            return self._create(jpeg, box, self.session.config, recreated=True, boxes=boxes, labels=labels)
         return self._read_result(body)
 
-    def reinit(self, image: ImageLike, box: Box) -> FrameResult:
-        return self._read_result(self._send(self._reinit_request(image, box)))
+    def reinit(self, image: ImageLike, box: Box, target_id: str | None = None) -> FrameResult:
+        """Re-initialise the target (`target_id` of a several-target session) on a new frame."""
+        return self._read_result(self._send(self._reinit_request(image, box, target_id)))
+
+    def add_target(self, image: ImageLike, box: Box, label: str | None = None) -> FrameResult:
+        """A new target on this frame (the next seq); the other targets are tracked on it."""
+        return self._read_result(self._send(self._add_target_request(image, box, label)))
+
+    def remove_target(self, target_id: str) -> None:
+        """Remove one target; its state is freed on the server at once."""
+        self._send(self._remove_target_request(target_id))
 
     def info(self) -> dict[str, Any]:
         """GET /v1/sessions/{id}: config, frame size, last seq and result, counters."""

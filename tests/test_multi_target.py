@@ -264,3 +264,27 @@ async def test_websocket_init_with_boxes_add_and_remove_equal_the_library(url, j
         [x["box"] for x in library_results(frames[5:], NEW_BOX, FAST_CONFIG)],
     )
     assert [t["target_id"] for t in results[-1]["targets"]] == ["t1", "t2"]
+
+
+def test_python_client_creates_adds_and_removes_targets(url, jpeg_sequence):
+    """The project's own client: create with boxes and labels, add a target, remove one."""
+    from client import TrackerClient
+
+    seq = jpeg_sequence
+    with TrackerClient(url) as c:
+        first = c.create_session(
+            seq.frames[0], config=FAST_CONFIG, boxes=[seq.first_box, EXTRA_BOXES[0]], labels=["walker", None]
+        )
+        assert first.box is None and [t.target_id for t in first.targets] == ["t0", "t1"]
+        assert first.targets[0].label == "walker" and first.targets[1].label is None
+        assert len(c.track(seq.frames[1]).targets) == 2
+        added = c.add_target(seq.frames[2], NEW_BOX, label="car")
+        assert added.seq == 2 and [t.state for t in added.targets][-1] == "initialized"
+        c.remove_target("t0")
+        one = c.track(seq.frames[3])
+        assert [t.target_id for t in one.targets] == ["t1", "t2"]
+        c.remove_target("t2")
+        last = c.track(seq.frames[4])
+        assert last.box == last.targets[0].box and last.targets[0].target_id == "t1"
+        again = c.reinit(seq.frames[5], NEW_BOX, target_id="t1")
+        assert again.state == "reinitialized" and again.seq == 5

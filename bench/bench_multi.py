@@ -1,0 +1,207 @@
+"""Several targets in one session: 8 targets on one 640x480 stream against the library and against
+eight single-target sessions fed the same frames.
+
+Per round, in one run:
+1. library: 8 `core.Tracker`s in this process, one thread, on the decoded frames; per frame the
+   sum of the 8 `update` times.
+2. multi: one session with the 8 targets on a service with `--pool-size` workers (REST, one
+   frame in flight); per frame the service's own `latency_ms.total` (body received -> reply)
+   and the client's round trip.
+3. singles: eight one-target sessions on the same service, each fed every frame by its own
+   client thread at once (REST, one frame in flight per session).
+
+Prints, over the rounds (first frames of each session left out), the mean per frame and the two
+checks of issue 10:
+- service time per frame <= 1.15 x (library sum / cores used), cores used = min(pool, 8);
+- multi target-updates/s >= 1.5 x the eight singles' target-updates/s.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/bench_multi.py [--frames 60] [--rounds 2]
+        [--preset full] [--pool-size 2] [--redis-url redis://127.0.0.1:6379/0] [--json out.json]
+
+It starts its own `python -m api` process on a free port and stops it afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bench.bench_service import Service, load_frames  # noqa: E402
+
+WARMUP_FRAMES = 3
+N_TARGETS = 8
+
+
+def target_boxes(first_box, width: int, height: int) -> list[tuple[float, float, float, float]]:
+    """The sequence's own box and 7 more of its size on a grid over the frame (inside it)."""
+    _, _, w, h = first_box
+    boxes = [tuple(first_box)]
+    for i in range(N_TARGETS - 1):
+        cx = (i % 4 + 0.5) * width / 4
+        cy = (i // 4 + 0.5) * height / 2
+        x = min(max(cx - w / 2, 0.0), width - w - 1)
+        y = min(max(cy - h / 2, 0.0), height - h - 1)
+        boxes.append((x, y, w, h))
+    return boxes
+
+
+def library_round(frames: list[bytes], boxes, config: dict) -> list[float]:
+    """Per frame (after the first), the sum of the targets' `update` times in ms."""
+    from core import Tracker, TrackerConfig
+
+    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
+    trackers = [Tracker(TrackerConfig(**config)) for _ in boxes]
+    for tracker, box in zip(trackers, boxes):
+        tracker.init(decoded[0], box)
+    sums = []
+    for img in decoded[1:]:
+        total = 0.0
+        for tracker in trackers:
+            t0 = time.perf_counter()
+            tracker.update(img)
+            total += time.perf_counter() - t0
+        sums.append(total * 1000.0)
+    return sums
+
+
+def _create(client: httpx.Client, url: str, jpeg: bytes, boxes, config: dict) -> str:
+    r = client.post(
+        f"{url}/v1/sessions",
+        files={"image": ("f.jpg", jpeg, "image/jpeg")},
+        data={"box": [",".join(f"{v:.3f}" for v in b) for b in boxes], "config": json.dumps(config)},
+        timeout=120,
+    )
+    r.raise_for_status()
+    return r.json()["session_id"]
+
+
+def _stream(client: httpx.Client, url: str, sid: str, frames: list[bytes]) -> list[dict]:
+    """Frames 1.. one at a time; per frame the server's total and the client's round trip."""
+    rows = []
+    for i in range(1, len(frames)):
+        t0 = time.perf_counter()
+        r = client.post(
+            f"{url}/v1/sessions/{sid}/frames",
+            params={"seq": i},
+            content=frames[i],
+            headers={"content-type": "image/jpeg"},
+            timeout=120,
+        )
+        rtt = (time.perf_counter() - t0) * 1000.0
+        r.raise_for_status()
+        rows.append({"total": r.json()["latency_ms"]["total"], "rtt": rtt})
+    return rows
+
+
+def multi_round(url: str, frames, boxes, config) -> tuple[list[dict], float]:
+    """(per-frame rows, target-updates/s) of one session holding every target."""
+    with httpx.Client() as client:
+        sid = _create(client, url, frames[0], boxes, config)
+        t0 = time.perf_counter()
+        rows = _stream(client, url, sid, frames)
+        wall = time.perf_counter() - t0
+        client.delete(f"{url}/v1/sessions/{sid}")
+    return rows, len(boxes) * (len(frames) - 1) / wall
+
+
+def singles_round(url: str, frames, boxes, config) -> float:
+    """Target-updates/s of one single-target session per box, all streaming at once."""
+    clients = [httpx.Client() for _ in boxes]
+    try:
+        sids = [_create(c, url, frames[0], [b], config) for c, b in zip(clients, boxes)]
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(len(boxes)) as ex:
+            list(ex.map(lambda cs: _stream(cs[0], url, cs[1], frames), zip(clients, sids)))
+        wall = time.perf_counter() - t0
+        for c, sid in zip(clients, sids):
+            c.delete(f"{url}/v1/sessions/{sid}")
+    finally:
+        for c in clients:
+            c.close()
+    return len(boxes) * (len(frames) - 1) / wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sequence", default="Crossing")
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--preset", default="full")
+    ap.add_argument("--pool-size", type=int, default=2)
+    ap.add_argument("--redis-url", default="", help="empty: the embedded memory store")
+    ap.add_argument("--json", default="")
+    args = ap.parse_args()
+
+    frames, box = load_frames(args.sequence, args.frames)
+    boxes = target_boxes(box, 640, 480)
+    config = {"preset": args.preset}
+    cores = min(args.pool_size, N_TARGETS)
+    env = {
+        "TRACKER_POOL_SIZE": str(args.pool_size),
+        "TRACKER_REDIS_URL": args.redis_url,
+        "TRACKER_REDIS_PREFIX": "bench-multi",
+        "TRACKER_MAX_SESSIONS": "64",
+    }
+    service = Service(env)
+    lib, totals, rtts, multi_rate, single_rate = [], [], [], [], []
+    try:
+        for _ in range(args.rounds):
+            lib += library_round(frames, boxes, config)[WARMUP_FRAMES:]
+            rows, rate = multi_round(service.url, frames, boxes, config)
+            totals += [r["total"] for r in rows[WARMUP_FRAMES:]]
+            rtts += [r["rtt"] for r in rows[WARMUP_FRAMES:]]
+            multi_rate.append(rate)
+            single_rate.append(singles_round(service.url, frames, boxes, config))
+    finally:
+        service.stop()
+
+    lib_sum = statistics.mean(lib)
+    bound = 1.15 * lib_sum / cores
+    total = statistics.mean(totals)
+    multi, single = statistics.median(multi_rate), statistics.median(single_rate)
+    store = "redis" if args.redis_url else "memory"
+    print(
+        f"{N_TARGETS} targets, {args.sequence} 640x480, preset {args.preset}, pool {args.pool_size}, "
+        f"store {store}, {args.frames} frames x {args.rounds} rounds"
+    )
+    print(f"library: sum of {N_TARGETS} updates per frame   mean {lib_sum:7.1f} ms  (p50 {statistics.median(lib):.1f})")
+    print(f"multi session: service time per frame  mean {total:7.1f} ms  (p50 {statistics.median(totals):.1f})")
+    print(f"multi session: client round trip        mean {statistics.mean(rtts):7.1f} ms")
+    ok1 = total <= bound
+    print(
+        f"check 1: service {total:.1f} ms <= 1.15 x {lib_sum:.1f} / {cores} = {bound:.1f} ms: "
+        f"{'met' if ok1 else 'NOT met'} (ratio {total / (lib_sum / cores):.3f})"
+    )
+    ok2 = multi >= 1.5 * single
+    print(f"throughput: multi {multi:.1f} target-updates/s, eight singles {single:.1f} target-updates/s")
+    print(f"check 2: {multi:.1f} >= 1.5 x {single:.1f} = {1.5 * single:.1f}: {'met' if ok2 else 'NOT met'} (x{multi / single:.2f})")
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "library_sum_ms": lib_sum,
+                    "service_total_ms": total,
+                    "client_rtt_ms": statistics.mean(rtts),
+                    "bound_ms": bound,
+                    "multi_updates_per_s": multi_rate,
+                    "singles_updates_per_s": single_rate,
+                },
+                indent=2,
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()
