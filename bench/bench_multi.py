@@ -176,8 +176,12 @@ def main() -> None:
         f"{N_TARGETS} targets, {args.sequence} 640x480, preset {args.preset}, pool {args.pool_size}, "
         f"store {store}, {args.frames} frames x {args.rounds} rounds"
     )
-    print(f"library: sum of {N_TARGETS} updates per frame   mean {lib_sum:7.1f} ms  (p50 {statistics.median(lib):.1f})")
-    print(f"multi session: service time per frame  mean {total:7.1f} ms  (p50 {statistics.median(totals):.1f})")
+    print(
+        f"library: sum of {N_TARGETS} updates per frame   mean {lib_sum:7.1f} ms  (p50 {statistics.median(lib):.1f})"
+    )
+    print(
+        f"multi session: service time per frame  mean {total:7.1f} ms  (p50 {statistics.median(totals):.1f})"
+    )
     print(f"multi session: client round trip        mean {statistics.mean(rtts):7.1f} ms")
     ok1 = total <= bound
     print(
@@ -186,7 +190,9 @@ def main() -> None:
     )
     ok2 = multi >= 1.5 * single
     print(f"throughput: multi {multi:.1f} target-updates/s, eight singles {single:.1f} target-updates/s")
-    print(f"check 2: {multi:.1f} >= 1.5 x {single:.1f} = {1.5 * single:.1f}: {'met' if ok2 else 'NOT met'} (x{multi / single:.2f})")
+    print(
+        f"check 2: {multi:.1f} >= 1.5 x {single:.1f} = {1.5 * single:.1f}: {'met' if ok2 else 'NOT met'} (x{multi / single:.2f})"
+    )
     if args.json:
         Path(args.json).write_text(
             json.dumps(
