@@ -322,3 +322,84 @@ def test_demo_page_retries_a_start_the_server_refuses_for_now(browser, service_f
     assert retrying.startswith("Server busy (too_many_sessions): retrying in"), retrying
     assert demo["phase"] == "tracking" and demo["retries"] >= 1 and demo["shown"] == str(demo["retries"])
     assert not demo["errors"], demo["errors"]
+
+
+# A second object in oneperson.mp4's first frame (a patch of the background, right of the person).
+SECOND_BOX = (420.0, 60.0, 80.0, 80.0)
+ADDED_BOX = (40.0, 200.0, 70.0, 70.0)
+
+
+def test_demo_page_tracks_two_boxes_and_adds_one_while_streaming(browser, service_url, tmp_path):
+    """Two boxes drawn before Start (one labelled) make one two-target session; a third drawn
+    while tracking is added on the next frame. Each target has its own colour and label in the
+    readout, and the first target follows the person as the library does."""
+    problems: list[str] = []
+    page = open_page(browser, service_url, problems)
+    try:
+        video = VIDEO
+        if load_video(page, video) == "error":
+            video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
+            assert load_video(page, video) == "select"
+        page.select_option("#speed", PLAYBACK_RATE)
+        page.fill("#label-input", "person")
+        draw_box(page, FIRST_BOX)
+        draw_box(page, SECOND_BOX)
+        drawn = page.evaluate("window.trackerDemo.boxes")
+        assert [b["label"] for b in drawn] == ["person", None]
+        assert drawn[0]["box"] == pytest.approx(list(FIRST_BOX), abs=2.0)
+        assert drawn[1]["box"] == pytest.approx(list(SECOND_BOX), abs=2.0)
+        page.click("#start-button")
+        page.wait_for_function("window.trackerDemo.phase === 'tracking'", timeout=30_000)
+        page.wait_for_function("window.trackerDemo.results.length >= 5", timeout=60_000)
+        page.fill("#label-input", "added")
+        draw_box(page, ADDED_BOX)
+        page.wait_for_function("window.trackerDemo.results.some(r => r.targets.length === 3)", timeout=60_000)
+        page.wait_for_function(
+            f"document.getElementById('video').currentTime >= {TRACK_SECONDS}"
+            " || window.trackerDemo.phase !== 'tracking'",
+            timeout=90_000,
+        )
+        page.wait_for_timeout(300)
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "demo-page-targets.png"), full_page=True)
+        readout = page.eval_on_selector_all(
+            "#stat-targets li",
+            "items => items.map(i => [i.dataset.target, i.textContent,"
+            " i.querySelector('.swatch').style.background])",
+        )
+        page.click("#stop-button")
+        demo = page.evaluate("({results: window.trackerDemo.results, errors: window.trackerDemo.errors})")
+    finally:
+        page.close()
+    assert not problems, problems
+    assert not demo["errors"], demo["errors"]
+    results = demo["results"]
+    first = results[0]["targets"]
+    assert [(t["id"], t["label"], t["state"]) for t in first] == [
+        ("t0", "person", "initialized"),
+        ("t1", None, "initialized"),
+    ]
+    added_at = next(i for i, r in enumerate(results) if len(r["targets"]) == 3)
+    added = results[added_at]["targets"][2]
+    assert (added["id"], added["label"], added["state"]) == ("t2", "added", "initialized")
+    assert added["box"] == pytest.approx(list(ADDED_BOX), abs=2.0)
+    assert all(len(r["targets"]) == 3 for r in results[added_at:])
+    # the readout lists every target, each with its own colour
+    assert [row[0] for row in readout] == ["t0", "t1", "t2"]
+    assert readout[0][1].startswith("person: ") and readout[2][1].startswith("added: ")
+    assert len({row[2] for row in readout}) == 3
+    # the person's target follows the person as the library's one-target tracker does
+    stamps, frames = decoded_frames(video, TRACK_SECONDS)
+    reference = reference_track(frames)
+    errors = [
+        math.hypot(
+            *(
+                a - b
+                for a, b in zip(
+                    centre(r["targets"][0]["box"]), centre(reference[frame_at(stamps, r["tsMs"])])
+                )
+            )
+        )
+        for r in results[1:]
+    ]
+    assert len(results) >= 10 and statistics.median(errors) < 20, statistics.median(errors)

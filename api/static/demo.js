@@ -1,5 +1,7 @@
 // Live demo: a local video (or the webcam) -> canvas -> JPEG -> one WebSocket to /v1/stream
 // (session created in-band by an `init` message, realtime mode) -> boxes drawn on the canvas.
+// Several boxes drawn before Start make a several-target session (`init` with `boxes`); a box
+// drawn while tracking is sent with the next frame as an `add_target` message.
 // Wire format (docs/api.md): binary [u32 big-endian header length][UTF-8 JSON header][JPEG].
 
 const MAX_SEND_WIDTH = 640;   // frames wider than this are scaled down before encoding
@@ -25,7 +27,10 @@ const captureCtx = capture.getContext("2d");
 const demo = {
   phase: "empty",         // empty -> select -> starting -> tracking -> finished | stopped | error
   source: null,           // "file" | "webcam"
-  box: null,              // selected box, video pixels [x, y, w, h]
+  box: null,              // the box drawn last, video pixels [x, y, w, h]
+  boxes: [],              // every box drawn before Start: {box, label}
+  pendingAdd: null,       // a box drawn while tracking, sent with the next frame: {box, label}
+  colours: new Map(),     // target id -> its colour, in the order the targets appeared
   sendScale: 1,
   sessionId: null,
   ws: null,
@@ -33,7 +38,9 @@ const demo = {
   inFlight: new Map(),    // seq -> {sentAt, tsMs, bitmap}
   shownFrame: null,       // ImageBitmap of the frame the latest result belongs to
   lastSentTime: -1,
-  results: [],            // {seq, tsMs, box: [x, y, w, h] in video pixels, confidence, state, rttMs, serverMs}
+  results: [],            // {seq, tsMs, box: [x, y, w, h] in video pixels, confidence, state, rttMs,
+                          //  serverMs, targets: [{id, label, box, confidence, state}]}; box,
+                          //  confidence and state are the first target's
   last: null,
   dropped: 0,
   errors: [],
@@ -47,7 +54,8 @@ window.trackerDemo = demo;
 function setPhase(phase) {
   demo.phase = phase;
   document.body.dataset.phase = phase;
-  $("start-button").disabled = !(phase === "select" && demo.box);
+  $("start-button").disabled = !(phase === "select" && demo.boxes.length > 0);
+  $("clear-button").disabled = !(phase === "select" && demo.boxes.length > 0);
   $("stop-button").disabled = !(phase === "starting" || phase === "tracking");
   $("file-input").disabled = phase === "starting" || phase === "tracking";
   $("webcam-button").disabled = phase === "starting" || phase === "tracking";
@@ -76,6 +84,9 @@ function resetTracking() {
   cancelRetry();
   closeSocket();
   demo.box = null;
+  demo.boxes = [];
+  demo.pendingAdd = null;
+  demo.colours = new Map();
   demo.seq = 0;
   for (const entry of demo.inFlight.values()) if (entry.bitmap) entry.bitmap.close();
   demo.inFlight.clear();
@@ -162,33 +173,61 @@ function canvasPoint(event) {
   return [Math.max(0, Math.min(view.width, x)), Math.max(0, Math.min(view.height, y))];
 }
 
+// Each drag adds a box (a target); while tracking, the box is added as a new target.
 let dragStart = null;
+let dragBox = null;
 view.addEventListener("mousedown", (event) => {
-  if (demo.phase !== "select") return;
+  if (demo.phase !== "select" && demo.phase !== "tracking") return;
   dragStart = canvasPoint(event);
-  demo.box = null;
+  dragBox = null;
 });
 view.addEventListener("mousemove", (event) => {
   if (!dragStart) return;
   const [x, y] = canvasPoint(event);
-  demo.box = [Math.min(x, dragStart[0]), Math.min(y, dragStart[1]),
-              Math.abs(x - dragStart[0]), Math.abs(y - dragStart[1])];
+  dragBox = [Math.min(x, dragStart[0]), Math.min(y, dragStart[1]),
+             Math.abs(x - dragStart[0]), Math.abs(y - dragStart[1])];
 });
 window.addEventListener("mouseup", () => {
   if (!dragStart) return;
   dragStart = null;
-  if (demo.box && (demo.box[2] < MIN_BOX_SIDE || demo.box[3] < MIN_BOX_SIDE)) demo.box = null;
-  setPhase("select");
-  if (demo.box) {
-    const [x, y, w, h] = demo.box.map(Math.round);
-    hint(`Box ${x},${y},${w},${h}. Press Start tracking (or drag again).`);
+  const box = dragBox;
+  dragBox = null;
+  if (!box || box[2] < MIN_BOX_SIDE || box[3] < MIN_BOX_SIDE) return;
+  const label = $("label-input").value.trim() || null;
+  $("label-input").value = "";
+  demo.box = box;
+  const [x, y, w, h] = box.map(Math.round);
+  if (demo.phase === "tracking") {
+    demo.pendingAdd = { box, label };
+    hint(`Adding target ${label || ""} ${x},${y},${w},${h} on the next frame…`);
+    return;
   }
+  if (demo.phase !== "select") return;
+  demo.boxes.push({ box, label });
+  setPhase("select");
+  const n = demo.boxes.length;
+  hint(`Box ${n}: ${x},${y},${w},${h}. Press Start tracking, or drag another box (${n} so far).`);
+});
+
+$("clear-button").addEventListener("click", () => {
+  demo.boxes = [];
+  demo.box = null;
+  setPhase("select");
+  hint("Boxes cleared: drag a box around each object to follow.");
 });
 
 // ---------------------------------------------------------------- render loop
 
 const STATE_COLOURS = { tracking: "#3fb950", initialized: "#3fb950", reinitialized: "#3fb950",
                         uncertain: "#e3b341", lost: "#f85149" };
+// One colour per target of a several-target session, in the order the targets appeared.
+const TARGET_COLOURS = ["#58a6ff", "#ff7b72", "#d2a8ff", "#3fb950", "#e3b341", "#79c0ff", "#ffa657", "#f778ba"];
+const PENDING_COLOUR = "#58a6ff";
+
+function targetColour(id) {
+  if (!demo.colours.has(id)) demo.colours.set(id, TARGET_COLOURS[demo.colours.size % TARGET_COLOURS.length]);
+  return demo.colours.get(id);
+}
 
 function drawBox(box, colour, label) {
   const [x, y, w, h] = box;
@@ -215,10 +254,23 @@ function render() {
     ctx.drawImage(synced ? demo.shownFrame : video, 0, 0, view.width, view.height);
     if (demo.last && demo.phase !== "select") {
       const r = demo.last;
-      drawBox(r.box, STATE_COLOURS[r.state] || "#ffffff", `${r.state} ${r.confidence.toFixed(2)}`);
-    } else if (demo.box) {
+      if (r.targets.length === 1 && !r.targets[0].label) {  // one target: coloured by its state
+        drawBox(r.box, STATE_COLOURS[r.state] || "#ffffff", `${r.state} ${r.confidence.toFixed(2)}`);
+      } else {
+        for (const t of r.targets) {
+          const name = t.label || t.id;
+          drawBox(t.box, targetColour(t.id), `${name} ${t.state} ${t.confidence.toFixed(2)}`);
+        }
+      }
+    } else {
       ctx.setLineDash([8, 6]);
-      drawBox(demo.box, "#58a6ff", "");
+      demo.boxes.forEach((b, i) => drawBox(b.box, TARGET_COLOURS[i % TARGET_COLOURS.length], b.label || ""));
+      ctx.setLineDash([]);
+    }
+    const drawing = dragBox || (demo.pendingAdd && demo.pendingAdd.box);
+    if (drawing) {
+      ctx.setLineDash([4, 4]);
+      drawBox(drawing, PENDING_COLOUR, "");
       ctx.setLineDash([]);
     }
   }
@@ -265,7 +317,7 @@ function closeSocket() {
 }
 
 $("start-button").addEventListener("click", () => {
-  if (!demo.box) return;
+  if (!demo.boxes.length) return;
   setPhase("starting");
   demo.retries = 0;
   demo.retryStartedAt = performance.now();
@@ -283,7 +335,10 @@ function openStream() {
   demo.ws = ws;
   ws.addEventListener("open", async () => {
     const s = demo.sendScale;
-    const header = { type: "init", box: demo.box.map((v) => v * s) };
+    const scaled = demo.boxes.map((b) => b.box.map((v) => v * s));
+    const header = demo.boxes.length === 1 && !demo.boxes[0].label
+      ? { type: "init", box: scaled[0] }
+      : { type: "init", boxes: scaled, labels: demo.boxes.map((b) => b.label) };
     const preset = $("preset").value;
     if (preset) header.config = { preset };
     const tsMs = demo.source === "file" ? video.currentTime * 1000 : performance.now();
@@ -372,6 +427,8 @@ function onMessage(ws, event) {
     case "result":
       onResult(message);
       break;
+    case "target_removed":
+      break;
     case "dropped":
       demo.dropped += 1;
       releaseFrame(message.seq);
@@ -407,13 +464,21 @@ function onResult(message) {
   if (sent) showFrame(sent.bitmap);
   const now = performance.now();
   const s = demo.sendScale;
-  const b = message.box;
+  const targets = (message.targets || []).map((t) => ({
+    id: t.target_id,
+    label: t.label,
+    box: [t.box.x / s, t.box.y / s, t.box.w / s, t.box.h / s],
+    confidence: Number(t.confidence),
+    state: t.state,
+  }));
+  const first = targets[0] || { box: [0, 0, 0, 0], confidence: 0, state: "lost" };
   const result = {
     seq: message.seq,
     tsMs: sent ? sent.tsMs : null,
-    box: [b.x / s, b.y / s, b.w / s, b.h / s],
-    confidence: Number(message.confidence),
-    state: message.state,
+    box: first.box,
+    confidence: first.confidence,
+    state: first.state,
+    targets,
     rttMs: sent ? now - sent.sentAt : null,
     serverMs: message.latency_ms ? message.latency_ms.total : null,
   };
@@ -445,7 +510,14 @@ async function pump() {
     const tsMs = demo.source === "file" ? video.currentTime * 1000 : performance.now();
     demo.lastSentTime = video.currentTime;
     const frame = await grabFrame();
-    const message = await frameMessage({ type: "frame", seq, ts_ms: tsMs }, frame.jpeg);
+    let header = { type: "frame", seq, ts_ms: tsMs };
+    if (demo.pendingAdd) {  // a box drawn while tracking: a new target on this frame
+      const add = demo.pendingAdd;
+      demo.pendingAdd = null;
+      header = { type: "add_target", seq, box: add.box.map((v) => v * demo.sendScale) };
+      if (add.label) header.label = add.label;
+    }
+    const message = await frameMessage(header, frame.jpeg);
     if (ws.readyState !== WebSocket.OPEN) { frame.bitmap.close(); return; }
     demo.inFlight.set(seq, { sentAt: performance.now(), tsMs, bitmap: frame.bitmap });
     ws.send(message);
@@ -471,6 +543,16 @@ function updateStats() {
   $("stat-frames").textContent = `${demo.results.length} / ${demo.dropped}`;
   $("stat-session").textContent = demo.sessionId || "–";
   $("stat-retries").textContent = String(demo.retries);
+  const list = $("stat-targets");
+  list.replaceChildren(...(r ? r.targets : []).map((t) => {
+    const item = document.createElement("li");
+    item.dataset.target = t.id;
+    const swatch = document.createElement("span");
+    swatch.className = "swatch";
+    swatch.style.background = targetColour(t.id);
+    item.append(swatch, `${t.label || t.id}: ${t.state} ${t.confidence.toFixed(2)}`);
+    return item;
+  }));
 }
 
 setPhase("empty");
