@@ -2,12 +2,12 @@
 eight single-target sessions fed the same frames.
 
 Per round, in one run:
-1. library: 8 `core.Tracker`s in this process, one thread, on the decoded frames; per frame the
-   sum of the 8 `update` times.
-2. multi: one session with the 8 targets on a service with `--pool-size` workers (REST, one
-   frame in flight); per frame the service's own `latency_ms.total` (body received -> reply)
-   and the client's round trip.
-3. singles: eight one-target sessions on the same service, each fed every frame by its own
+1. library and multi, in lockstep frame by frame (so both see the same load from the rest of
+   the machine): 8 `core.Tracker`s in this process, one thread, the sum of their 8 `update`
+   times on the decoded frame; then the same frame to one session holding the 8 targets on a
+   service with `--pool-size` workers (REST, one frame in flight): the service's own
+   `latency_ms.total` (body received -> reply) and the client's round trip.
+2. singles: eight one-target sessions on the same service, each fed every frame by its own
    client thread at once (REST, one frame in flight per session).
 
 Prints, over the rounds (first frames of each session left out), the mean per frame and the two
@@ -25,18 +25,28 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
-import httpx
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+# The library runs as a worker does: one thread per numeric library (numba would use every core
+# otherwise, and the comparison with the pool's one-thread workers would be off by that). Set
+# before numpy, OpenCV or numba load.
+from service.worker import THREAD_ENV  # noqa: E402
+
+os.environ.update(THREAD_ENV)
+
+import cv2  # noqa: E402
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
+
+cv2.setNumThreads(1)  # as the workers set it (service.step.warm_worker)
 
 from bench.bench_service import Service, load_frames  # noqa: E402
 
@@ -57,23 +67,32 @@ def target_boxes(first_box, width: int, height: int) -> list[tuple[float, float,
     return boxes
 
 
-def library_round(frames: list[bytes], boxes, config: dict) -> list[float]:
-    """Per frame (after the first), the sum of the targets' `update` times in ms."""
+def lockstep_round(
+    url: str, frames: list[bytes], boxes, config: dict
+) -> tuple[list[float], list[dict], float]:
+    """(library sum of the targets' `update` ms per frame, the multi session's rows per frame,
+    its target-updates/s counting only the service's frames), frames 1.. alternating."""
     from core import Tracker, TrackerConfig
 
     decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
     trackers = [Tracker(TrackerConfig(**config)) for _ in boxes]
     for tracker, box in zip(trackers, boxes):
         tracker.init(decoded[0], box)
-    sums = []
-    for img in decoded[1:]:
-        total = 0.0
-        for tracker in trackers:
+    sums, rows, service_s = [], [], 0.0
+    with httpx.Client() as client:
+        sid = _create(client, url, frames[0], boxes, config)
+        for i in range(1, len(frames)):
+            total = 0.0
+            for tracker in trackers:
+                t0 = time.perf_counter()
+                tracker.update(decoded[i])
+                total += time.perf_counter() - t0
+            sums.append(total * 1000.0)
             t0 = time.perf_counter()
-            tracker.update(img)
-            total += time.perf_counter() - t0
-        sums.append(total * 1000.0)
-    return sums
+            rows.append(_push(client, url, sid, i, frames[i]))
+            service_s += time.perf_counter() - t0
+        client.delete(f"{url}/v1/sessions/{sid}")
+    return sums, rows, len(boxes) * (len(frames) - 1) / service_s
 
 
 def _create(client: httpx.Client, url: str, jpeg: bytes, boxes, config: dict) -> str:
@@ -87,33 +106,24 @@ def _create(client: httpx.Client, url: str, jpeg: bytes, boxes, config: dict) ->
     return r.json()["session_id"]
 
 
+def _push(client: httpx.Client, url: str, sid: str, seq: int, jpeg: bytes) -> dict:
+    """One frame; the server's total and the client's round trip."""
+    t0 = time.perf_counter()
+    r = client.post(
+        f"{url}/v1/sessions/{sid}/frames",
+        params={"seq": seq},
+        content=jpeg,
+        headers={"content-type": "image/jpeg"},
+        timeout=120,
+    )
+    rtt = (time.perf_counter() - t0) * 1000.0
+    r.raise_for_status()
+    return {"total": r.json()["latency_ms"]["total"], "rtt": rtt}
+
+
 def _stream(client: httpx.Client, url: str, sid: str, frames: list[bytes]) -> list[dict]:
-    """Frames 1.. one at a time; per frame the server's total and the client's round trip."""
-    rows = []
-    for i in range(1, len(frames)):
-        t0 = time.perf_counter()
-        r = client.post(
-            f"{url}/v1/sessions/{sid}/frames",
-            params={"seq": i},
-            content=frames[i],
-            headers={"content-type": "image/jpeg"},
-            timeout=120,
-        )
-        rtt = (time.perf_counter() - t0) * 1000.0
-        r.raise_for_status()
-        rows.append({"total": r.json()["latency_ms"]["total"], "rtt": rtt})
-    return rows
-
-
-def multi_round(url: str, frames, boxes, config) -> tuple[list[dict], float]:
-    """(per-frame rows, target-updates/s) of one session holding every target."""
-    with httpx.Client() as client:
-        sid = _create(client, url, frames[0], boxes, config)
-        t0 = time.perf_counter()
-        rows = _stream(client, url, sid, frames)
-        wall = time.perf_counter() - t0
-        client.delete(f"{url}/v1/sessions/{sid}")
-    return rows, len(boxes) * (len(frames) - 1) / wall
+    """Frames 1.. one at a time."""
+    return [_push(client, url, sid, i, frames[i]) for i in range(1, len(frames))]
 
 
 def singles_round(url: str, frames, boxes, config) -> float:
@@ -143,6 +153,7 @@ def main() -> None:
     ap.add_argument("--redis-url", default="", help="empty: the embedded memory store")
     ap.add_argument("--json", default="")
     args = ap.parse_args()
+    load_start = os.getloadavg()[0]
 
     frames, box = load_frames(args.sequence, args.frames)
     boxes = target_boxes(box, 640, 480)
@@ -158,8 +169,8 @@ def main() -> None:
     lib, totals, rtts, multi_rate, single_rate = [], [], [], [], []
     try:
         for _ in range(args.rounds):
-            lib += library_round(frames, boxes, config)[WARMUP_FRAMES:]
-            rows, rate = multi_round(service.url, frames, boxes, config)
+            sums, rows, rate = lockstep_round(service.url, frames, boxes, config)
+            lib += sums[WARMUP_FRAMES:]
             totals += [r["total"] for r in rows[WARMUP_FRAMES:]]
             rtts += [r["rtt"] for r in rows[WARMUP_FRAMES:]]
             multi_rate.append(rate)
@@ -172,6 +183,7 @@ def main() -> None:
     total = statistics.mean(totals)
     multi, single = statistics.median(multi_rate), statistics.median(single_rate)
     store = "redis" if args.redis_url else "memory"
+    print(f"load average: {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end")
     print(
         f"{N_TARGETS} targets, {args.sequence} 640x480, preset {args.preset}, pool {args.pool_size}, "
         f"store {store}, {args.frames} frames x {args.rounds} rounds"

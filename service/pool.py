@@ -341,8 +341,7 @@ class WorkerPool:
         t0 = time.perf_counter()
         held = self._holders.get(sid) if sid is not None else None
         held_targets = held[1] if held is not None and held[0] == ver else {}
-        k = max(1, min(len(targets), self.size, len(self._idle)))
-        chunks = [targets[i::k] for i in range(k)]
+        chunks = self._split(targets, held_targets)
         keep = keep or []
         live = [t.tid for t in targets] + keep
         replies = await asyncio.gather(
@@ -387,6 +386,34 @@ class WorkerPool:
         pool_ms = (time.perf_counter() - t0) * 1000.0
         latency["return"] = max(0.0, pool_ms - latency["queue"] - latency["worker"])
         return states, [by_tid[t.tid] for t in targets], {"frame_size": frame_size, "latency_ms": latency}
+
+    def _split(
+        self, targets: list[TargetStep], held: dict[str, tuple[_Worker, str]]
+    ) -> list[list[TargetStep]]:
+        """One request per worker idle now (at least one, at most one per target): the targets a
+        worker holds stay together (up to an even share), so each request can go to its holder
+        without blobs; the others are dealt to the smallest requests."""
+        k = max(1, min(len(targets), self.size, len(self._idle)))
+        groups: dict[_Worker, list[TargetStep]] = {}
+        loose = []
+        for t in targets:
+            if t.tid in held and t.state:
+                groups.setdefault(held[t.tid][0], []).append(t)
+            else:
+                loose.append(t)
+        if len(groups) > k:
+            return [targets[i::k] for i in range(k)]
+        # Balanced beats cached: a worker holding more than its share gives the rest up (they
+        # travel with their blobs once, then stay with their new worker).
+        cap = -(-len(targets) // k)
+        chunks = []
+        for group in groups.values():
+            chunks.append(group[:cap])
+            loose += group[cap:]
+        chunks += [[] for _ in range(k - len(chunks))]
+        for t in loose:
+            min(chunks, key=len).append(t)
+        return [chunk for chunk in chunks if chunk]
 
     async def _step_chunk(self, jpeg, chunk, params, held_targets, live, *, wait, sid):
         """One worker request for `chunk` (some targets of one frame): (header, payload, worker)."""
