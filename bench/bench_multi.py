@@ -67,6 +67,25 @@ def target_boxes(first_box, width: int, height: int) -> list[tuple[float, float,
     return boxes
 
 
+def _spin(seconds: float) -> int:
+    """Iterations of a pure-Python loop in `seconds` of wall time (a CPU share probe)."""
+    n, end = 0, time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        n += 1
+    return n
+
+
+def parallel_share(processes: int, seconds: float = 2.0) -> float:
+    """How many cores `processes` busy processes of ours really get now, in units of one alone
+    (2.0 on an idle 2-core machine; less when the rest of the machine takes its share)."""
+    import multiprocessing
+
+    alone = _spin(seconds)
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        together = sum(pool.map(_spin, [seconds] * processes))
+    return together / alone
+
+
 def lockstep_round(
     url: str, frames: list[bytes], boxes, config: dict
 ) -> tuple[list[float], list[dict], float]:
@@ -165,6 +184,7 @@ def main() -> None:
         "TRACKER_REDIS_PREFIX": "bench-multi",
         "TRACKER_MAX_SESSIONS": "64",
     }
+    share = parallel_share(cores)
     service = Service(env)
     lib, totals, rtts, multi_rate, single_rate = [], [], [], [], []
     try:
@@ -201,6 +221,10 @@ def main() -> None:
         f"{'met' if ok1 else 'NOT met'} (ratio {total / (lib_sum / cores):.3f})"
     )
     ok2 = multi >= 1.5 * single
+    print(
+        f"CPU share probe: {cores} busy processes of ours got {share:.2f}x one alone "
+        f"(an idle machine gives {cores}.00); against that share: ratio {total / (lib_sum / share):.3f}"
+    )
     print(f"throughput: multi {multi:.1f} target-updates/s, eight singles {single:.1f} target-updates/s")
     print(
         f"check 2: {multi:.1f} >= 1.5 x {single:.1f} = {1.5 * single:.1f}: {'met' if ok2 else 'NOT met'} (x{multi / single:.2f})"
@@ -213,6 +237,7 @@ def main() -> None:
                     "service_total_ms": total,
                     "client_rtt_ms": statistics.mean(rtts),
                     "bound_ms": bound,
+                    "parallel_share": share,
                     "multi_updates_per_s": multi_rate,
                     "singles_updates_per_s": single_rate,
                 },

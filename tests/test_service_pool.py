@@ -201,3 +201,45 @@ def test_worker_warm_up_leaves_the_first_frames_nothing_to_do():
         assert got["opened_by_warm_up"] == [str(resolve_backbone(backbone)[1])]
     else:
         pytest.skip(f"deep model {backbone} not built: the warm-up's deep half was not checked")
+
+
+async def test_a_frames_targets_go_to_the_workers_holding_them_in_any_order(jpeg_sequence):
+    """Four targets of one session on two idle workers: each frame is two requests, each to the
+    worker that holds its targets (no blobs sent), whatever order the targets are listed in,
+    and every target's result equals the pure step()."""
+    from service.pool import TargetStep
+    from service.step import step
+
+    seq = jpeg_sequence
+    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0), (40.0, 120.0, 36.0, 48.0)]
+    init = {"op": "init", "config": {"preset": "baseline"}}
+    refs = []
+    for box in boxes:
+        state, out = step(None, seq.frames[0], {**init, "box": list(box)})
+        ref = [out["box"]]
+        for i in range(1, 4):
+            state, out = step(state, seq.frames[i], {"op": "update"})
+            ref.append(out["box"])
+        refs.append(ref)
+    pool = WorkerPool(
+        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        tids = [f"t{i}" for i in range(len(boxes))]
+        steps = [TargetStep(t, {**init, "box": list(b)}, None) for t, b in zip(tids, boxes)]
+        states, results, _ = await pool.step_frame(seq.frames[0], steps, {}, sid="m", ver=0)
+        pool.committed("m", 1)
+        got = {t: [r["box"]] for t, r in zip(tids, results)}
+        for i in range(1, 4):
+            order = tids[::-1] if i % 2 else tids[1:] + tids[:1]
+            hits = pool.affinity_hits
+            steps = [TargetStep(t, {"op": "update"}, states[t]) for t in order]
+            states, results, _ = await pool.step_frame(seq.frames[i], steps, {}, sid="m", ver=i)
+            pool.committed("m", i + 1)
+            assert pool.affinity_hits == hits + 2, "each request went to the worker holding its targets"
+            for t, r in zip(order, results):
+                got[t].append(r["box"])
+        assert [got[t] for t in tids] == refs
+    finally:
+        await pool.close()
