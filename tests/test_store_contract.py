@@ -1,10 +1,12 @@
-"""One contract, two stores: the memory store and the Redis store (real redis-server) must agree on
-lease, compare-and-set commit, sliding TTL, tombstones and the session cap."""
+"""One contract, three backends: the memory store, the Redis store on a single redis-server and the
+Redis store on a real 3-master Redis Cluster must agree on lease, compare-and-set commit, sliding
+TTL, tombstones and the session cap."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import secrets
 
 import pytest
 
@@ -17,12 +19,24 @@ GRACE_MS = 60_000  # how long an ended session answers 410
 TIMEOUT_S = 2.0
 
 
-@pytest.fixture(params=["memory", "redis"])
+def _redis_target(request, kind: str) -> tuple[str, str]:
+    """(URL, key prefix) of the single Redis or of the Redis Cluster; the prefix is private to
+    the test (the single Redis' keys are removed afterwards, the cluster is private to the run)."""
+    if kind == "redis":
+        return request.getfixturevalue("redis_url"), request.getfixturevalue("redis_prefix")
+    return request.getfixturevalue("redis_cluster").url, f"test-{secrets.token_hex(4)}"
+
+
+@pytest.fixture(params=["redis", "redis-cluster"])
+def redis_target(request) -> tuple[str, str]:
+    return _redis_target(request, request.param)
+
+
+@pytest.fixture(params=["memory", "redis", "redis-cluster"])
 async def open_test_store(request):
-    """Call with a tombstone grace to get the memory or the Redis store, as the service opens
-    them (`open_store`); all are closed afterwards."""
-    url = request.getfixturevalue("redis_url") if request.param == "redis" else ""
-    prefix = request.getfixturevalue("redis_prefix") if request.param == "redis" else "unused"
+    """Call with a tombstone grace to get the memory store, or the Redis store on one Redis or
+    on the cluster, as the service opens them (`open_store`); all are closed afterwards."""
+    url, prefix = ("", "unused") if request.param == "memory" else _redis_target(request, request.param)
     opened = []
 
     def open_one(tombstone_grace_ms: int = GRACE_MS):
@@ -197,10 +211,10 @@ async def test_redis_down_is_state_store_unavailable():
         await store.close()
 
 
-async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, redis_prefix):
+async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_target):
     """Each replica caches the state it last saw by version; after the other replica commits,
     a read must return the new state, not the cached one."""
-    a, b = _redis_store(redis_url, redis_prefix), _redis_store(redis_url, redis_prefix)
+    a, b = _redis_store(*redis_target), _redis_store(*redis_target)
     try:
         await _create(a)
         for i, (writer, reader) in enumerate([(a, b), (b, a), (a, a), (b, b), (a, b)], start=1):
@@ -224,11 +238,16 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_url, red
 
 @contextlib.asynccontextmanager
 async def _store_and_raw_client(redis_url, prefix):
-    """A RedisStore under `prefix` and a plain client on the same Redis, to look behind it."""
+    """A RedisStore under `prefix` and a plain client on the same Redis (or cluster), to look
+    behind it."""
     import redis.asyncio as aioredis
 
     store = _redis_store(redis_url, prefix)
-    raw = aioredis.Redis.from_url(redis_url)
+    raw = (
+        aioredis.RedisCluster.from_url(redis_url.replace("+cluster", ""))
+        if store.cluster
+        else aioredis.Redis.from_url(redis_url)
+    )
     try:
         yield store, raw
     finally:
@@ -236,9 +255,10 @@ async def _store_and_raw_client(redis_url, prefix):
         await store.close()
 
 
-async def test_redis_keeps_one_blob_per_target(redis_url, redis_prefix):
+async def test_redis_keeps_one_blob_per_target(redis_target):
     """Committed, refused and deleted writes leave no orphan state blobs behind (here: one
     target, so one blob)."""
+    redis_url, redis_prefix = redis_target
     async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
         await _create(store)
         for i in range(1, 4):
@@ -254,9 +274,9 @@ async def test_redis_keeps_one_blob_per_target(redis_url, redis_prefix):
         assert [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")] == []
 
 
-async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_url, redis_prefix):
+async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_target):
     """After a Redis restart the script cache is empty; commits must still go through."""
-    async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
+    async with _store_and_raw_client(*redis_target) as (store, raw):
         await raw.script_flush()
         await _create(store)
         await raw.script_flush()
@@ -338,20 +358,17 @@ async def test_a_refused_frame_leaves_every_target_as_it_was(store):
     assert (got.ver, got.seq, got.states) == (1, 0, {"a": b"a0", "b": b"b0", "c": b"c0"})
 
 
+async def _change_targets(store, sid, states, ttl_ms=TTL_MS):
+    """Commit a change of targets only (nothing tracked: processed + 0, seq unchanged)."""
+    token, rec = await store.acquire_read(sid, 2000)
+    return await store.commit(
+        sid, token=token, ver=rec.ver, seq=rec.seq, states=states, last={}, ttl_ms=ttl_ms, processed=0
+    )
+
+
 async def test_commit_keeps_adds_and_removes_targets(store):
     await _create_three(store)
-    token, rec = await store.acquire_read("m1", 2000)
-    # b kept as stored, c removed, d added; nothing tracked (processed + 0)
-    await store.commit(
-        "m1",
-        token=token,
-        ver=rec.ver,
-        seq=0,
-        states={"a": b"a1", "b": None, "d": b"d0"},
-        last={},
-        ttl_ms=TTL_MS,
-        processed=0,
-    )
+    await _change_targets(store, "m1", {"a": b"a1", "b": None, "d": b"d0"})  # b kept, c removed, d added
     got = await store.read("m1")
     assert (got.ver, got.seq, got.processed) == (2, 0, 1)
     assert got.states == {"a": b"a1", "b": b"b0", "d": b"d0"}
@@ -366,8 +383,11 @@ async def test_commit_cannot_keep_a_target_the_session_does_not_have(store):
     assert (await store.read("m1")).states == {"a": b"a0", "b": b"b0", "c": b"c0"}
 
 
-async def test_redis_frees_a_removed_targets_blob_at_once(redis_url, redis_prefix):
-    """One blob per live target, none left behind by a removal, a refused frame or a delete."""
+async def test_redis_frees_a_removed_targets_blob_at_once(redis_target):
+    """One blob per live target, none left behind by a removal, a refused frame or a delete; on
+    the cluster every key of the session, each target's blob included, is in the session's slot
+    (the commit script deletes and expires blobs it finds in the hash)."""
+    redis_url, redis_prefix = redis_target
     async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
 
         async def blob_keys():
@@ -375,6 +395,10 @@ async def test_redis_frees_a_removed_targets_blob_at_once(redis_url, redis_prefi
 
         await _create_three(store)
         assert len(await blob_keys()) == 3
+        if store.cluster:
+            keys = [k async for k in raw.scan_iter(match=f"{redis_prefix}:{{m1}}:*")]
+            assert len(keys) == 5  # hash, tombstone marker, three blobs
+            assert len({raw.keyslot(k) for k in keys}) == 1
         token, rec = await store.acquire_read("m1", 2000)
         await store.commit(
             "m1", token=token, ver=rec.ver, seq=1, states={"a": b"a1", "b": b"b1"}, last={}, ttl_ms=TTL_MS
@@ -396,10 +420,10 @@ async def test_redis_frees_a_removed_targets_blob_at_once(redis_url, redis_prefi
         assert await blob_keys() == []
 
 
-async def test_two_redis_replicas_agree_on_kept_and_removed_targets(redis_url, redis_prefix):
+async def test_two_redis_replicas_agree_on_kept_and_removed_targets(redis_target):
     """A replica whose cached version is stale reads every target again, including the ones
     another replica kept without rewriting them."""
-    a, b = _redis_store(redis_url, redis_prefix), _redis_store(redis_url, redis_prefix)
+    a, b = _redis_store(*redis_target), _redis_store(*redis_target)
     try:
         await _create_three(a)
         assert (await b.read("m1")).states == {"a": b"a0", "b": b"b0", "c": b"c0"}
@@ -417,3 +441,104 @@ async def test_two_redis_replicas_agree_on_kept_and_removed_targets(redis_url, r
     finally:
         await a.close()
         await b.close()
+
+
+async def test_cluster_spreads_sessions_over_its_masters_and_counts_them_all(redis_cluster):
+    """On the cluster each session's keys share one slot (its `{sid}` tag), different sessions
+    land on different masters, and the session count still covers all of them."""
+    import redis.asyncio as aioredis
+
+    prefix = f"test-{secrets.token_hex(4)}"
+    store = _redis_store(redis_cluster.url, prefix)
+    raw = aioredis.RedisCluster.from_url(redis_cluster.node_url)
+    try:
+        sids = [f"s{i}" for i in range(24)]
+        for sid in sids:
+            await _create(store, sid)
+        assert await store.count() == len(sids)
+        masters = set()
+        for sid in sids:
+            keys = [k async for k in raw.scan_iter(match=f"{prefix}:{{{sid}}}:*")]
+            assert len(keys) == 3  # hash, tombstone marker, state blob
+            slots = {raw.keyslot(k) for k in keys}
+            assert len(slots) == 1, f"{sid}: keys in slots {slots}"
+            masters.add(raw.get_node_from_key(keys[0]).name)
+        assert len(masters) == 3, f"24 sessions should reach all 3 masters, got {masters}"
+        await store.delete(sids[0])
+        assert await store.count() == len(sids) - 1
+    finally:
+        await raw.aclose()
+        await store.close()
+
+
+async def _create_for(store, sid, owner, *, ttl_ms=TTL_MS, max_per_owner=2):
+    return await store.create(
+        sid,
+        meta={"frame_size": {"w": 4, "h": 3}, "owner": owner},
+        states={"t0": b"s"},
+        last={"seq": 0},
+        seq=0,
+        ttl_ms=ttl_ms,
+        max_sessions=100,
+        max_per_owner=max_per_owner,
+    )
+
+
+async def test_per_key_quota_counts_each_keys_live_sessions(store):
+    """`max_per_owner` caps one API key's live sessions; other keys and anonymous sessions are
+    not affected; an expired or deleted session frees its place."""
+    await _create_for(store, "a1", "key-a")
+    await _create_for(store, "a2", "key-a", ttl_ms=150)
+    with pytest.raises(ServiceError) as err:
+        await _create_for(store, "a3", "key-a")
+    assert (err.value.code, err.value.status) == ("session_quota_exceeded", 429)
+    assert err.value.retry_after_s >= 1
+    await _create_for(store, "b1", "key-b")  # another key has its own quota
+    for sid in ("n1", "n2", "n3"):  # no key (auth off): no quota
+        await _create_for(store, sid, None)
+    await asyncio.sleep(0.2)  # a2 expired
+    await _create_for(store, "a3", "key-a")
+    await store.read("a1")
+    await store.delete("a1")
+    await _create_for(store, "a4", "key-a")
+    with pytest.raises(ServiceError):
+        await _create_for(store, "a5", "key-a")
+
+
+async def test_per_key_quota_follows_the_sliding_ttl(store):
+    """A session kept alive by commits keeps its place in its key's quota past its first TTL."""
+    await _create_for(store, "c1", "key-c", ttl_ms=300, max_per_owner=1)
+    token, rec = await store.acquire_read("c1", 2000)
+    await store.commit("c1", token=token, ver=rec.ver, seq=1, states={"t0": b"s"}, last={}, ttl_ms=TTL_MS)
+    await asyncio.sleep(0.4)  # past the create's TTL, well within the commit's
+    with pytest.raises(ServiceError) as err:
+        await _create_for(store, "c2", "key-c", max_per_owner=1)
+    assert err.value.code == "session_quota_exceeded"
+
+
+async def test_per_key_quota_counts_sessions_not_targets_and_target_commits_slide_it(store):
+    """A three-target session takes one place in its key's quota and in the session count; a
+    commit that adds and removes targets slides both like a frame does (on the cluster the
+    indexes are in another slot than the session's script)."""
+
+    async def create(sid, ttl_ms=TTL_MS):
+        return await store.create(
+            sid,
+            meta={"owner": "key-m", "targets": ["a", "b", "c"]},
+            states={"a": b"a0", "b": b"b0", "c": b"c0"},
+            last={"seq": 0},
+            seq=0,
+            ttl_ms=ttl_ms,
+            max_sessions=100,
+            max_per_owner=2,
+        )
+
+    await create("m1", ttl_ms=300)
+    await _change_targets(store, "m1", {"a": None, "b": b"b1", "d": b"d0"})
+    await asyncio.sleep(0.4)  # past the create's TTL, well within the commit's
+    assert await store.count() == 1
+    await create("m2")
+    with pytest.raises(ServiceError) as err:
+        await create("m3")
+    assert err.value.code == "session_quota_exceeded"
+    assert (await store.read("m1")).states == {"a": b"a0", "b": b"b1", "d": b"d0"}

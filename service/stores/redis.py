@@ -7,7 +7,19 @@ Keys (hash-tagged on the session id so each per-session script stays in one clus
     {p}:{sid}:b:<id>   string one target's tracker state blob (one per target and committed version)
     {p}:{sid}:lock     string lease token, PX = lease
     {p}:{sid}:known    string "created" | "deleted"; outlives the hash so expiry/deletion -> 410
-    {p}:sessions       zset   sid -> expiry (ms); counts live sessions for max_sessions
+    {p}:{p}:sessions   zset   sid -> expiry (ms); counts live sessions for max_sessions
+    {p}:{p}:owner:<f>  zset   the same for the sessions of one API key (fingerprint f), for
+                              max_per_owner (TRACKER_KEY_MAX_SESSIONS)
+
+On a Redis Cluster (URL scheme `redis+cluster://`, or `rediss+cluster://`) every per-session key,
+each target's blob included, lands in the slot of its `{sid}` tag, so each Lua script below runs
+on one node. The indexes are the only cross-session keys: they share the slot of the `{p}` tag,
+so no script touches them together with a session's keys. Create reserves a place in them first
+(`_RESERVE`: the max_sessions and per-key checks, atomically), a commit slides their scores in
+the same pipelined round trip (ZADD XX GT: never re-adds a deleted session), and a delete removes
+the session from them after its keys. A create that fails after its reservation leaves entries
+that expire with the TTL. The owner of a session is remembered from its last create / read on
+this replica (a commit always follows a read). Single Redis runs the same code.
 
 A commit writes each target's new blob under a fresh key with a plain SET, then runs a small Lua
 compare-and-set (lease token and `ver`, the fencing token) that points the hash at all of them
@@ -30,6 +42,7 @@ import json
 import secrets
 import time
 from collections import OrderedDict
+from typing import Any
 
 import redis.asyncio as aioredis
 from redis.asyncio.retry import Retry
@@ -39,27 +52,39 @@ from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from service.errors import ServiceError
-from service.stores.base import SessionRecord, expired_error, not_found_error
+from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
 
-# KEYS: s, known, index, blob keys...   ARGV: sid, now_ms, ttl_ms, grace_ms, max_sessions, seq,
-# meta, last, blobs (JSON target id -> blob id)
-_CREATE = """
-redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', ARGV[2])
-if redis.call('ZCARD', KEYS[3]) >= tonumber(ARGV[5]) then
-  for i = 4, #KEYS do redis.call('DEL', KEYS[i]) end
-  return 0
+# KEYS: index, owner index   ARGV: sid, now_ms, ttl_ms, max_sessions, max_per_owner (0 = no
+# per-key limit: the owner index is left alone). Drops expired entries, then takes a place for
+# sid: 1 taken, 0 max_sessions are live, -1 the owner has max_per_owner live sessions.
+_RESERVE = """
+local expires = tonumber(ARGV[2]) + tonumber(ARGV[3])
+local per_owner = tonumber(ARGV[5])
+redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[2])
+if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[4]) then return 0 end
+if per_owner > 0 then
+  redis.call('ZREMRANGEBYSCORE', KEYS[2], '-inf', ARGV[2])
+  if redis.call('ZCARD', KEYS[2]) >= per_owner then return -1 end
+  redis.call('ZADD', KEYS[2], expires, ARGV[1])
 end
-redis.call('HSET', KEYS[1], 'ver', 1, 'seq', ARGV[6], 'meta', ARGV[7], 'last', ARGV[8],
-           'processed', 1, 'dropped', 0, 'blobs', ARGV[9])
-redis.call('PEXPIRE', KEYS[1], ARGV[3])
-redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[3]) + tonumber(ARGV[4]))
-redis.call('ZADD', KEYS[3], tonumber(ARGV[2]) + tonumber(ARGV[3]), ARGV[1])
+redis.call('ZADD', KEYS[1], expires, ARGV[1])
 return 1
 """
 
-# KEYS: s, lock, known, index, new blob keys...   ARGV: token, ver, seq, last, meta ('' = keep),
-# dropped, ttl_ms, grace_ms, sid, now_ms, blobs (JSON target id -> new blob id, '' = keep the
-# stored one; targets left out are removed), blob key prefix, processed increment.
+# KEYS: s, known, blob keys...   ARGV: ttl_ms, grace_ms, seq, meta, last, blobs (JSON target
+# id -> blob id). The place in the indexes was reserved before (_RESERVE).
+_CREATE = """
+redis.call('HSET', KEYS[1], 'ver', 1, 'seq', ARGV[3], 'meta', ARGV[4], 'last', ARGV[5],
+           'processed', 1, 'dropped', 0, 'blobs', ARGV[6])
+redis.call('PEXPIRE', KEYS[1], ARGV[1])
+redis.call('SET', KEYS[2], 'created', 'PX', tonumber(ARGV[1]) + tonumber(ARGV[2]))
+return 1
+"""
+
+# KEYS: s, lock, known, new blob keys...   ARGV: token, ver, seq, last, meta ('' = keep),
+# dropped, ttl_ms, grace_ms, blobs (JSON target id -> new blob id, '' = keep the stored one;
+# targets left out are removed), blob key prefix, processed increment. Every key it touches
+# (the old blobs too: blob key prefix) carries the session's {sid} tag.
 # Every check comes before the first write, so a refused commit changes nothing.
 _COMMIT = """
 if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
@@ -67,7 +92,7 @@ local f = redis.call('HMGET', KEYS[1], 'ver', 'blobs')
 if not f[1] then return -2 end
 if tonumber(f[1]) ~= tonumber(ARGV[2]) then return -3 end
 local old = cjson.decode(f[2])
-local new = cjson.decode(ARGV[11])
+local new = cjson.decode(ARGV[9])
 for tid, id in pairs(new) do
   if id == '' then
     if not old[tid] then return -4 end
@@ -76,17 +101,16 @@ for tid, id in pairs(new) do
 end
 local new_ver = tonumber(f[1]) + 1
 for tid, id in pairs(old) do
-  if new[tid] ~= id then redis.call('DEL', ARGV[12] .. id) end
+  if new[tid] ~= id then redis.call('DEL', ARGV[10] .. id) end
 end
 redis.call('HSET', KEYS[1], 'ver', new_ver, 'seq', ARGV[3], 'last', ARGV[4],
            'blobs', cjson.encode(new))
 if ARGV[5] ~= '' then redis.call('HSET', KEYS[1], 'meta', ARGV[5]) end
-redis.call('HINCRBY', KEYS[1], 'processed', ARGV[13])
+redis.call('HINCRBY', KEYS[1], 'processed', ARGV[11])
 redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[6])
 redis.call('PEXPIRE', KEYS[1], ARGV[7])
-for _, id in pairs(new) do redis.call('PEXPIRE', ARGV[12] .. id, ARGV[7]) end
+for _, id in pairs(new) do redis.call('PEXPIRE', ARGV[10] .. id, ARGV[7]) end
 redis.call('SET', KEYS[3], 'created', 'PX', tonumber(ARGV[7]) + tonumber(ARGV[8]))
-redis.call('ZADD', KEYS[4], tonumber(ARGV[10]) + tonumber(ARGV[7]), ARGV[9])
 redis.call('DEL', KEYS[2])
 return new_ver
 """
@@ -136,16 +160,17 @@ if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) 
 return 0
 """
 
-# KEYS: s, lock, known, index   ARGV: sid, grace_ms, blob key prefix
+# KEYS: s, lock, known   ARGV: grace_ms, blob key prefix. The indexes are left to the caller.
 _DELETE = """
 local blobs = redis.call('HGET', KEYS[1], 'blobs')
 if not blobs then return 0 end
-for _, id in pairs(cjson.decode(blobs)) do redis.call('DEL', ARGV[3] .. id) end
+for _, id in pairs(cjson.decode(blobs)) do redis.call('DEL', ARGV[2] .. id) end
 redis.call('DEL', KEYS[1], KEYS[2])
-redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[2])
-redis.call('ZREM', KEYS[4], ARGV[1])
+redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[1])
 return 1
 """
+
+CLUSTER_SCHEMES = {"redis+cluster": "redis", "rediss+cluster": "rediss"}
 
 
 def _now_ms() -> int:
@@ -175,16 +200,28 @@ class RedisStore:
         # fetches the blobs.
         self._cache: OrderedDict[str, tuple[int, dict[str, bytes]]] = OrderedDict()
         self._cache_entries = state_cache_entries
+        # sid -> owner fingerprint, from this replica's last create / read of the session: which
+        # per-key index a commit slides and a delete leaves
+        self._owners: OrderedDict[str, str] = OrderedDict()
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
-        self.redis = aioredis.Redis.from_url(
-            url,
+        options: dict[str, Any] = dict(
             retry=Retry(ExponentialBackoff(cap=0.2, base=0.02), retries=2),
             retry_on_error=[RedisConnectionError, RedisTimeoutError, ConnectionResetError],
             socket_timeout=socket_timeout_s,
             socket_connect_timeout=connect_timeout_s,
             health_check_interval=health_check_interval_s,
         )
+        scheme, sep, rest = url.partition("://")
+        self.cluster = scheme in CLUSTER_SCHEMES
+        self.redis: aioredis.Redis | aioredis.RedisCluster
+        if self.cluster:
+            # Any node of the cluster will do: the client learns the slot map from it and follows
+            # MOVED / ASK redirections when slots move.
+            self.redis = aioredis.RedisCluster.from_url(CLUSTER_SCHEMES[scheme] + sep + rest, **options)
+        else:
+            self.redis = aioredis.Redis.from_url(url, **options)
+        self._reserve = self.redis.register_script(_RESERVE)
         self._create = self.redis.register_script(_CREATE)
         self._commit = self.redis.register_script(_COMMIT)
         self._read = self.redis.register_script(_READ)
@@ -206,7 +243,19 @@ class RedisStore:
 
     @property
     def _index(self) -> str:
-        return f"{self.prefix}:sessions"
+        return f"{self.prefix}:{{{self.prefix}}}:sessions"
+
+    def _owner_index(self, owner: str | None) -> str:
+        return f"{self.prefix}:{{{self.prefix}}}:owner:{owner or '-'}"
+
+    def _note_owner(self, sid: str, meta: dict) -> None:
+        owner = meta.get("owner")
+        if owner is None:
+            return
+        self._owners[sid] = owner
+        self._owners.move_to_end(sid)
+        while len(self._owners) > max(self._cache_entries, 1024):
+            self._owners.popitem(last=False)
 
     async def _call(self, coro):
         """Run one Redis operation; turn every transport failure into a 503."""
@@ -221,17 +270,22 @@ class RedisStore:
         except RedisError as exc:
             raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
 
-    async def _set_then_script(self, blobs: dict[str, bytes], ttl_ms: int, script, keys: list, args: list):
-        """SET the blobs (key -> bytes) and run `script` in one round trip. EVALSHA directly:
-        redis-py's pipelined scripts check SCRIPT EXISTS first, which costs a second round trip."""
+    async def _set_then_script(
+        self, blobs: dict[str, bytes], ttl_ms: int, script, keys: list, args: list, then=None
+    ):
+        """SET the blobs (key -> bytes) and run `script` in one round trip (`then(pipe)` may
+        queue more commands after it). EVALSHA directly: redis-py's pipelined scripts check
+        SCRIPT EXISTS first, which costs a second round trip."""
         for attempt in (1, 2):
             async with self.redis.pipeline(transaction=False) as pipe:
                 for key, blob in blobs.items():
                     pipe.set(key, blob, px=ttl_ms)
                 pipe.evalsha(script.sha, len(keys), *keys, *args)
+                if then is not None:
+                    then(pipe)
                 try:
                     replies = await self._call(pipe.execute())
-                    return replies[-1]
+                    return replies[len(blobs)]
                 except NoScriptError:  # Redis restarted and lost its script cache
                     if attempt == 2:
                         raise
@@ -258,35 +312,35 @@ class RedisStore:
 
     # ------------------------------------------------------------------ the interface
 
-    async def create(self, sid, *, meta, states, last, seq, ttl_ms, max_sessions):
+    async def create(self, sid, *, meta, states, last, seq, ttl_ms, max_sessions, max_per_owner=0):
         s, _lock, known = self._keys(sid)
         states = {tid: bytes(blob) for tid, blob in states.items()}
         ids = {tid: f"{tid}.{secrets.token_hex(8)}" for tid in states}
         blobs = {self._blob_prefix(sid) + ids[tid]: blob for tid, blob in states.items()}
         now = _now_ms()
-        ok = await self._set_then_script(
-            blobs,
-            ttl_ms,
-            self._create,
-            [s, known, self._index, *blobs],
-            [
-                sid,
-                now,
-                ttl_ms,
-                self._grace_ms,
-                max_sessions,
-                seq,
-                json.dumps(meta),
-                json.dumps(last),
-                json.dumps(ids),
-            ],
+        owner = meta.get("owner")
+        per_owner = max_per_owner if owner is not None else 0
+        reserved = await self._call(
+            self._reserve(
+                keys=[self._index, self._owner_index(owner)], args=[sid, now, ttl_ms, max_sessions, per_owner]
+            )
         )
-        if not ok:
+        if reserved == 0:
             raise ServiceError(
                 "too_many_sessions",
                 f"{max_sessions} sessions are open",
                 retry_after_s=max(1.0, ttl_ms / 1000),
             )
+        if reserved == -1:
+            raise quota_error(max_per_owner, ttl_ms)
+        self._note_owner(sid, meta)
+        await self._set_then_script(
+            blobs,
+            ttl_ms,
+            self._create,
+            [s, known, *blobs],
+            [ttl_ms, self._grace_ms, seq, json.dumps(meta), json.dumps(last), json.dumps(ids)],
+        )
         self._remember(sid, 1, states)
         return SessionRecord(
             session_id=sid,
@@ -355,11 +409,13 @@ class RedisStore:
                 # a blob expired a moment before its hash: the session is ending anyway
                 raise expired_error(sid, "expired")
             self._remember(sid, ver, dict(states))
+        meta = json.loads(meta)
+        self._note_owner(sid, meta)
         return SessionRecord(
             session_id=sid,
             ver=ver,
             seq=int(seq),
-            meta=json.loads(meta),
+            meta=meta,
             states=states,
             last=json.loads(last) if last else None,
             processed=int(processed or 0),
@@ -374,11 +430,20 @@ class RedisStore:
         blobs = {
             self._blob_prefix(sid) + ids[tid]: bytes(blob) for tid, blob in states.items() if blob is not None
         }
+        expires_ms = _now_ms() + ttl_ms
+        owner = self._owners.get(sid)
+
+        def slide_indexes(pipe) -> None:
+            # the indexes are in another slot (cluster): their scores slide beside the script
+            pipe.zadd(self._index, {sid: expires_ms}, xx=True, gt=True)
+            if owner is not None:
+                pipe.zadd(self._owner_index(owner), {sid: expires_ms}, xx=True, gt=True)
+
         result = await self._set_then_script(
             blobs,
             ttl_ms,
             self._commit,
-            [s, lock, known, self._index, *blobs],
+            [s, lock, known, *blobs],
             [
                 token,
                 ver,
@@ -388,18 +453,18 @@ class RedisStore:
                 int(dropped),
                 ttl_ms,
                 self._grace_ms,
-                sid,
-                _now_ms(),
                 json.dumps(ids),
                 self._blob_prefix(sid),
                 int(processed),
             ],
+            then=slide_indexes,
         )
         if result < 0 and blobs:
             await self._call(self.redis.delete(*blobs))  # the losing writer's blobs
         if result == -1:
             raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         if result == -2:
+            await self._drop_from_indexes(sid)  # gone: stop counting it
             raise await self._missing(sid)
         if result == -3:
             raise ServiceError("session_busy", "session changed during this frame; discarded", session_id=sid)
@@ -423,12 +488,20 @@ class RedisStore:
         s, lock, known = self._keys(sid)
         self._cache.pop(sid, None)
         removed = await self._call(
-            self._delete(
-                keys=[s, lock, known, self._index], args=[sid, self._grace_ms, self._blob_prefix(sid)]
-            )
+            self._delete(keys=[s, lock, known], args=[self._grace_ms, self._blob_prefix(sid)])
         )
+        await self._drop_from_indexes(sid)
         if not removed:
             raise await self._missing(sid)
+
+    async def _drop_from_indexes(self, sid: str) -> None:
+        """Remove sid from the session index, and from its owner's when known."""
+        async with self.redis.pipeline(transaction=False) as pipe:
+            pipe.zrem(self._index, sid)
+            owner = self._owners.pop(sid, None)
+            if owner is not None:
+                pipe.zrem(self._owner_index(owner), sid)
+            await self._call(pipe.execute())
 
     async def count(self):
         await self._call(self.redis.zremrangebyscore(self._index, "-inf", _now_ms()))
