@@ -64,7 +64,7 @@ async def _create(store, sid="s1", ttl_ms=TTL_MS, max_sessions=100):
     return await store.create(
         sid,
         meta={"frame_size": {"w": 4, "h": 3}},
-        state=b"\x00state-0",
+        states={"t0": b"\x00state-0"},
         last={"seq": 0},
         seq=0,
         ttl_ms=ttl_ms,
@@ -76,10 +76,10 @@ async def test_create_read_roundtrip(store):
     rec = await _create(store)
     assert rec.ver == 1
     got = await store.read("s1")
-    assert (got.ver, got.seq, got.state, got.last, got.meta) == (
+    assert (got.ver, got.seq, got.states, got.last, got.meta) == (
         1,
         0,
-        b"\x00state-0",
+        {"t0": b"\x00state-0"},
         {"seq": 0},
         {"frame_size": {"w": 4, "h": 3}},
     )
@@ -92,11 +92,11 @@ async def test_commit_bumps_version_and_releases_lease(store):
     assert token
     assert await store.acquire("s1", 2000) is None  # lease held
     new_ver = await store.commit(
-        "s1", token=token, ver=1, seq=1, state=b"state-1", last={"seq": 1}, ttl_ms=TTL_MS, dropped=2
+        "s1", token=token, ver=1, seq=1, states={"t0": b"state-1"}, last={"seq": 1}, ttl_ms=TTL_MS, dropped=2
     )
     assert new_ver == 2
     rec = await store.read("s1")
-    assert (rec.ver, rec.seq, rec.state, rec.dropped, rec.processed) == (2, 1, b"state-1", 2, 2)
+    assert (rec.ver, rec.seq, rec.states, rec.dropped, rec.processed) == (2, 1, {"t0": b"state-1"}, 2, 2)
     assert await store.acquire("s1", 2000) is not None  # commit released the lease
 
 
@@ -104,9 +104,9 @@ async def test_commit_with_stale_version_is_refused(store):
     await _create(store)
     token = await store.acquire("s1", 2000)
     with pytest.raises(ServiceError) as err:
-        await store.commit("s1", token=token, ver=7, seq=1, state=b"x", last={}, ttl_ms=TTL_MS)
+        await store.commit("s1", token=token, ver=7, seq=1, states={"t0": b"x"}, last={}, ttl_ms=TTL_MS)
     assert err.value.code == "session_busy"
-    assert (await store.read("s1")).state == b"\x00state-0"
+    assert (await store.read("s1")).states["t0"] == b"\x00state-0"
 
 
 async def test_commit_after_lease_expired_is_refused(store):
@@ -116,11 +116,14 @@ async def test_commit_after_lease_expired_is_refused(store):
     await asyncio.sleep(0.12)
     fast = await store.acquire("s1", 2000)
     assert fast is not None
-    assert await store.commit("s1", token=fast, ver=1, seq=1, state=b"fast", last={}, ttl_ms=TTL_MS) == 2
+    assert (
+        await store.commit("s1", token=fast, ver=1, seq=1, states={"t0": b"fast"}, last={}, ttl_ms=TTL_MS)
+        == 2
+    )
     with pytest.raises(ServiceError) as err:
-        await store.commit("s1", token=slow, ver=1, seq=1, state=b"slow", last={}, ttl_ms=TTL_MS)
+        await store.commit("s1", token=slow, ver=1, seq=1, states={"t0": b"slow"}, last={}, ttl_ms=TTL_MS)
     assert err.value.code == "session_busy"
-    assert (await store.read("s1")).state == b"fast"
+    assert (await store.read("s1")).states["t0"] == b"fast"
 
 
 async def test_release_only_own_lease(store):
@@ -172,7 +175,7 @@ async def test_idle_session_expires_to_410_and_traffic_slides_ttl(store):
         await asyncio.sleep(0.15)
         token = await store.acquire("s1", 1000)
         rec = await store.read("s1")
-        await store.commit("s1", token=token, ver=rec.ver, seq=seq, state=b"s", last={}, ttl_ms=300)
+        await store.commit("s1", token=token, ver=rec.ver, seq=seq, states={"t0": b"s"}, last={}, ttl_ms=300)
     await asyncio.sleep(0.4)
     with pytest.raises(ServiceError) as err:
         await store.read("s1")
@@ -218,10 +221,16 @@ async def test_two_redis_replicas_never_read_a_stale_cached_state(redis_target):
             rec = await writer.read("s1")
             token = await writer.acquire("s1", 2000)
             await writer.commit(
-                "s1", token=token, ver=rec.ver, seq=i, state=f"v{i}".encode(), last={"seq": i}, ttl_ms=TTL_MS
+                "s1",
+                token=token,
+                ver=rec.ver,
+                seq=i,
+                states={"t0": f"v{i}".encode()},
+                last={"seq": i},
+                ttl_ms=TTL_MS,
             )
             got = await reader.read("s1")
-            assert (got.ver, got.state, got.seq) == (i + 1, f"v{i}".encode(), i)
+            assert (got.ver, got.states, got.seq) == (i + 1, {"t0": f"v{i}".encode()}, i)
     finally:
         await a.close()
         await b.close()
@@ -246,17 +255,18 @@ async def _store_and_raw_client(redis_url, prefix):
         await store.close()
 
 
-async def test_redis_keeps_one_blob_per_session(redis_target):
-    """Committed, refused and deleted writes leave no orphan state blobs behind."""
+async def test_redis_keeps_one_blob_per_target(redis_target):
+    """Committed, refused and deleted writes leave no orphan state blobs behind (here: one
+    target, so one blob)."""
     redis_url, redis_prefix = redis_target
     async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
         await _create(store)
         for i in range(1, 4):
             token = await store.acquire("s1", 2000)
-            await store.commit("s1", token=token, ver=i, seq=i, state=b"s", last={}, ttl_ms=TTL_MS)
+            await store.commit("s1", token=token, ver=i, seq=i, states={"t0": b"s"}, last={}, ttl_ms=TTL_MS)
         token = await store.acquire("s1", 2000)
         with pytest.raises(ServiceError):
-            await store.commit("s1", token=token, ver=1, seq=9, state=b"x", last={}, ttl_ms=TTL_MS)
+            await store.commit("s1", token=token, ver=1, seq=9, states={"t0": b"x"}, last={}, ttl_ms=TTL_MS)
         blobs = [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")]
         assert len(blobs) == 1
         assert await raw.pttl(blobs[0]) > 0
@@ -271,7 +281,10 @@ async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_targ
         await _create(store)
         await raw.script_flush()
         token = await store.acquire("s1", 2000)
-        assert await store.commit("s1", token=token, ver=1, seq=1, state=b"s", last={}, ttl_ms=TTL_MS) == 2
+        assert (
+            await store.commit("s1", token=token, ver=1, seq=1, states={"t0": b"s"}, last={}, ttl_ms=TTL_MS)
+            == 2
+        )
 
 
 async def test_acquire_read_takes_lease_and_record_together(store):
@@ -279,11 +292,11 @@ async def test_acquire_read_takes_lease_and_record_together(store):
     got = await store.acquire_read("s1", 2000)
     assert got is not None
     token, rec = got
-    assert (rec.ver, rec.state) == (1, b"\x00state-0")
+    assert (rec.ver, rec.states) == (1, {"t0": b"\x00state-0"})
     assert await store.acquire_read("s1", 2000) is None  # the lease is held
-    await store.commit("s1", token=token, ver=1, seq=1, state=b"n", last={}, ttl_ms=TTL_MS)
+    await store.commit("s1", token=token, ver=1, seq=1, states={"t0": b"n"}, last={}, ttl_ms=TTL_MS)
     token2, rec2 = await store.acquire_read("s1", 2000)
-    assert (rec2.ver, rec2.state) == (2, b"n")
+    assert (rec2.ver, rec2.states) == (2, {"t0": b"n"})
     await store.release("s1", token2)
     with pytest.raises(ServiceError) as err:
         await store.acquire_read("nope", 2000)
@@ -292,6 +305,142 @@ async def test_acquire_read_takes_lease_and_record_together(store):
     with pytest.raises(ServiceError) as err:
         await store.acquire_read("s1", 2000)
     assert err.value.code == "session_expired"
+
+
+# ---------------------------------------------------------------- several targets in one session
+
+
+async def _create_three(store, sid="m1"):
+    return await store.create(
+        sid,
+        meta={"targets": ["a", "b", "c"]},
+        states={"a": b"a0", "b": b"b0", "c": b"c0"},
+        last={"seq": 0},
+        seq=0,
+        ttl_ms=TTL_MS,
+        max_sessions=100,
+    )
+
+
+async def test_several_targets_round_trip_as_one_record(store):
+    rec = await _create_three(store)
+    assert rec.states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+    got = await store.read("m1")
+    assert got.states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+
+
+async def test_a_frame_commits_every_target_and_seq_together(store):
+    await _create_three(store)
+    token, rec = await store.acquire_read("m1", 2000)
+    states = {"a": b"a1", "b": b"b1", "c": b"c1"}
+    assert (
+        await store.commit(
+            "m1", token=token, ver=rec.ver, seq=1, states=states, last={"seq": 1}, ttl_ms=TTL_MS
+        )
+        == 2
+    )
+    got = await store.read("m1")
+    assert (got.ver, got.seq, got.states, got.last) == (2, 1, states, {"seq": 1})
+
+
+async def test_a_refused_frame_leaves_every_target_as_it_was(store):
+    """All-or-nothing: a writer whose lease is gone changes no target at all (not the first
+    ones it wrote, not the seq)."""
+    await _create_three(store)
+    slow = await store.acquire("m1", 50)
+    await asyncio.sleep(0.12)
+    with pytest.raises(ServiceError) as err:
+        await store.commit(
+            "m1", token=slow, ver=1, seq=1, states={"a": b"X", "b": b"X", "c": b"X"}, last={}, ttl_ms=TTL_MS
+        )
+    assert err.value.code == "session_busy"
+    got = await store.read("m1")
+    assert (got.ver, got.seq, got.states) == (1, 0, {"a": b"a0", "b": b"b0", "c": b"c0"})
+
+
+async def _change_targets(store, sid, states, ttl_ms=TTL_MS):
+    """Commit a change of targets only (nothing tracked: processed + 0, seq unchanged)."""
+    token, rec = await store.acquire_read(sid, 2000)
+    return await store.commit(
+        sid, token=token, ver=rec.ver, seq=rec.seq, states=states, last={}, ttl_ms=ttl_ms, processed=0
+    )
+
+
+async def test_commit_keeps_adds_and_removes_targets(store):
+    await _create_three(store)
+    await _change_targets(store, "m1", {"a": b"a1", "b": None, "d": b"d0"})  # b kept, c removed, d added
+    got = await store.read("m1")
+    assert (got.ver, got.seq, got.processed) == (2, 0, 1)
+    assert got.states == {"a": b"a1", "b": b"b0", "d": b"d0"}
+
+
+async def test_commit_cannot_keep_a_target_the_session_does_not_have(store):
+    await _create_three(store)
+    token, rec = await store.acquire_read("m1", 2000)
+    with pytest.raises(ServiceError) as err:
+        await store.commit("m1", token=token, ver=rec.ver, seq=1, states={"zz": None}, last={}, ttl_ms=TTL_MS)
+    assert err.value.code == "internal"
+    assert (await store.read("m1")).states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+
+
+async def test_redis_frees_a_removed_targets_blob_at_once(redis_target):
+    """One blob per live target, none left behind by a removal, a refused frame or a delete; on
+    the cluster every key of the session, each target's blob included, is in the session's slot
+    (the commit script deletes and expires blobs it finds in the hash)."""
+    redis_url, redis_prefix = redis_target
+    async with _store_and_raw_client(redis_url, redis_prefix) as (store, raw):
+
+        async def blob_keys():
+            return sorted([k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")])
+
+        await _create_three(store)
+        assert len(await blob_keys()) == 3
+        if store.cluster:
+            keys = [k async for k in raw.scan_iter(match=f"{redis_prefix}:{{m1}}:*")]
+            assert len(keys) == 5  # hash, tombstone marker, three blobs
+            assert len({raw.keyslot(k) for k in keys}) == 1
+        token, rec = await store.acquire_read("m1", 2000)
+        await store.commit(
+            "m1", token=token, ver=rec.ver, seq=1, states={"a": b"a1", "b": b"b1"}, last={}, ttl_ms=TTL_MS
+        )
+        keys = await blob_keys()
+        assert len(keys) == 2 and not any(b":c." in k for k in keys)
+        token, rec = await store.acquire_read("m1", 2000)
+        await store.commit("m1", token=token, ver=rec.ver, seq=1, states={"a": None}, last={}, ttl_ms=TTL_MS)
+        assert len(await blob_keys()) == 1
+        token = await store.acquire("m1", 2000)
+        with pytest.raises(ServiceError):
+            await store.commit(
+                "m1", token=token, ver=1, seq=9, states={"a": b"x", "q": b"y"}, last={}, ttl_ms=TTL_MS
+            )
+        assert len(await blob_keys()) == 1
+        for key in await blob_keys():
+            assert await raw.pttl(key) > 0
+        await store.delete("m1")
+        assert await blob_keys() == []
+
+
+async def test_two_redis_replicas_agree_on_kept_and_removed_targets(redis_target):
+    """A replica whose cached version is stale reads every target again, including the ones
+    another replica kept without rewriting them."""
+    a, b = _redis_store(*redis_target), _redis_store(*redis_target)
+    try:
+        await _create_three(a)
+        assert (await b.read("m1")).states == {"a": b"a0", "b": b"b0", "c": b"c0"}
+        token, rec = await a.acquire_read("m1", 2000)
+        await a.commit(
+            "m1", token=token, ver=rec.ver, seq=1, states={"a": b"a1", "c": None}, last={}, ttl_ms=TTL_MS
+        )
+        assert (await b.read("m1")).states == {"a": b"a1", "c": b"c0"}
+        token, rec = await b.acquire_read("m1", 2000)
+        await b.commit(
+            "m1", token=token, ver=rec.ver, seq=2, states={"a": None, "c": b"c2"}, last={}, ttl_ms=TTL_MS
+        )
+        assert (await a.read("m1")).states == {"a": b"a1", "c": b"c2"}
+        assert (await b.read("m1")).states == {"a": b"a1", "c": b"c2"}
+    finally:
+        await a.close()
+        await b.close()
 
 
 async def test_cluster_spreads_sessions_over_its_masters_and_counts_them_all(redis_cluster):
@@ -326,7 +475,7 @@ async def _create_for(store, sid, owner, *, ttl_ms=TTL_MS, max_per_owner=2):
     return await store.create(
         sid,
         meta={"frame_size": {"w": 4, "h": 3}, "owner": owner},
-        state=b"s",
+        states={"t0": b"s"},
         last={"seq": 0},
         seq=0,
         ttl_ms=ttl_ms,
@@ -360,8 +509,36 @@ async def test_per_key_quota_follows_the_sliding_ttl(store):
     """A session kept alive by commits keeps its place in its key's quota past its first TTL."""
     await _create_for(store, "c1", "key-c", ttl_ms=300, max_per_owner=1)
     token, rec = await store.acquire_read("c1", 2000)
-    await store.commit("c1", token=token, ver=rec.ver, seq=1, state=b"s", last={}, ttl_ms=TTL_MS)
+    await store.commit("c1", token=token, ver=rec.ver, seq=1, states={"t0": b"s"}, last={}, ttl_ms=TTL_MS)
     await asyncio.sleep(0.4)  # past the create's TTL, well within the commit's
     with pytest.raises(ServiceError) as err:
         await _create_for(store, "c2", "key-c", max_per_owner=1)
     assert err.value.code == "session_quota_exceeded"
+
+
+async def test_per_key_quota_counts_sessions_not_targets_and_target_commits_slide_it(store):
+    """A three-target session takes one place in its key's quota and in the session count; a
+    commit that adds and removes targets slides both like a frame does (on the cluster the
+    indexes are in another slot than the session's script)."""
+
+    async def create(sid, ttl_ms=TTL_MS):
+        return await store.create(
+            sid,
+            meta={"owner": "key-m", "targets": ["a", "b", "c"]},
+            states={"a": b"a0", "b": b"b0", "c": b"c0"},
+            last={"seq": 0},
+            seq=0,
+            ttl_ms=ttl_ms,
+            max_sessions=100,
+            max_per_owner=2,
+        )
+
+    await create("m1", ttl_ms=300)
+    await _change_targets(store, "m1", {"a": None, "b": b"b1", "d": b"d0"})
+    await asyncio.sleep(0.4)  # past the create's TTL, well within the commit's
+    assert await store.count() == 1
+    await create("m2")
+    with pytest.raises(ServiceError) as err:
+        await create("m3")
+    assert err.value.code == "session_quota_exceeded"
+    assert (await store.read("m1")).states == {"a": b"a0", "b": b"b1", "d": b"d0"}
