@@ -5,7 +5,7 @@ recovers as soon as the load drops.
 - burst: 64 concurrent creates (720x400 JPEGs, default tracker config) on one replica with 2
   workers and default admission settings, with the project's async client at default settings,
   then one frame each: all succeed within 10 s (or, on a machine slower than the one the issue
-  was measured on, within 3x the pure tracking work of the burst, timed here), and every 503 the
+  was measured on, within 4x the pure tracking work of the burst, timed here), and every 503 the
   server sent was retried.
 - FIFO: requests of different sessions queued behind a busy worker are served in arrival order,
   and their `latency_ms.queue` and the Prometheus queue-wait histogram show the wait.
@@ -76,7 +76,9 @@ def _server_errors(metrics: dict) -> float:
 
 
 BURST_LIMIT_S = 10.0  # the issue's bound, on its 2-core machine
-WORK_FACTOR = 3.0  # service time allowed per unit of pure tracking work (decode, HTTP, retries)
+# service time allowed per unit of pure tracking work (decode, HTTP, the queue, retries): an idle
+# run takes about 2x; 4x leaves room for a machine whose cores other jobs share
+WORK_FACTOR = 4.0
 
 
 def _burst_work_s(seq, workers: int) -> float:
@@ -85,6 +87,7 @@ def _burst_work_s(seq, workers: int) -> float:
     10 s bound scales with it, so the test checks the service (no stall, no serialisation), not
     the speed of the CPU it happens to run on."""
     images = [cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR) for jpeg in seq.frames[:2]]
+    Tracker(TrackerConfig()).init(images[0], seq.first_box)  # untimed: numba's one-off load
     times = []
     for _ in range(3):
         tracker = Tracker(TrackerConfig())

@@ -130,14 +130,15 @@ def test_deep_config_validation(kwargs):
 
 
 def test_deep_presets_and_defaults():
-    for preset, base in (("deep", "baseline"), ("full-deep", "full")):
+    # full-deep is full + the deep block, without re-detection (measured: BENCHMARKS, Decisions)
+    for preset, base, also in (("deep", "baseline", set()), ("full-deep", "full", {"redetect"})):
         deep, hc = TrackerConfig(preset=preset), TrackerConfig(preset=base)
         assert deep.deep_backbone is not None and hc.deep_backbone is None
         differing = {k for k, v in deep.model_dump().items() if hc.model_dump()[k] != v}
         assert (
-            {"preset", "deep_backbone", "deep_layer"}
+            {"preset", "deep_backbone", "deep_layer"} | also
             <= differing
-            <= {"preset", "deep_backbone", "deep_layer", "deep_cells"}
+            <= {"preset", "deep_backbone", "deep_layer", "deep_cells"} | also
         )
         assert deep.deep_learning_rate == 0.008
         assert TrackerConfig(**deep.model_dump()) == deep
