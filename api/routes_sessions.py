@@ -241,6 +241,19 @@ def _observe(ctx: AppContext, result: dict, replayed: bool, transport="rest") ->
         ctx.metrics.observe_result(result, transport)
 
 
+async def _frame_and_box(request: Request, ctx: AppContext):
+    """The multipart form of a call that (re)starts a target on a frame, its JPEG and its box."""
+    cap = ctx.settings.max_image_bytes
+    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
+    return form, await _image_part(form), _box_field(form)
+
+
+def _frame_response(ctx: AppContext, result: dict, replayed: bool) -> JSONBody:
+    """A frame's result, counted in the metrics unless it is a replay, which the header names."""
+    _observe(ctx, result, replayed)
+    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+
+
 @router.post(
     "",
     status_code=201,
@@ -319,8 +332,7 @@ async def push_frame(
     ctx.metrics.frames_received.labels("rest").inc()
     ctx.rates.take(owner)
     result, replayed = await ctx.manager.push_frame(session_id, seq, jpeg, owner=owner, t_start=t_start)
-    _observe(ctx, result, replayed)
-    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+    return _frame_response(ctx, result, replayed)
 
 
 @router.post(
@@ -392,15 +404,11 @@ async def put_target(
     ctx: AppContext = Depends(get_ctx),
     owner: str | None = Depends(caller),
 ):
-    cap = ctx.settings.max_image_bytes
-    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
-    jpeg = await _image_part(form)
-    box = _box_field(form)
+    _, jpeg, box = await _frame_and_box(request, ctx)
     t_start = time.perf_counter()
     ctx.metrics.frames_received.labels("rest").inc()
     result, replayed = await ctx.manager.reinit(session_id, seq, jpeg, box, owner=owner, t_start=t_start)
-    _observe(ctx, result, replayed)
-    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+    return _frame_response(ctx, result, replayed)
 
 
 @router.post(
@@ -417,10 +425,7 @@ async def add_target(
     ctx: AppContext = Depends(get_ctx),
     owner: str | None = Depends(caller),
 ):
-    cap = ctx.settings.max_image_bytes
-    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
-    jpeg = await _image_part(form)
-    box = _box_field(form)
+    form, jpeg, box = await _frame_and_box(request, ctx)
     label = form.get("label")
     if label is not None and not isinstance(label, str):
         raise ServiceError("bad_request", "`label` must be a text field")
@@ -429,8 +434,7 @@ async def add_target(
     result, replayed = await ctx.manager.add_target(
         session_id, seq, jpeg, box, owner=owner, label=label or None, t_start=t_start
     )
-    _observe(ctx, result, replayed)
-    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+    return _frame_response(ctx, result, replayed)
 
 
 @router.put(
@@ -448,17 +452,13 @@ async def put_one_target(
     ctx: AppContext = Depends(get_ctx),
     owner: str | None = Depends(caller),
 ):
-    cap = ctx.settings.max_image_bytes
-    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
-    jpeg = await _image_part(form)
-    box = _box_field(form)
+    _, jpeg, box = await _frame_and_box(request, ctx)
     t_start = time.perf_counter()
     ctx.metrics.frames_received.labels("rest").inc()
     result, replayed = await ctx.manager.reinit(
         session_id, seq, jpeg, box, owner=owner, target_id=target_id, t_start=t_start
     )
-    _observe(ctx, result, replayed)
-    return JSONBody(result, headers={"X-Replayed": "true"} if replayed else None)
+    return _frame_response(ctx, result, replayed)
 
 
 @router.delete(
