@@ -138,7 +138,6 @@ async def test_queued_requests_are_served_in_arrival_order_across_sessions(small
     finished: list[int] = []
 
     async def push(client, i):
-        await asyncio.sleep(0.05 * i)  # arrive in order 0, 1, 2, ... (a step takes 250 ms)
         r = await client.post(
             f"/v1/sessions/{sids[i]}/frames",
             params={"seq": 1},
@@ -149,11 +148,29 @@ async def test_queued_requests_are_served_in_arrival_order_across_sessions(small
         finished.append(i)
         return r.json()["latency_ms"]["queue"]
 
+    async def until_server_took(client, n: int) -> None:
+        # The arrival order is the server's, not the client's: request i is sent only once the
+        # server has taken the i before it (done, in the slot or queued). Client-side sleeps
+        # alone let a loaded machine deliver them out of order.
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            m = parse_metrics((await client.get("/metrics")).text)
+            if len(finished) + m["tracker_pool_inflight"] + m["tracker_pool_queued"] >= n:
+                return
+            await asyncio.sleep(0.005)
+        raise AssertionError(f"the server never took {n} requests")
+
     async with httpx.AsyncClient(base_url=replica.url, timeout=30) as client:
-        queue_ms = await asyncio.gather(*(push(client, i) for i in range(5)))
+        tasks = []
+        for i in range(5):
+            tasks.append(asyncio.create_task(push(client, i)))
+            await until_server_took(client, i + 1)
+        queue_ms = await asyncio.gather(*tasks)
     assert finished == [0, 1, 2, 3, 4]
-    # each waited for the ones before it: about one step (STEP_DELAY_MS + tracking) more each
-    assert queue_ms == sorted(queue_ms) and queue_ms[-1] > 3 * STEP_DELAY_MS, queue_ms
+    # Request i >= 1 arrived while 1..i-1 were queued, so it waited at least their whole steps
+    # (each STEP_DELAY_MS plus tracking).
+    for i in range(2, 5):
+        assert queue_ms[i] >= (i - 1) * STEP_DELAY_MS, queue_ms
     after = replica.metrics()
     admitted = 'tracker_queue_wait_ms_count{outcome="admitted"}'
     assert after[admitted] - before.get(admitted, 0.0) >= 5
