@@ -40,6 +40,31 @@ THREAD_ENV = {
 PIXEL_CAP_ENV = "OPENCV_IO_MAX_IMAGE_PIXELS"
 
 
+# glibc malloc: big temporaries (feature planes, spectra: 0.1-4 MB each, several per frame) come
+# from the heap instead of fresh mmap()s. With glibc's dynamic threshold a worker could stay below
+# them after its warm-up and then page-fault every frame's arrays anew: the `full` update took
+# 16.5-18 ms instead of 13-14.5 (bag 640x480, /tmp probes with and without, same process kind).
+# Fixed thresholds keep them in the heap; peak RSS was unchanged (303 MB).
+MALLOC_MMAP_THRESHOLD = 32 * 1024 * 1024
+MALLOC_TRIM_THRESHOLD = 128 * 1024 * 1024
+
+
+def tune_allocator() -> bool:
+    """Set the worker's malloc thresholds (above); False where libc has no mallopt (not glibc)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(mallopt(m_mmap_threshold, MALLOC_MMAP_THRESHOLD)) and bool(
+        mallopt(m_trim_threshold, MALLOC_TRIM_THRESHOLD)
+    )
+
+
 def worker_environment(max_pixels: int) -> dict[str, str]:
     """The environment variables a worker sets for itself before it loads any numeric library."""
     return {**THREAD_ENV, PIXEL_CAP_ENV: str(max_pixels)}
@@ -89,6 +114,11 @@ class TrackerCache:
         while len(self._trackers) > self._entries:
             self._trackers.popitem(last=False)
         return tag
+
+    def peek(self, sid: str, tid: str, tag: str):
+        """The tracker under `tag`, left in place (None when this worker no longer has it)."""
+        entry = self._trackers.get((sid, tid))
+        return entry[1] if entry is not None and entry[0] == tag else None
 
     def keep_only(self, sid: str, live: set[str]) -> None:
         """Free the trackers of `sid`'s targets that are gone (removed since)."""
@@ -140,10 +170,24 @@ def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict
     return reply, b"".join(blobs)
 
 
+def _export(header: dict, cache: TrackerCache) -> tuple[dict, bytes]:
+    """The state blobs of trackers this worker holds, named by (sid, tid, tag), left in place: a
+    `checkpoint` session's state committed at drain, or when it has been idle (no step)."""
+    blobs = []
+    for target in header["targets"]:
+        tracker = cache.peek(header["sid"], target["tid"], target["cached"])
+        if tracker is None:
+            return {"ok": False, "error": "cache_miss"}, b""
+        blobs.append(tracker.state_bytes())
+    return {"ok": True, "lens": [len(b) for b in blobs]}, b"".join(blobs)
+
+
 def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
     op = header.get("op")
     if op == "frame":
         return _step_frame(header, payload, cache)
+    if op == "export":
+        return _export(header, cache)
     if op == "ping":  # also says what the worker set for itself (tests, debugging)
         env = {name: os.environ.get(name) for name in (*THREAD_ENV, PIXEL_CAP_ENV)}
         return {"ok": True, "pid": os.getpid(), "env": env}, b""
@@ -158,6 +202,7 @@ def worker_main(sock: socket.socket, max_pixels: int) -> None:
     # spawn imported to reach it are standard library and service.framing), and the API
     # process's own environment stays as it was.
     os.environ.update(worker_environment(max_pixels))
+    tune_allocator()
     import signal
 
     # Ctrl-C in a terminal reaches the whole process group: let the API process shut down

@@ -122,5 +122,7 @@ def warmup() -> None:
     extract_hc_windowed(colour, 4, ("hog", "cn", "gray", "ic"), window, np.empty((47, 4, 4), np.float32))
     extract_hc_windowed(colour[:, :, 1].copy(), 4, ("hog", "ic"), window, np.empty((36, 4, 4), np.float32))
     extract_hc(colour[:, :, 1].copy(), 4, ("hog", "gray", "ic"))
-    fhog(colour.astype(np.float32), 4)
-    fhog(colour[:, :, 1].astype(np.float32), 4)
+    # fhog is warmed on uint8 only, the only input the tracker gives it (sample_patches' output),
+    # through extract_hc above. A float32 specialisation, once compiled in a process, slowed
+    # every later full update there by about 20 % (13.6 -> 16.6 ms on bag 640x480, measured with
+    # the specialisation compiled or not, nothing else changed), so warming it cost the service.
