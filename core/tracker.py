@@ -116,6 +116,20 @@ class Tracker:
             )
         return self._track(s, self._working_image(frame))
 
+    def recenter(self, box) -> None:
+        """Move the target to `box` without learning anything: the filters, the appearance
+        model and the state machine stay as they are. A service that restores a checkpoint a
+        few frames old (a failover in `checkpoint` durability) calls this with the last box it
+        committed, so the next search starts where the stream really is. The size sets the
+        scale (clamped to the tracker's range); the aspect ratio stays the init's."""
+        s = self._require_scalars("recenter()")
+        x, y, w, h = check_box(box, (s.frame_h, s.frame_w))
+        s.pos_y, s.pos_x = self._clamped(s, y + h / 2.0, x + w / 2.0)
+        scale = float(np.sqrt((w * h) / (s.base_w * s.base_h)))
+        s.scale = float(min(max(scale, s.scale_min), s.scale_max))
+        if s.state == TrackState.TRACKING:
+            s.anchor_y, s.anchor_x = s.pos_y, s.pos_x
+
     def state_bytes(self) -> bytes:
         s = self._require_scalars("state_bytes()")
         header = {"config": self.config.model_dump(mode="json"), "scalars": s.to_header()}

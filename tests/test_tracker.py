@@ -225,3 +225,36 @@ def test_optional_switches_track_and_roundtrip(clip, overrides):
         a, b = tracker.update(frame), clone.update(frame)
         assert a == b
     assert iou(a.box, boxes[19]) > 0.5
+
+
+def test_recenter_moves_a_stale_checkpoint_to_the_last_box_without_learning(clip):
+    """What a `checkpoint` session's failover does: an older state moved to the last box."""
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(preset="full"))
+    tracker.init(frames[0], boxes[0])
+    for frame in frames[1:4]:
+        tracker.update(frame)
+    checkpoint = tracker.state_bytes()
+    for frame in frames[4:12]:
+        last = tracker.update(frame)
+    resumed = Tracker.from_state(checkpoint)
+    before = Tracker.from_state(checkpoint)
+    resumed.recenter(last.box)
+    # the position and the size are the last box's (the aspect ratio is the init's, here equal)
+    x, y, w, h = last.box
+    rx, ry, rw, rh = resumed._box(resumed._scalars)
+    assert (rx + rw / 2, ry + rh / 2) == pytest.approx((x + w / 2, y + h / 2), abs=1e-9)
+    assert rw * rh == pytest.approx(w * h, rel=1e-9)
+    # nothing was learned: every array of the model is the checkpoint's
+    assert resumed._arrays.keys() == before._arrays.keys()
+    assert all(np.array_equal(resumed._arrays[k], before._arrays[k]) for k in before._arrays)
+    # and it tracks on from there, better than the stale checkpoint left where it was
+    ious_resumed, ious_stale = [], []
+    for frame, truth in zip(frames[12:30], boxes[12:30]):
+        ious_resumed.append(iou(resumed.update(frame).box, truth))
+        ious_stale.append(iou(before.update(frame).box, truth))
+    assert min(ious_resumed) > 0.5 and np.mean(ious_resumed) >= np.mean(ious_stale)
+    with pytest.raises(InvalidBoxError):
+        resumed.recenter((0, 0, 0, 5))
+    with pytest.raises(NotInitializedError):
+        Tracker().recenter((1, 1, 5, 5))
