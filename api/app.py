@@ -92,13 +92,22 @@ def create_app(
                 "TEST-ONLY FAULT INJECTION is on: every step sleeps %d ms (TRACKER_TEST_STEP_DELAY_MS)",
                 faults.step_delay_ms,
             )
+        flusher = asyncio.get_running_loop().create_task(
+            _flush_idle_checkpoints(manager, settings.checkpoint_ms)
+        )
         try:
             yield
         finally:
             ctx.draining = True
+            flusher.cancel()
             for conn in list(ctx.streams.values()):
                 await conn.stop(CLOSE_GOING_AWAY, "server shutting down")
             await asyncio.sleep(0)
+            # `checkpoint` sessions: what the workers hold beyond the last checkpoint is saved
+            # before they go, so a clean restart or scale-down resumes every session exactly.
+            flushed = await manager.flush_checkpoints(0)
+            if flushed:
+                log.info("saved the live state of %d checkpoint sessions", flushed)
             await pool.close()
             await store.close()
 
@@ -117,6 +126,17 @@ def create_app(
 
     add_demo_page_routes(app)
     return app
+
+
+async def _flush_idle_checkpoints(manager: SessionManager, checkpoint_ms: int) -> None:
+    """Durability `checkpoint` promises a full-state commit every T ms; a stream that stops
+    sending frames between checkpoints gets it here, once it has been idle for T."""
+    while True:
+        await asyncio.sleep(max(0.05, checkpoint_ms / 2000.0))
+        try:
+            await manager.flush_checkpoints(checkpoint_ms)
+        except Exception:  # never let the loop die; the next round tries again
+            log.exception("flushing idle checkpoints failed")
 
 
 def add_demo_page_routes(app: FastAPI) -> None:

@@ -76,6 +76,12 @@ _CREATE_DOC = {
                             "example": '{"preset": "full"}',
                             "description": "JSON object of TrackerConfig fields (one config for every target)",
                         },
+                        "durability": {
+                            "type": "string",
+                            "enum": ["every_frame", "checkpoint"],
+                            "description": "how much state each frame commits (docs/api.md, Durability); "
+                            "default every_frame over REST",
+                        },
                     },
                 }
             }
@@ -272,7 +278,12 @@ async def create_session(
     box, boxes, labels = _targets_fields(form)
     config = _config_field(form)
     ctx.metrics.frames_received.labels("rest").inc()
-    rec, result = await ctx.manager.create(jpeg, box, config, owner=owner, boxes=boxes, labels=labels)
+    durability = form.get("durability")
+    if durability is not None and not isinstance(durability, str):
+        raise ServiceError("invalid_config", "durability must be every_frame or checkpoint")
+    rec, result = await ctx.manager.create(
+        jpeg, box, config, owner=owner, boxes=boxes, labels=labels, durability=durability
+    )
     ctx.metrics.sessions_created.inc()
     _observe(ctx, result, False)
     sid = rec.session_id

@@ -6,7 +6,7 @@ for them. (Test-only fault injection is not a setting: `api.faults`.)"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -42,6 +42,13 @@ class Settings(BaseSettings):
     tombstone_grace_s: float = Field(3600.0, ge=0)
     lease_ms: int = Field(5000, ge=10)
     lease_wait_ms: int = Field(1000, ge=0)
+    # durability (docs/api.md "Durability"): a `checkpoint` session commits a small record per
+    # frame and its full tracker state every K frames or T ms, on drain and on shutdown.
+    # Sessions created over the WebSocket default to `stream_durability`, REST ones to
+    # every_frame; a create may choose either.
+    stream_durability: Literal["every_frame", "checkpoint"] = "checkpoint"
+    checkpoint_frames: int = Field(30, ge=1, description="K: frames between full-state commits")
+    checkpoint_ms: int = Field(1000, ge=1, description="T: ms between full-state commits")
 
     # fair sharing between API keys (no effect with auth off): 0 = no limit (api/quota.py)
     key_max_sessions: int = Field(0, ge=0, description="live sessions per API key, over all replicas")
@@ -83,6 +90,9 @@ class Settings(BaseSettings):
             lease_ms=self.lease_ms,
             lease_wait_ms=self.lease_wait_ms,
             key_max_sessions=self.key_max_sessions,
+            stream_durability=self.stream_durability,
+            checkpoint_frames=self.checkpoint_frames,
+            checkpoint_ms=self.checkpoint_ms,
         )
 
     def public_limits(self) -> dict:
@@ -98,4 +108,7 @@ class Settings(BaseSettings):
             "admission_wait_s": self.admission_wait_s,
             "key_max_sessions": self.key_max_sessions,
             "key_frame_rate": self.key_frame_rate,
+            "stream_durability": self.stream_durability,
+            "checkpoint_frames": self.checkpoint_frames,
+            "checkpoint_ms": self.checkpoint_ms,
         }

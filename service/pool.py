@@ -224,12 +224,13 @@ class WorkerPool:
         self._idle.append(worker)
         self._idle_changed.set()
 
-    async def _idle_worker(self, prefer: _Worker | None = None) -> _Worker:
-        """An idle worker, `prefer` if it is idle (it holds the session's tracker)."""
+    async def _idle_worker(self, prefer: _Worker | None = None, sticky: bool = False) -> _Worker:
+        """An idle worker, `prefer` if it is idle (it holds the session's tracker). `sticky`:
+        wait for `prefer` while it is alive, rather than take another."""
         while True:
             if prefer is not None and prefer in self._idle:
                 worker = prefer
-            elif self._idle:
+            elif self._idle and not (sticky and prefer in self._workers):
                 worker = self._idle[0]
             else:
                 self._idle_changed.clear()
@@ -248,17 +249,19 @@ class WorkerPool:
         wait: bool = False,
         prefer: _Worker | None = None,
         fallback=None,
+        sticky: bool = False,
     ):
         """One request to one worker; returns (reply header, payload, worker).
         wait=False: 503 overloaded when every slot is taken; wait=True: wait in the admission
         queue (bounded), 503 when it is full or the wait runs out. `prefer`: the worker to use
         if idle; `fallback() -> (header, payload)`: the self-contained request (state blob
         included) to send when another worker is taken instead, or when the preferred one
-        answers `cache_miss`."""
+        answers `cache_miss`. `sticky`: wait for `prefer` (while it lives) instead of taking
+        another worker."""
         await self.admission.enter(wait=wait)  # 503 overloaded when refused (or shut down)
         self.inflight += 1
         try:
-            worker = await self._idle_worker(prefer)
+            worker = await self._idle_worker(prefer, sticky)
             if prefer is not None and worker is not prefer and fallback is not None:
                 header, payload = fallback()
             # The exchange runs in its own task: a caller that goes away (a WebSocket
@@ -339,6 +342,7 @@ class WorkerPool:
         sid: str | None = None,
         ver: int | None = None,
         keep: list[str] | None = None,
+        sticky: bool = False,
     ):
         """One frame of a session for `targets` -> ({target id: new state}, [result per target, in
         order], frame dict {frame_size, latency_ms}); on a failure (None, None, {"error": ...}).
@@ -348,18 +352,20 @@ class WorkerPool:
         each request decodes the JPEG once. `sid`, `ver` name the session and the committed
         version the states belong to: a worker that holds a target's tracker of exactly that
         version gets it without the blob. `keep`: the session's other live targets, not stepped
-        on this frame (their trackers stay where they are). Call `committed(sid, new_ver)` after the store
+        on this frame (their trackers stay where they are). `sticky`: the blobs are checkpoints
+        older than the held trackers (durability `checkpoint`), so each held target waits for
+        its holder instead of travelling. Call `committed(sid, new_ver)` after the store
         accepted the frame."""
         params = {**params, "submitted": time.perf_counter()}
         t0 = time.perf_counter()
         held = self._holders.get(sid) if sid is not None else None
         held_targets = held[1] if held is not None and held[0] == ver else {}
-        chunks = self._split(targets, held_targets)
+        chunks = self._split(targets, held_targets, sticky)
         keep = keep or []
         live = [t.tid for t in targets] + keep
         replies = await asyncio.gather(
             *(
-                self._step_chunk(jpeg, chunk, params, held_targets, live, wait=wait, sid=sid)
+                self._step_chunk(jpeg, chunk, params, held_targets, live, wait=wait, sid=sid, sticky=sticky)
                 for chunk in chunks
             ),
             return_exceptions=True,
@@ -401,11 +407,12 @@ class WorkerPool:
         return states, [by_tid[t.tid] for t in targets], {"frame_size": frame_size, "latency_ms": latency}
 
     def _split(
-        self, targets: list[TargetStep], held: dict[str, tuple[_Worker, str]]
+        self, targets: list[TargetStep], held: dict[str, tuple[_Worker, str]], sticky: bool = False
     ) -> list[list[TargetStep]]:
         """One request per worker idle now (at least one, at most one per target): the targets a
         worker holds stay together (up to an even share), so each request can go to its holder
-        without blobs; the others are dealt to the smallest requests."""
+        without blobs; the others are dealt to the smallest requests. `sticky`: every held
+        target stays with its holder, and the others go in requests of their own."""
         k = max(1, min(len(targets), self.size, len(self._idle)))
         groups: dict[_Worker, list[TargetStep]] = {}
         loose = []
@@ -414,6 +421,9 @@ class WorkerPool:
                 groups.setdefault(held[t.tid][0], []).append(t)
             else:
                 loose.append(t)
+        if sticky:
+            share = max(1, k - len(groups))
+            return list(groups.values()) + [c for c in (loose[i::share] for i in range(share)) if c]
         if len(groups) > k:
             return [targets[i::k] for i in range(k)]
         # Balanced beats cached: a worker holding more than its share gives the rest up (they
@@ -428,7 +438,7 @@ class WorkerPool:
             min(chunks, key=len).append(t)
         return [chunk for chunk in chunks if chunk]
 
-    async def _step_chunk(self, jpeg, chunk, params, held_targets, live, *, wait, sid):
+    async def _step_chunk(self, jpeg, chunk, params, held_targets, live, *, wait, sid, sticky=False):
         """One worker request for `chunk` (some targets of one frame): (header, payload, worker)."""
 
         def full_request():
@@ -461,7 +471,9 @@ class WorkerPool:
             request = (header, jpeg)
         else:
             request, prefer = full_request(), None
-        header, payload, worker = await self.call(*request, wait=wait, prefer=prefer, fallback=full_request)
+        header, payload, worker = await self.call(
+            *request, wait=wait, prefer=prefer, fallback=full_request, sticky=sticky
+        )
         if not header.get("ok"):
             raise ServiceError("internal", f"worker refused the request: {header.get('error')}")
         if header.get("cached_hit"):
@@ -485,6 +497,32 @@ class WorkerPool:
         held = self._holders.get(sid)
         if held is not None and held[0] == ver:
             self._holders[sid] = (new_ver, held[1])
+
+    def held(self, sid: str, ver: int) -> dict[str, tuple[_Worker, str]]:
+        """{target id: (worker, tag)} for the targets of `sid` whose trackers of committed
+        version `ver` a worker holds ({} when none, or for another version)."""
+        held = self._holders.get(sid)
+        return dict(held[1]) if held is not None and held[0] == ver else {}
+
+    async def export(self, sid: str, held: dict[str, tuple[_Worker, str]]) -> dict[str, bytes] | None:
+        """The state blobs of held trackers (`held` from `held()`), each from the worker that
+        holds it, without stepping anything; None when a worker no longer has one."""
+        by_worker: dict[_Worker, list[tuple[str, str]]] = {}
+        for tid, (worker, tag) in held.items():
+            by_worker.setdefault(worker, []).append((tid, tag))
+        blobs: dict[str, bytes] = {}
+        for worker, entries in by_worker.items():
+            if worker not in self._workers:
+                return None
+            header = {"op": "export", "sid": sid, "targets": [{"tid": t, "cached": g} for t, g in entries]}
+            reply, payload, _ = await self.call(header, wait=True, prefer=worker, sticky=True)
+            if not reply.get("ok"):
+                return None
+            offset = 0
+            for (tid, _), n in zip(entries, reply["lens"]):
+                blobs[tid] = payload[offset : offset + n]
+                offset += n
+        return blobs
 
     def forget(self, sid: str) -> None:
         self._holders.pop(sid, None)

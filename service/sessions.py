@@ -18,6 +18,7 @@ from datetime import UTC, datetime
 from core import boxes
 from core.errors import InvalidBoxError
 from core.result import Box, TrackState
+from service.durability import CHECKPOINT, EVERY_FRAME, CheckpointPolicy, choose_mode, last_boxes
 from service.errors import ServiceError
 from service.jpeg import JpegInfo, check_frame_size, check_jpeg
 from service.pool import TargetStep, WorkerPool
@@ -41,6 +42,9 @@ class SessionLimits:
     lease_ms: int
     lease_wait_ms: int
     key_max_sessions: int  # live sessions per API key (owner); 0 = no limit
+    stream_durability: str  # the default durability of sessions created over the WebSocket
+    checkpoint_frames: int  # K and T of durability `checkpoint`
+    checkpoint_ms: int
 
     @property
     def ttl_ms(self) -> int:
@@ -131,6 +135,10 @@ class SessionManager:
         self.limits = limits
         self._creating = 0  # creates of this replica past the session-limit check, not yet stored
         self.step_delay_ms = step_delay_ms
+        self.checkpoints = CheckpointPolicy(limits.checkpoint_frames, limits.checkpoint_ms)
+        # `checkpoint` sessions whose live trackers, on this replica's workers, are newer than
+        # their stored checkpoint: sid -> (committed version, monotonic time of that commit).
+        self._dirty: dict[str, tuple[int, float]] = {}
 
     # ------------------------------------------------------------------ helpers
 
@@ -165,12 +173,21 @@ class SessionManager:
             pause = min(pause * 2, 0.05)
 
     async def _compute(
-        self, jpeg: bytes, steps: list[TargetStep], *, wait: bool, sid: str, ver: int, keep: list[str]
+        self,
+        jpeg: bytes,
+        steps: list[TargetStep],
+        *,
+        wait: bool,
+        sid: str,
+        ver: int,
+        keep: list[str],
+        sticky: bool = False,
     ) -> tuple[dict[str, bytes], dict[str, dict], dict]:
-        """Step `steps` (some or all targets) on one frame: ({tid: state}, {tid: result}, frame)."""
+        """Step `steps` (some or all targets) on one frame: ({tid: state}, {tid: result}, frame);
+        a state is b"" where the worker kept the live tracker without serialising it."""
         params = {"delay_ms": self.step_delay_ms} if self.step_delay_ms else {}
         states, results, frame = await self.pool.step_frame(
-            jpeg, steps, params, wait=wait, sid=sid, ver=ver, keep=keep
+            jpeg, steps, params, wait=wait, sid=sid, ver=ver, keep=keep, sticky=sticky
         )
         if results is None:
             raise ServiceError(frame["error"]["code"], frame["error"]["detail"])
@@ -201,7 +218,9 @@ class SessionManager:
         for target in targets:
             out = results[target["target_id"]]
             entry = {"target_id": target["target_id"], "label": target.get("label")}
-            entry.update({k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes")})
+            entry.update(
+                {k: v for k, v in out.items() if k not in ("latency_ms", "config", "state_bytes", "resumed")}
+            )
             entry["lost"] = TrackState(out["state"]) is TrackState.LOST
             entries.append(entry)
         result: dict = {"session_id": sid, "seq": seq}
@@ -232,6 +251,12 @@ class SessionManager:
             "frame_size": meta["frame_size"],
             "init_box": meta.get("init_box"),
             "targets": meta["targets"],
+            "durability": meta.get("durability", EVERY_FRAME),
+            # checkpoint: the oldest frame a target's stored state belongs to (what a failover
+            # of this replica would resume from); every_frame: always the last frame
+            "checkpoint_seq": min(meta["checkpoint"]["seqs"].values(), default=rec.seq)
+            if meta.get("durability") == CHECKPOINT
+            else rec.seq,
             "last_seq": rec.seq,
             "version": rec.ver,
             "last_result": rec.last,
@@ -253,9 +278,15 @@ class SessionManager:
         seq: int = 0,
         boxes: list | None = None,
         labels: list | None = None,
+        durability: str | None = None,
+        stream: bool = False,
     ) -> tuple[SessionRecord, dict]:
-        """A session with one target (`box`) or several (`boxes`, optional `labels`)."""
+        """A session with one target (`box`) or several (`boxes`, optional `labels`).
+        `durability` (also accepted inside `config`): every_frame | checkpoint; by default
+        every_frame for REST and the `stream_durability` setting for a WebSocket (`stream`)."""
         t_start = time.perf_counter()
+        default = self.limits.stream_durability if stream else EVERY_FRAME
+        mode, config = choose_mode(durability, config, default)
         info = self._check_jpeg(jpeg)
         wanted = [box] if boxes is None else list(boxes)
         if not wanted or (boxes is not None and box is not None):
@@ -287,11 +318,13 @@ class SessionManager:
         sid = "s_" + secrets.token_hex(12)
         self._creating += 1
         try:
-            return await self._create(sid, jpeg, targets, effective, owner=owner, seq=seq, t_start=t_start)
+            return await self._create(
+                sid, jpeg, targets, effective, owner=owner, seq=seq, mode=mode, t_start=t_start
+            )
         finally:
             self._creating -= 1
 
-    async def _create(self, sid, jpeg, targets, effective, *, owner, seq, t_start):
+    async def _create(self, sid, jpeg, targets, effective, *, owner, seq, mode, t_start):
         steps = [
             TargetStep(t["target_id"], {"op": "init", "box": t["init_box"], "config": effective}, None)
             for t in targets
@@ -306,7 +339,10 @@ class SessionManager:
             "next_target": len(targets),
             "created_at_ms": now_ms,
             "owner": owner,
+            "durability": mode,
         }
+        if mode == CHECKPOINT:
+            meta["checkpoint"] = self.checkpoints.initial([t["target_id"] for t in targets], seq, now_ms)
         t_io = time.perf_counter()
         result = self._result(sid, seq, targets, results, frame, dropped=0, lease_ms=0.0, t_start=t_start)
         rec = await self.store.create(
@@ -427,15 +463,26 @@ class SessionManager:
             resize = changed is not None and len(targets) == 1
             if not resize:
                 check_frame_size(info, meta["frame_size"])
+            ckpt = meta.get("checkpoint") if meta.get("durability") == CHECKPOINT else None
+            now_ms = int(time.time() * 1000)
+            # checkpoint: the full state goes with this commit when one is due, or when the
+            # frame changes the targets (a new or re-initialised target has no stored state)
+            scheduled = ckpt is not None and self.checkpoints.due(ckpt, rec.processed + 1, now_ms)
+            emit = ckpt is None or scheduled or change is not None or resize
+            boxes_now = last_boxes(rec.last) if ckpt is not None else {}
             steps, keep = [], []
             for t in targets:
-                if t["target_id"] == changed:
+                tid = t["target_id"]
+                if tid == changed:
                     params = {"op": "reinit", "box": list(box), "config": meta["config"]}
-                    steps.append(TargetStep(t["target_id"], params, rec.states[t["target_id"]]))
+                    steps.append(TargetStep(tid, params, rec.states[tid]))
                 elif same_frame:
-                    keep.append(t["target_id"])
+                    keep.append(tid)
+                elif ckpt is not None:
+                    params = self.checkpoints.update_params(ckpt, tid, rec.seq, boxes_now.get(tid), emit=emit)
+                    steps.append(TargetStep(tid, params, rec.states[tid]))
                 else:
-                    steps.append(TargetStep(t["target_id"], {"op": "update"}, rec.states[t["target_id"]]))
+                    steps.append(TargetStep(tid, {"op": "update"}, rec.states[tid]))
             new_meta: dict = {}  # the meta to store when the change alters it, {} = unchanged
             if change is not None:
                 new_meta = {**meta, "op_at": {"seq": seq, "key": change.key(box)}}
@@ -456,7 +503,7 @@ class SessionManager:
                     new_meta["init_box"] = list(box)
             if steps:
                 states, results, frame = await self._compute(
-                    jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep
+                    jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep, sticky=ckpt is not None
                 )
             else:  # nothing to track (no targets left): the frame is only counted
                 states, results = {}, {}
@@ -469,13 +516,27 @@ class SessionManager:
             result = self._result(
                 sid, seq, targets, results, frame, dropped=dropped, lease_ms=lease_ms, t_start=t_start
             )
+            live = [t["target_id"] for t in targets]
+            if ckpt is not None:
+                resumed = [tid for tid, out in results.items() if out.get("resumed")]
+                if resumed:
+                    result["resumed_from_seq"] = min(ckpt["seqs"].get(tid, rec.seq) for tid in resumed)
+                emitted = [tid for tid, blob in states.items() if blob]
+                if emitted or scheduled:
+                    processed = rec.processed + 1
+                    after = self.checkpoints.after(
+                        ckpt, emitted, seq, scheduled=scheduled, processed=processed, now_ms=now_ms
+                    )
+                    new_meta = {**(new_meta or meta), "checkpoint": after}
+                    ckpt = after
             t_io = time.perf_counter()
             new_ver = await self.store.commit(
                 sid,
                 token=token,
                 ver=rec.ver,
                 seq=seq,
-                states={t["target_id"]: states.get(t["target_id"]) for t in targets},
+                # b"": the worker kept the live tracker unserialised; the store keeps its blob
+                states={tid: states.get(tid) or None for tid in live},
                 last=result,
                 ttl_ms=self.limits.ttl_ms,
                 meta=new_meta or None,
@@ -483,6 +544,7 @@ class SessionManager:
             )
             committed = True
             self.pool.committed(sid, new_ver)
+            self._note_checkpoint(sid, new_ver, ckpt, live, seq)
             io_ms += (time.perf_counter() - t_io) * 1000.0
             # The stored copy carries the pre-commit timings; the live reply the full ones.
             result["latency_ms"]["state_io"] = round(io_ms, 3)
@@ -494,6 +556,75 @@ class SessionManager:
                     await self.store.release(sid, token)
                 except ServiceError:
                     pass  # the store is down; the lease expires on its own
+
+    def _note_checkpoint(self, sid: str, ver: int, ckpt: dict | None, live: list[str], seq: int) -> None:
+        """Keep `_dirty` in step with a commit: a `checkpoint` session some of whose targets'
+        stored state is older than this frame needs a flush if it goes idle or the replica
+        stops."""
+        if ckpt is not None and self.checkpoints.stale(ckpt, live, seq):
+            self._dirty[sid] = (ver, time.monotonic())
+        else:
+            self._dirty.pop(sid, None)
+
+    async def flush_checkpoints(self, idle_ms: float = 0.0) -> int:
+        """Commit the live trackers of this replica's `checkpoint` sessions that have had no
+        commit for `idle_ms` (0: all of them, at drain and shutdown) as their checkpoint. A
+        session busy with a frame, or that moved on elsewhere, is left alone. Returns how many
+        were flushed."""
+        now = time.monotonic()
+        flushed = 0
+        for sid, (ver, at) in list(self._dirty.items()):
+            if (now - at) * 1000.0 < idle_ms:
+                continue
+            try:
+                flushed += await self._flush(sid, ver)
+            except ServiceError:
+                pass  # gone, busy or the store is down: nothing more to save
+        return flushed
+
+    async def _flush(self, sid: str, ver: int) -> int:
+        got = await self.store.acquire_read(sid, self.limits.lease_ms)
+        if got is None:
+            return 0  # a frame is running: it commits (and schedules) its own checkpoint
+        token, rec = got
+        committed = False
+        try:
+            ckpt = rec.meta.get("checkpoint")
+            if rec.ver != ver or ckpt is None:
+                self._dirty.pop(sid, None)
+                return 0
+            live = [t["target_id"] for t in rec.meta["targets"]]
+            stale = self.checkpoints.stale(ckpt, live, rec.seq)
+            held = self.pool.held(sid, ver)
+            if any(tid not in held for tid in stale):
+                self._dirty.pop(sid, None)
+                return 0  # the live tracker is gone (worker replaced): nothing newer to save
+            blobs = await self.pool.export(sid, {tid: held[tid] for tid in stale})
+            if blobs is None:
+                self._dirty.pop(sid, None)
+                return 0
+            after = self.checkpoints.after(ckpt, stale, rec.seq, scheduled=False, processed=0, now_ms=0)
+            new_ver = await self.store.commit(
+                sid,
+                token=token,
+                ver=rec.ver,
+                seq=rec.seq,
+                states={tid: blobs.get(tid) for tid in live},
+                last=rec.last or {},
+                ttl_ms=self.limits.ttl_ms,
+                meta={**rec.meta, "checkpoint": after},
+                processed=0,
+            )
+            committed = True
+            self.pool.carried(sid, rec.ver, new_ver)
+            self._dirty.pop(sid, None)
+            return 1
+        finally:
+            if not committed:
+                try:
+                    await self.store.release(sid, token)
+                except ServiceError:
+                    pass
 
     async def remove_target(self, sid: str, target_id: str, *, owner: str | None) -> None:
         """Remove one target: its state blob is freed in the same commit; nothing is tracked,
@@ -524,6 +655,8 @@ class SessionManager:
             )
             committed = True
             self.pool.carried(sid, rec.ver, new_ver)
+            if sid in self._dirty:
+                self._dirty[sid] = (new_ver, self._dirty[sid][1])
         finally:
             if not committed:
                 try:
@@ -546,3 +679,4 @@ class SessionManager:
         self._check_owner(rec, owner)
         await self.store.delete(sid)
         self.pool.forget(sid)
+        self._dirty.pop(sid, None)

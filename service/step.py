@@ -18,6 +18,14 @@ params:
     op        "init" | "update" | "reinit"
     box       [x, y, w, h]           (init, reinit)
     config    dict (TrackerConfig)   (init, reinit with a new frame size)
+    emit_state  False: do not serialise the new state when the live tracker was stepped
+              (durability `checkpoint` between checkpoints: the worker keeps the live tracker,
+              the store keeps the last checkpoint); the blob comes back empty. A tracker
+              restored from a blob emits its state whatever this says. Default True.
+    recenter  [x, y, w, h]: the blob is a checkpoint older than the session's last frame; when
+              the tracker has to be restored from it (the live one is gone), move it to this
+              box, the last one committed, before the update. The result then says
+              `resumed: true`.
     submitted perf_counter() in the parent when the task was queued (CLOCK_MONOTONIC is shared
               by all processes on Linux, so the difference is the pool's queueing time)
     delay_ms  test-only fault injection (api.faults): sleep this long inside the worker first
@@ -113,6 +121,7 @@ def _advance_target(frame, state, params: dict):
     op = params["op"]
     codec_ms = 0.0
     config_out = None
+    resumed = False
     try:
         t1 = time.perf_counter()
         if op == "init":
@@ -126,6 +135,9 @@ def _advance_target(frame, state, params: dict):
             config_out = config.model_dump(mode="json")
         else:
             tracker = state if isinstance(state, Tracker) else Tracker.from_state(state)
+            if op == "update" and params.get("recenter") is not None and not isinstance(state, Tracker):
+                tracker.recenter(tuple(params["recenter"]))
+                resumed = True
             track_t0 = time.perf_counter()
             codec_ms += (track_t0 - t1) * 1000.0
             if op == "update":
@@ -141,7 +153,11 @@ def _advance_target(frame, state, params: dict):
                 return _error("bad_request", f"unknown op {op!r}")
         track_ms = (time.perf_counter() - track_t0) * 1000.0
         t2 = time.perf_counter()
-        new_state = tracker.state_bytes()
+        # A tracker restored from a blob always hands its state back: the store then holds
+        # the latest state of whichever worker restored last, so sessions whose frames do not
+        # come back to the same worker stay exact, at every_frame's cost.
+        emit = params.get("emit_state", True) or not isinstance(state, Tracker)
+        new_state = tracker.state_bytes() if emit else b""
         codec_ms += (time.perf_counter() - t2) * 1000.0
     except InvalidBoxError as exc:
         return _error("invalid_box", str(exc))
@@ -163,6 +179,8 @@ def _advance_target(frame, state, params: dict):
         out["state"] = str(TrackState.REINITIALIZED)
     out["latency_ms"] = {"track": track_ms, "state_codec": codec_ms}
     out["state_bytes"] = len(new_state)
+    if resumed:
+        out["resumed"] = True
     if config_out is not None:
         out["config"] = config_out
     return new_state, out, tracker

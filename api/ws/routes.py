@@ -77,7 +77,14 @@ async def inband_stream(ws: WebSocket):
         if labels is not None and not isinstance(labels, list):
             raise ServiceError("bad_request", "labels must be a list of strings")
         rec, result = await ctx.manager.create(
-            jpeg, header.get("box"), header.get("config"), owner=owner, boxes=boxes, labels=labels
+            jpeg,
+            header.get("box"),
+            header.get("config"),
+            owner=owner,
+            boxes=boxes,
+            labels=labels,
+            durability=header.get("durability"),
+            stream=True,
         )
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
