@@ -94,6 +94,22 @@ def build_parser() -> argparse.ArgumentParser:
         "a sequence scores the mean of its passes",
     )
 
+    run.add_argument(
+        "--failover-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="our trackers fail over every N-th frame as a `checkpoint` session of the service "
+        "does: restored from the last checkpoint and re-centred on the last box (core/eval/failover.py)",
+    )
+    run.add_argument(
+        "--checkpoint-frames",
+        type=int,
+        default=30,
+        metavar="K",
+        help="with --failover-every: a checkpoint every K frames (default 30, the service's)",
+    )
+
     compare = commands.add_parser(
         "compare",
         help="paired per-sequence statistics of B − A",

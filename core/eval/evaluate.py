@@ -11,11 +11,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 
 from . import otb
-from .specs import SpecError, TrackerSpec, specs_from_args
+from .specs import OURS, SpecError, TrackerSpec, specs_from_args
 
 
 def load_sequences(args: argparse.Namespace) -> tuple[list[otb.Sequence], Path | None]:
@@ -40,10 +41,15 @@ def load_sequences(args: argparse.Namespace) -> tuple[list[otb.Sequence], Path |
 def checked_specs(args: argparse.Namespace) -> list[TrackerSpec] | None:
     """The trackers to run, or None after printing why they cannot run."""
     try:
-        return specs_from_args(args.preset, args.variant, args.peer)
+        specs = specs_from_args(args.preset, args.variant, args.peer)
     except SpecError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return None
+    every = getattr(args, "failover_every", None)
+    if every:  # ours fail over as a `checkpoint` session would; the peers run as they are
+        failover = (every, args.checkpoint_frames)
+        specs = [replace(spec, failover=failover) if spec.kind == OURS else spec for spec in specs]
+    return specs
 
 
 def main(args: argparse.Namespace, argv: list[str]) -> int:

@@ -32,12 +32,20 @@ class TrackerSpec:
     kind: str  # OURS or PEER
     name: str  # names its results: <out>/<name>/<sequence>.txt and report.json's trackers[name]
     config: dict[str, Any] = field(default_factory=dict)
+    # ours only: (N, K) = fail over every N-th frame from a checkpoint kept every K frames
+    # (:mod:`core.eval.failover`, run --failover-every N --checkpoint-frames K)
+    failover: tuple[int, int] | None = None
 
     def build(self) -> SingleObjectTracker:
-        """A fresh tracker: ``core.Tracker`` for ours, an :class:`OpenCVPeer` for a peer."""
+        """A fresh tracker: ``core.Tracker`` for ours (wrapped in :class:`CheckpointFailover`
+        when ``failover`` is set), an :class:`OpenCVPeer` for a peer."""
         if self.kind == OURS:
             from .ours import build_tracker
 
+            if self.failover is not None:
+                from .failover import CheckpointFailover
+
+                return CheckpointFailover(build_tracker(self.config), *self.failover)
             return build_tracker(self.config)
         if self.kind == PEER:
             from .peers import OpenCVPeer
@@ -46,18 +54,30 @@ class TrackerSpec:
         raise ValueError(f"unknown tracker kind {self.kind!r}")
 
     def to_json(self) -> dict[str, Any]:
-        return {"kind": self.kind, "name": self.name, "config": self.config}
+        out: dict[str, Any] = {"kind": self.kind, "name": self.name, "config": self.config}
+        if self.failover is not None:
+            out["failover"] = {"every": self.failover[0], "checkpoint_frames": self.failover[1]}
+        return out
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> TrackerSpec:
-        return cls(kind=str(data["kind"]), name=str(data["name"]), config=dict(data["config"]))
+        failover = data.get("failover")
+        return cls(
+            kind=str(data["kind"]),
+            name=str(data["name"]),
+            config=dict(data["config"]),
+            failover=(int(failover["every"]), int(failover["checkpoint_frames"])) if failover else None,
+        )
 
     def describe(self) -> dict[str, Any]:
         """What report.json records about this tracker: its kind and its effective config."""
         if self.kind == OURS:
             from .ours import effective_config
 
-            return {"kind": OURS, "requested": self.config, "config": effective_config(self.config)}
+            out = {"kind": OURS, "requested": self.config, "config": effective_config(self.config)}
+            if self.failover is not None:
+                out["failover"] = self.to_json()["failover"]
+            return out
         import cv2
 
         return {"kind": PEER, "config": {"opencv": cv2.__version__, "parameters": "OpenCV defaults"}}
