@@ -1,13 +1,16 @@
 """Service benchmark: a real sequence (frames resized to 640x480 JPEG) streamed through real
 service processes over WebSocket and REST, with the memory and the Redis store.
 
-Prints, per transport x store, p50/p95 of the per-frame latency split the service reports
-(queue / decode / track / state I/O (+ codec) / server total), the client-side round trip, and
-the service overhead (total minus tracking). Then the throughput of 1, 2 and 4 concurrent
-sessions (WebSocket, lossless, one frame in flight per session).
+Prints, per transport x store x durability, p50/p95 of the per-frame latency split the service
+reports (queue / decode / track / state I/O (+ codec) / server total), the client-side round trip,
+and the service overhead: total minus tracking, and the round trip minus the library's own update
+time on the same frames (timed in this process, in the same rounds) minus the JPEG decode. With
+Redis, the bytes Redis received per frame (its INFO total_net_input_bytes). Then the throughput
+of 1, 2 and 4 concurrent sessions (WebSocket, lossless, one frame in flight per session).
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_service.py [--frames 120] [--sequence bag]
         [--preset full] [--pool-size 2] [--redis-url redis://127.0.0.1:6379/0] [--json out.json]
+        [--durability every_frame --durability checkpoint] [--no-throughput]
 
 It starts its own `python -m api` processes on free ports and stops them afterwards.
 """
@@ -26,12 +29,20 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import httpx
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from service.worker import THREAD_ENV, tune_allocator  # noqa: E402  (standard library only)
+
+# The library's update is timed in this process: with the thread limits and malloc thresholds a
+# worker has, before numpy and OpenCV load, so both run on one core (otherwise BLAS may take
+# two) with the same allocator.
+os.environ.update(THREAD_ENV)
+tune_allocator()
+
+import cv2  # noqa: E402
+import httpx  # noqa: E402
+import numpy as np  # noqa: E402
 
 from service.framing import encode_message  # noqa: E402
 
@@ -97,19 +108,23 @@ class Service:
             self.proc.kill()
 
 
-def create(url, jpeg, box, config):
+def create(url, jpeg, box, config, durability="every_frame"):
     r = httpx.post(
         f"{url}/v1/sessions",
         files={"image": ("f.jpg", jpeg, "image/jpeg")},
-        data={"box": ",".join(f"{v:.3f}" for v in box), "config": json.dumps(config)},
+        data={
+            "box": ",".join(f"{v:.3f}" for v in box),
+            "config": json.dumps(config),
+            "durability": durability,
+        },
         timeout=120,
     )
     r.raise_for_status()
     return r.json()["session_id"]
 
 
-async def stream_rest(url, frames, box, config) -> list[dict]:
-    sid = create(url, frames[0], box, config)
+async def stream_rest(url, frames, box, config, durability) -> list[dict]:
+    sid = create(url, frames[0], box, config, durability)
     rows = []
     async with httpx.AsyncClient(timeout=120) as client:
         for i in range(1, len(frames)):
@@ -122,14 +137,14 @@ async def stream_rest(url, frames, box, config) -> list[dict]:
             )
             rtt = (time.perf_counter() - t0) * 1000
             r.raise_for_status()
-            rows.append({**r.json()["latency_ms"], "rtt": rtt})
+            rows.append({**r.json()["latency_ms"], "rtt": rtt, "frame": i})
     return rows[WARMUP_FRAMES:]
 
 
-async def stream_ws(url, frames, box, config) -> list[dict]:
+async def stream_ws(url, frames, box, config, durability) -> list[dict]:
     from websockets.asyncio.client import connect
 
-    sid = create(url, frames[0], box, config)
+    sid = create(url, frames[0], box, config, durability)
     ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream?mode=lossless"
     rows = []
     async with connect(ws_url, compression=None, max_size=2**23) as ws:
@@ -141,8 +156,36 @@ async def stream_ws(url, frames, box, config) -> list[dict]:
             rtt = (time.perf_counter() - t0) * 1000
             if msg["type"] != "result":
                 raise RuntimeError(f"unexpected message {msg}")
-            rows.append({**msg["latency_ms"], "rtt": rtt})
+            rows.append({**msg["latency_ms"], "rtt": rtt, "frame": i})
     return rows[WARMUP_FRAMES:]
+
+
+def library_update_ms(frames, box, config) -> list[float]:
+    """The library's own Tracker.update time per frame (index = frame number; decode untimed),
+    in this process on one thread, as a worker runs it (OpenCV too): what a user of the library
+    pays without the service."""
+    from core import Tracker, TrackerConfig
+
+    images = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        tracker = Tracker(TrackerConfig(**config))
+        tracker.init(images[0], box)
+        times = [0.0]
+        for image in images[1:]:
+            t0 = time.perf_counter()
+            tracker.update(image)
+            times.append((time.perf_counter() - t0) * 1000)
+    finally:
+        cv2.setNumThreads(threads)
+    return times
+
+
+def redis_input_bytes(url: str) -> int:
+    import redis
+
+    return int(redis.Redis.from_url(url).info("stats")["total_net_input_bytes"])
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -196,7 +239,7 @@ def pct(values, q):
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
-def summarise(rows):
+def summarise(rows, library_ms=None):
     col = lambda k: [r[k] for r in rows]  # noqa: E731
     stats = {}
     for r in rows:  # time in the service that no stage accounts for (event loop, scheduling)
@@ -221,6 +264,11 @@ def summarise(rows):
     over_rtt = [r["rtt"] - r["track"] for r in rows]
     stats["overhead"] = (pct(over, 50), pct(over, 95))
     stats["overhead_rtt"] = (pct(over_rtt, 50), pct(over_rtt, 95))
+    if library_ms is not None:  # per frame: the round trip less the library's update and the decode
+        over_lib = [r["rtt"] - library_ms[r["frame"]] - r["decode"] for r in rows]
+        stats["overhead_lib"] = (pct(over_lib, 50), pct(over_lib, 95))
+    else:
+        stats["overhead_lib"] = (float("nan"), float("nan"))
     stats["frames"] = len(rows)
     return stats
 
@@ -260,7 +308,15 @@ def main(argv=None):
         help="rounds: latency rows are pooled over rounds, throughput is the median",
     )
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--durability",
+        action="append",
+        choices=("every_frame", "checkpoint"),
+        help="session durability to measure (repeatable; default both)",
+    )
+    ap.add_argument("--no-throughput", action="store_true", help="latency rows only")
     args = ap.parse_args(argv)
+    durabilities = args.durability or ["every_frame", "checkpoint"]
     config = {"preset": args.preset}
     frames, box = load_frames(args.sequence, args.frames)
     print(f"# load average at start: {os.getloadavg()[0]:.1f}")
@@ -283,15 +339,28 @@ def main(argv=None):
     try:
         for store, env in stores.items():
             services[store] = Service({**base_env, **env})
+        library: list[list[float]] = []
+        redis_bytes: dict[str, list[float]] = {}
         for _ in range(args.repeat):
+            library.append(library_update_ms(frames, box, config))
             for store, service in services.items():
-                for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
-                    rows = asyncio.run(fn(service.url, frames, box, config))
-                    report["latency"].setdefault(f"{transport}/{store}", []).extend(rows)
-        report["latency"] = {path: summarise(rows) for path, rows in report["latency"].items()}
+                for durability in durabilities:
+                    for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
+                        path = f"{transport}/{store}/{durability}"
+                        before = redis_input_bytes(args.redis_url) if store == "redis" else 0
+                        rows = asyncio.run(fn(service.url, frames, box, config, durability))
+                        if store == "redis":  # every frame of the stream, the create's too
+                            sent = redis_input_bytes(args.redis_url) - before
+                            redis_bytes.setdefault(path, []).append(sent / len(frames))
+                        report["latency"].setdefault(path, []).extend(rows)
+        # per frame, the median over rounds of the library's update time
+        library_ms = [statistics.median(times) for times in zip(*library)]
+        report["library_update_ms_p50"] = statistics.median(library_ms[1:])
+        report["latency"] = {path: summarise(rows, library_ms) for path, rows in report["latency"].items()}
+        report["redis_bytes_per_frame"] = {p: statistics.median(v) for p, v in redis_bytes.items()}
         rounds = {store: {1: [], 2: [], 4: []} for store in services}
         others = {store: {1: [], 2: [], 4: []} for store in services}
-        for _ in range(args.repeat):
+        for _ in range(0 if args.no_throughput else args.repeat):
             for store, service in services.items():
                 for n in (1, 2, 4):
                     with CpuMeter(service.proc.pid) as meter:
@@ -301,7 +370,9 @@ def main(argv=None):
                     rounds[store][n].append(fps)
                     others[store][n].append(meter.others)
         report["throughput"] = {
-            store: {n: statistics.median(v) for n, v in r.items()} for store, r in rounds.items()
+            store: {n: statistics.median(v) for n, v in r.items()}
+            for store, r in rounds.items()
+            if not args.no_throughput
         }
         report["throughput_rounds"] = rounds
         report["other_jobs_cores"] = others
@@ -329,26 +400,38 @@ def main(argv=None):
         "rtt",
         "overhead",
         "overhead_rtt",
+        "overhead_lib",
     )
     print(
         f"\nper-frame latency, ms, p50 / p95 over {args.repeat} rounds (server-reported stages;"
         " rtt = client round trip;"
-        " overhead = total - track; overhead_rtt = rtt - track)"
+        " overhead = total - track; overhead_rtt = rtt - track;"
+        " overhead_lib = rtt - the library's own update time - decode)"
     )
+    print(f"library update time, p50 over frames: {report['library_update_ms_p50']:.1f} ms")
     print("| path | " + " | ".join(cols) + " |")
     print("|---|" + "---|" * len(cols))
     for path, st in report["latency"].items():
         cells = [f"{st[c][0]:.1f} / {st[c][1]:.1f}" for c in cols]
         print(f"| {path} | " + " | ".join(cells) + " |")
-    print(
-        "\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each;"
-        f" median of {args.repeat} interleaved rounds)"
-    )
-    print(
-        "| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 | cores taken by other jobs "
-        "(median, per session count) |"
-    )
-    print("|---|---|---|---|---|---|")
+    if report["redis_bytes_per_frame"]:
+        print(
+            "\nbytes Redis received per frame (INFO total_net_input_bytes, create included; median of rounds)"
+        )
+        print("| path | bytes/frame |")
+        print("|---|---|")
+        for path, n in report["redis_bytes_per_frame"].items():
+            print(f"| {path} | {n:,.0f} |")
+    if report["throughput"]:
+        print(
+            "\nthroughput, frames/s over all sessions (WebSocket lossless, one frame in flight each;"
+            f" median of {args.repeat} interleaved rounds)"
+        )
+        print(
+            "| store | 1 session | 2 sessions | 4 sessions | 4 vs 1 | cores taken by other jobs "
+            "(median, per session count) |"
+        )
+        print("|---|---|---|---|---|---|")
     for store, tp in report["throughput"].items():
         busy = " / ".join(f"{statistics.median(v):.2f}" for v in report["other_jobs_cores"][store].values())
         print(f"| {store} | {tp[1]:.1f} | {tp[2]:.1f} | {tp[4]:.1f} | {tp[4] / tp[1]:.2f}x | {busy} |")
