@@ -15,7 +15,7 @@ import httpx
 
 from .errors import ProtocolError, TrackerClientError, error_from_problem
 from .images import ImageLike, box_to_form, to_jpeg
-from .models import Box, FrameResult
+from .models import Box, FrameResult, TargetResult
 
 USER_AGENT = "astabscf-client/0.1"
 
@@ -27,8 +27,8 @@ class SessionBook:
     session_id: str | None = None
     last_seq: int = -1
     last_box: Box | None = None
-    # every live target's last box and label, to re-create a several-target session
-    last_targets: list[tuple[Box, str | None]] = field(default_factory=list)
+    # every live target's last entry (id, label, box), to re-create a several-target session
+    last_targets: list[TargetResult] = field(default_factory=list)
     config: dict[str, Any] | None = None
     expires_at: Any = None
     stream_url: str | None = None
@@ -48,9 +48,28 @@ class SessionBook:
         if result.box is not None:
             self.last_box = result.box
         if result.targets:
-            self.last_targets = [(t.box, t.label) for t in result.targets]
+            self.last_targets = list(result.targets)
         if result.session_id:
             self.session_id = result.session_id
+
+    def forget_target(self, target_id: str) -> None:
+        """A removed target must not come back when the session is re-created."""
+        self.last_targets = [t for t in self.last_targets if t.target_id != target_id]
+        if not self.last_targets:
+            self.last_box = None  # what is left of a one-target session's box is that target's
+
+    def can_recreate(self) -> bool:
+        return self.last_box is not None or bool(self.last_targets)
+
+    def recreate_args(self) -> tuple[Box | None, list[Box] | None, list[str | None] | None]:
+        """(box, boxes, labels) that re-create the session with the targets it last had: the
+        one-box form for one unlabelled target (a v1 session stays one), `boxes` otherwise."""
+        targets = self.last_targets
+        if not targets:
+            return self.last_box, None, None  # a v1 answer without `targets`, or attach(last_box)
+        if len(targets) == 1 and targets[0].label is None:
+            return targets[0].box, None, None
+        return None, [t.box for t in targets], [t.label for t in targets]
 
 
 def auth_headers(api_key: str | None) -> dict[str, str]:
@@ -113,7 +132,7 @@ def read_created(book: SessionBook, body: dict[str, Any], config, recreated: boo
     result = FrameResult.from_json(result_body, recreated=recreated)
     book.last_seq = result.seq
     book.last_box = result.box
-    book.last_targets = [(t.box, t.label) for t in result.targets]
+    book.last_targets = list(result.targets)
     return result
 
 

@@ -71,7 +71,7 @@ class AsyncTrackerClient(RestClientBase):
         except TrackerAPIError as exc:
             if not self._should_recreate(exc):
                 raise
-            box, boxes, labels = self._recreate_args()
+            box, boxes, labels = self.session.recreate_args()
             return await self._create(
                 jpeg, box, self.session.config, recreated=True, boxes=boxes, labels=labels
             )
@@ -88,6 +88,7 @@ class AsyncTrackerClient(RestClientBase):
     async def remove_target(self, target_id: str) -> None:
         """Remove one target; its state is freed on the server at once."""
         await self._send(self._remove_target_request(target_id))
+        self.session.forget_target(target_id)
 
     async def info(self) -> dict[str, Any]:
         """GET /v1/sessions/{id}: config, frame size, last seq and result, counters."""

@@ -112,13 +112,6 @@ class RestClientBase:
         path = f"/v1/sessions/{self.session.require_session()}/targets/{target_id}"
         return Request("DELETE", path, {}, idempotent=False)  # a repeat would answer 404
 
-    def _recreate_args(self) -> tuple[Box | None, list | None, list | None]:
-        """(box, boxes, labels) that re-create the session as it last was."""
-        if len(self.session.last_targets) > 1:
-            boxes = [b for b, _ in self.session.last_targets]
-            return None, boxes, [label for _, label in self.session.last_targets]
-        return self.session.last_box, None, None
-
     def _session_request(self, method: str) -> Request:
         # A DELETE repeated after a lost answer would get 410 for the delete that worked.
         path = f"/v1/sessions/{self.session.require_session()}"
@@ -143,7 +136,7 @@ class RestClientBase:
 
     def _should_recreate(self, exc: TrackerAPIError) -> bool:
         """Whether `track` answers a lost session by re-creating it (and counts that)."""
-        if not (self.auto_recreate and exc.code in SESSION_LOST_CODES and self.session.last_box):
+        if not (self.auto_recreate and exc.code in SESSION_LOST_CODES and self.session.can_recreate()):
             return False
         self.session.recreations += 1
         return True

@@ -69,7 +69,7 @@ class TrackerClient(RestClientBase):
         except TrackerAPIError as exc:
             if not self._should_recreate(exc):
                 raise
-            box, boxes, labels = self._recreate_args()
+            box, boxes, labels = self.session.recreate_args()
             return self._create(jpeg, box, self.session.config, recreated=True, boxes=boxes, labels=labels)
         return self._read_result(body)
 
@@ -84,6 +84,7 @@ class TrackerClient(RestClientBase):
     def remove_target(self, target_id: str) -> None:
         """Remove one target; its state is freed on the server at once."""
         self._send(self._remove_target_request(target_id))
+        self.session.forget_target(target_id)
 
     def info(self) -> dict[str, Any]:
         """GET /v1/sessions/{id}: config, frame size, last seq and result, counters."""

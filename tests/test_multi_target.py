@@ -288,3 +288,24 @@ def test_python_client_creates_adds_and_removes_targets(url, jpeg_sequence):
         assert last.box == last.targets[0].box and last.targets[0].target_id == "t1"
         again = c.reinit(seq.frames[5], NEW_BOX, target_id="t1")
         assert again.state == "reinitialized" and again.seq == 5
+
+
+def test_rest_client_recreates_a_lost_session_with_its_live_targets(url, jpeg_sequence):
+    """A several-target session the server lost is re-created from every live target's last box
+    and label; a target removed before is not brought back."""
+    from client import TrackerClient
+
+    seq = jpeg_sequence
+    with TrackerClient(url) as c:
+        c.create_session(
+            seq.frames[0], config=FAST_CONFIG, boxes=[seq.first_box, *EXTRA_BOXES], labels=["a", "b", "c"]
+        )
+        c.track(seq.frames[1])
+        c.remove_target("t1")
+        last = c.track(seq.frames[2])
+        assert httpx.delete(f"{url}/v1/sessions/{c.session_id}").status_code == 204
+        again = c.track(seq.frames[3])
+        assert again.recreated and again.seq == 0
+        assert [(t.target_id, t.label) for t in again.targets] == [("t0", "a"), ("t1", "c")]
+        for new, old in zip(again.targets, last.targets):
+            assert new.box == pytest.approx(old.box, abs=1e-3)
