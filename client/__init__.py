@@ -25,7 +25,7 @@ from .errors import (
 )
 from .models import FrameResult
 from .retry import DEFAULT_RETRY, NO_RETRY, RetryNotice, RetryPolicy
-from .stream import AsyncTrackerStream, DroppedFrame, FrameError, TrackerStream
+from .stream import AsyncTrackerStream, DroppedFrame, FrameError, TargetRemoved, TrackerStream
 from .sync_client import TrackerClient
 
 __all__ = [
@@ -46,6 +46,7 @@ __all__ = [
     "RetryPolicy",
     "SessionGoneError",
     "SessionNotFoundError",
+    "TargetRemoved",
     "TrackerAPIError",
     "TrackerClient",
     "TrackerClientError",

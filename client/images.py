@@ -57,3 +57,8 @@ def box_to_form(box) -> str:
     """The `box` form field of create / re-init: "x,y,w,h"."""
     x, y, w, h = (float(v) for v in box)
     return f"{x:g},{y:g},{w:g},{h:g}"
+
+
+def box_to_json(box) -> list[float]:
+    """A box as the WebSocket headers carry it: [x, y, w, h]."""
+    return [float(v) for v in box]

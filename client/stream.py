@@ -5,9 +5,14 @@ message) or `/v1/sessions/{id}/stream` (an existing session). Frames go out as b
 `[u32 BE header length][JSON header][JPEG]`; results, drops and per-frame errors come back as
 text JSON. `TrackerStream` is the blocking twin: it drives the same code on a private event loop.
 
+A session may hold several targets: `start(image, boxes=[...], labels=[...])`, then
+`send_add_target` (a new target on the next frame) and `send_remove_target`; every result lists
+its `targets`, and `receive` reports a removal the server applied as `TargetRemoved`.
+
 If the server closes the stream because the session is gone (4404 / 4410, or an error message
 with `session_not_found` / `session_expired`), `track` opens a new stream with an `init` from the
-current frame and the last box, and marks that result `recreated=True`.
+current frame and the last box of every live target (with its label), and marks that result
+`recreated=True`. The new session numbers its targets afresh (t0, t1, … in the same order).
 
 `start` and `track` retry what the server refused for now (an `init` or a lossless frame answered
 `overloaded` / `too_many_sessions`, a stream that could not be opened) as the REST clients do
@@ -40,7 +45,7 @@ from .errors import (
     error_from_ws_message,
 )
 from .framing import encode_frame_message
-from .images import ImageLike, to_jpeg
+from .images import ImageLike, box_to_json, to_jpeg
 from .models import Box, FrameResult
 from .retry import DEFAULT_RETRY, RetryPolicy
 
@@ -65,7 +70,14 @@ class FrameError:
     error: TrackerAPIError
 
 
-StreamEvent = FrameResult | DroppedFrame | FrameError
+@dataclass(frozen=True)
+class TargetRemoved:
+    """The server applied a `remove_target`: the results after this one no longer list it."""
+
+    target_id: str
+
+
+StreamEvent = FrameResult | DroppedFrame | FrameError | TargetRemoved
 
 
 @dataclass
@@ -131,10 +143,25 @@ class AsyncTrackerStream:
         except (TimeoutError, OSError, WebSocketException) as exc:
             raise TransportError(f"cannot open {url}: {exc}", request_sent=False) from exc
 
-    async def start(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
-        """Open /v1/stream and create the session in-band; returns the init frame's result."""
+    async def start(
+        self,
+        image: ImageLike,
+        box: Box | None = None,
+        config: dict[str, Any] | None = None,
+        *,
+        boxes: list[Box] | None = None,
+        labels: list[str | None] | None = None,
+    ) -> FrameResult:
+        """Open /v1/stream and create the session in-band with one target (`box`) or several
+        (`boxes`, optional `labels`); returns the init frame's result."""
+        if (box is None) == (boxes is None):
+            raise ValueError("start needs either box or boxes")
+        if labels is not None and boxes is None:
+            raise ValueError("labels go with boxes")
         jpeg = to_jpeg(image)
-        return await self._retrying("stream init", lambda: self._start(jpeg, box, config, recreated=False))
+        return await self._retrying(
+            "stream init", lambda: self._start(jpeg, box, config, recreated=False, boxes=boxes, labels=labels)
+        )
 
     async def _retrying(self, call: str, attempt):
         """`await attempt()`, retried as `self.retry` says; a broken stream is never retried."""
@@ -143,9 +170,17 @@ class AsyncTrackerStream:
                 return await attempt()
         raise AssertionError("tenacity neither returned nor raised")  # unreachable: reraise=True
 
-    async def _start(self, jpeg: bytes, box: Box, config, recreated: bool) -> FrameResult:
+    async def _start(
+        self, jpeg: bytes, box: Box | None, config, recreated: bool, boxes=None, labels=None
+    ) -> FrameResult:
         await self._connect("/v1/stream")
-        header: dict[str, Any] = {"type": "init", "box": [float(v) for v in box]}
+        header: dict[str, Any] = {"type": "init"}
+        if boxes is None:
+            header["box"] = box_to_json(box)
+        else:
+            header["boxes"] = [box_to_json(b) for b in boxes]
+            if labels is not None:
+                header["labels"] = list(labels)
         if config:
             header["config"] = config
         self.session = SessionBook(config=config, recreations=self.session.recreations)
@@ -193,12 +228,48 @@ class AsyncTrackerStream:
         await self._send(encode_frame_message(header, jpeg))
         self.session.last_seq = max(self.session.last_seq, seq)
 
-    async def send_reinit(self, frame: ImageLike, box: Box) -> int:
+    async def send_reinit(self, frame: ImageLike, box: Box, target_id: str | None = None) -> int:
+        """Re-initialise a target (`target_id`; None: the first) on this frame; returns its seq."""
         seq = self.session.next_seq()
-        header = {"type": "reinit", "seq": seq, "box": [float(v) for v in box]}
-        await self._send(encode_frame_message(header, to_jpeg(frame)))
-        self.session.last_seq = seq
+        await self._send_target_change("reinit", seq, to_jpeg(frame), box, target_id=target_id)
         return seq
+
+    async def send_add_target(self, frame: ImageLike, box: Box, label: str | None = None) -> int:
+        """A new target on this frame (the others are tracked on it), without waiting; returns
+        the frame's seq. Its result lists the new target last, `initialized`."""
+        seq = self.session.next_seq()
+        await self._send_target_change("add_target", seq, to_jpeg(frame), box, label=label)
+        return seq
+
+    async def add_target(self, frame: ImageLike, box: Box, label: str | None = None) -> FrameResult:
+        """`send_add_target` and wait for that frame's result. A try the server refused for now
+        is sent again with the same seq, which the server answers as a replay, never a second
+        target."""
+        jpeg = to_jpeg(frame)
+        seq = self.session.next_seq()
+
+        async def once() -> FrameResult:
+            await self._send_target_change("add_target", seq, jpeg, box, label=label)
+            return await self._wait_for_result(seq)
+
+        return await self._retrying(f"add_target {seq}", once)
+
+    async def _send_target_change(
+        self, kind: str, seq: int, jpeg: bytes, box: Box, **optional_fields: str | None
+    ) -> None:
+        """A `reinit` / `add_target` header with its frame; optional fields that are None are
+        left out, so the server applies its defaults (the first target, no label)."""
+        header: dict[str, Any] = {"type": kind, "seq": seq, "box": box_to_json(box)}
+        header.update({key: value for key, value in optional_fields.items() if value is not None})
+        await self._send(encode_frame_message(header, jpeg))
+        self.session.last_seq = max(self.session.last_seq, seq)
+
+    async def send_remove_target(self, target_id: str) -> None:
+        """Remove a target after the frames already sent. The server answers with a
+        `TargetRemoved` event (or a `FrameError` without seq, `target_not_found`); the target is
+        forgotten at once, so a re-created session does not bring it back."""
+        await self._send(json.dumps({"type": "remove_target", "target_id": target_id}))
+        self.session.forget_target(target_id)
 
     # -- receiving ------------------------------------------------------------------------
     async def receive(self, timeout: float | None = None) -> StreamEvent:
@@ -211,11 +282,14 @@ class AsyncTrackerStream:
                 continue
             if kind == "result":
                 result = FrameResult.from_json(message)
-                self.session.last_box = result.box
-                if result.session_id:
-                    self.session.session_id = result.session_id
+                self.session.remember(result)
                 self.stats.results += 1
                 return result
+            if kind == "target_removed":
+                removed = TargetRemoved(str(message.get("target_id", "")))
+                # frames tracked before the removal listed it again
+                self.session.forget_target(removed.target_id)
+                return removed
             if kind == "dropped":
                 self.stats.dropped += 1
                 return DroppedFrame(int(message.get("seq", -1)), str(message.get("reason", "superseded")))
@@ -223,7 +297,7 @@ class AsyncTrackerStream:
                 self.stats.errors += 1
                 seq = message.get("seq")
                 return FrameError(None if seq is None else int(seq), error_from_ws_message(message))
-            # "bye" and message types added later are not results; keep reading.
+            # "bye" and message types added later are not events; keep reading.
 
     async def _next_message(self, timeout: float | None = None) -> dict[str, Any]:
         """The next text message from the server, decoded."""
@@ -275,11 +349,15 @@ class AsyncTrackerStream:
         try:
             return await self._retrying(f"frame {seq}", once)
         except (SessionNotFoundError, SessionGoneError) as exc:
-            if not (self.auto_recreate and self.session.last_box and exc.code in SESSION_LOST_CODES):
+            if not (self.auto_recreate and self.session.can_recreate() and exc.code in SESSION_LOST_CODES):
                 raise
             self.session.recreations += 1
-            box, config = self.session.last_box, self.session.config
-            return await self._retrying("stream init", lambda: self._start(jpeg, box, config, recreated=True))
+            box, boxes, labels = self.session.recreate_args()
+            config = self.session.config
+            return await self._retrying(
+                "stream init",
+                lambda: self._start(jpeg, box, config, recreated=True, boxes=boxes, labels=labels),
+            )
 
     async def close(self) -> None:
         if self._ws is not None:
@@ -339,8 +417,16 @@ class TrackerStream:
     def hello(self) -> dict[str, Any] | None:
         return self._inner.hello
 
-    def start(self, image: ImageLike, box: Box, config: dict[str, Any] | None = None) -> FrameResult:
-        return self._run(self._inner.start(image, box, config))
+    def start(
+        self,
+        image: ImageLike,
+        box: Box | None = None,
+        config: dict[str, Any] | None = None,
+        *,
+        boxes: list[Box] | None = None,
+        labels: list[str | None] | None = None,
+    ) -> FrameResult:
+        return self._run(self._inner.start(image, box, config, boxes=boxes, labels=labels))
 
     def attach(self, session_id: str, last_seq: int = -1, last_box: Box | None = None) -> dict[str, Any]:
         return self._run(self._inner.attach(session_id, last_seq, last_box))
@@ -348,8 +434,17 @@ class TrackerStream:
     def send_frame(self, frame: ImageLike, ts_ms: float | None = None) -> int:
         return self._run(self._inner.send_frame(frame, ts_ms))
 
-    def send_reinit(self, frame: ImageLike, box: Box) -> int:
-        return self._run(self._inner.send_reinit(frame, box))
+    def send_reinit(self, frame: ImageLike, box: Box, target_id: str | None = None) -> int:
+        return self._run(self._inner.send_reinit(frame, box, target_id))
+
+    def send_add_target(self, frame: ImageLike, box: Box, label: str | None = None) -> int:
+        return self._run(self._inner.send_add_target(frame, box, label))
+
+    def add_target(self, frame: ImageLike, box: Box, label: str | None = None) -> FrameResult:
+        return self._run(self._inner.add_target(frame, box, label))
+
+    def send_remove_target(self, target_id: str) -> None:
+        self._run(self._inner.send_remove_target(target_id))
 
     def receive(self, timeout: float | None = None) -> StreamEvent:
         return self._run(self._inner.receive(timeout))

@@ -290,6 +290,92 @@ def test_python_client_creates_adds_and_removes_targets(url, jpeg_sequence):
         assert again.state == "reinitialized" and again.seq == 5
 
 
+async def test_stream_client_starts_with_two_targets_adds_and_removes_equal_the_library(url, jpeg_sequence):
+    """The project's stream client over a lossless WebSocket: `start` with two boxes, a target
+    added on frame 10 and t0 removed after frame 20; every target's boxes equal the library's.
+    Then the session is lost: `track` re-creates it from the live targets' last boxes, labels
+    kept, the removed target not brought back."""
+    from client import AsyncTrackerStream, FrameResult, TargetRemoved
+
+    seq = jpeg_sequence
+    frames = seq.frames[:30]
+    results: list[FrameResult] = []
+    async with AsyncTrackerStream(url, mode="lossless") as stream:
+        first = await stream.start(
+            frames[0], boxes=[seq.first_box, EXTRA_BOXES[0]], labels=["walker", "tree"], config=FAST_CONFIG
+        )
+        assert first.box is None and [(t.target_id, t.label) for t in first.targets] == [
+            ("t0", "walker"),
+            ("t1", "tree"),
+        ]
+        results.append(first)
+        for i in range(1, len(frames)):
+            if i == 10:
+                assert await stream.send_add_target(frames[i], NEW_BOX, label="car") == i
+                event = await stream.receive()
+                assert isinstance(event, FrameResult) and event.seq == i, event
+                results.append(event)
+            else:
+                results.append(await stream.track(frames[i]))
+            if i == 20:
+                await stream.send_remove_target("t0")
+                assert await stream.receive() == TargetRemoved("t0")
+        last = results[-1]
+        assert [t.target_id for t in last.targets] == ["t1", "t2"]
+
+        session_id = stream.session_id
+        assert httpx.delete(f"{url}/v1/sessions/{session_id}").status_code == 204
+        again = await stream.track(seq.frames[30])
+        assert again.recreated and stream.session_id != session_id
+        assert [(t.target_id, t.label, t.state) for t in again.targets] == [
+            ("t0", "tree", "initialized"),
+            ("t1", "car", "initialized"),
+        ]
+        for new, old in zip(again.targets, last.targets):
+            assert new.box == pytest.approx(old.box, abs=1e-3)
+        after = await stream.track(seq.frames[31])
+        assert after.seq == 1 and len(after.targets) == 2 and not after.recreated
+
+    tracks: dict[str, list] = {}
+    for r in results:
+        for t in r.targets:
+            tracks.setdefault(t.target_id, []).append(t)
+    assert tracks["t2"][0].state == "initialized" and tracks["t2"][0].label == "car"
+    for target_id, want in (
+        ("t0", library_results(frames[:21], seq.first_box, FAST_CONFIG)),
+        ("t1", library_results(frames, EXTRA_BOXES[0], FAST_CONFIG)),
+        ("t2", library_results(frames[10:], NEW_BOX, FAST_CONFIG)),
+    ):
+        got = [dict(zip("xywh", t.box)) for t in tracks[target_id]]
+        assert_boxes_equal(got, [x["box"] for x in want])
+
+
+def test_sync_stream_client_adds_waits_and_reports_an_unknown_target(url, jpeg_sequence):
+    """The blocking stream: `add_target` waits for its frame's result; removing a target that
+    is not there is a per-message error and the stream goes on."""
+    from client import FrameError, FrameResult, TargetRemoved, TrackerStream
+
+    seq = jpeg_sequence
+    with TrackerStream(url, mode="lossless") as stream:
+        first = stream.start(seq.frames[0], seq.first_box, FAST_CONFIG)  # the one-box form
+        assert first.state == "initialized" and first.box is not None
+        added = stream.add_target(seq.frames[1], NEW_BOX)
+        assert added.seq == 1 and added.box is None
+        assert [t.target_id for t in added.targets] == ["t0", "t1"]
+        assert added.targets[0].state != "initialized" and added.targets[1].state == "initialized"
+        stream.send_remove_target("t7")
+        event = stream.receive()
+        assert isinstance(event, FrameError) and event.error.code == "target_not_found", event
+        stream.send_remove_target("t0")
+        assert stream.receive() == TargetRemoved("t0")
+        only = stream.track(seq.frames[2])
+        assert [t.target_id for t in only.targets] == ["t1"] and only.box == only.targets[0].box
+        assert stream.send_reinit(seq.frames[3], EXTRA_BOXES[0], target_id="t1") == 3
+        event = stream.receive()
+        assert isinstance(event, FrameResult) and event.seq == 3, event
+        assert event.targets[0].state == "reinitialized"
+
+
 def test_rest_client_recreates_a_lost_session_with_its_live_targets(url, jpeg_sequence):
     """A several-target session the server lost is re-created from every live target's last box
     and label; a target removed before is not brought back."""
