@@ -403,3 +403,59 @@ def test_demo_page_tracks_two_boxes_and_adds_one_while_streaming(browser, servic
         for r in results[1:]
     ]
     assert len(results) >= 10 and statistics.median(errors) < 20, statistics.median(errors)
+
+
+def test_demo_page_removes_a_target_while_streaming(browser, service_url, tmp_path):
+    """Two unlabelled boxes; once tracking, the second target's remove control in the list sends
+    `remove_target`: its box and list item go at once, the server confirms and frees it, and the
+    first target goes on with the colour it had."""
+    import httpx
+
+    problems: list[str] = []
+    page = open_page(browser, service_url, problems)
+    try:
+        video = VIDEO
+        if load_video(page, video) == "error":
+            video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
+            assert load_video(page, video) == "select"
+        page.select_option("#speed", PLAYBACK_RATE)
+        draw_box(page, FIRST_BOX)
+        draw_box(page, SECOND_BOX)
+        page.click("#start-button")
+        page.wait_for_function("window.trackerDemo.results.length >= 5", timeout=60_000)
+        swatch = "#stat-targets li[data-target='t0'] .swatch"
+        colour_before = page.eval_on_selector(swatch, "s => s.style.background")
+        assert page.eval_on_selector_all("#stat-targets li", "items => items.map(i => i.dataset.target)") == [
+            "t0",
+            "t1",
+        ]
+        page.click("#stat-targets button[data-remove='t1']")
+        at_click = page.evaluate(
+            "({shown: window.trackerDemo.last.targets.map(t => t.id), count: window.trackerDemo.results.length,"
+            " items: [...document.querySelectorAll('#stat-targets li')].map(i => i.dataset.target)})"
+        )
+        page.wait_for_function(
+            "document.getElementById('hint').textContent === 'Target t1 removed.'", timeout=30_000
+        )
+        page.wait_for_function(
+            f"window.trackerDemo.results.length >= {at_click['count'] + 5}", timeout=60_000
+        )
+        after = page.evaluate(
+            "({results: window.trackerDemo.results, errors: window.trackerDemo.errors,"
+            " sessionId: window.trackerDemo.sessionId,"
+            " items: [...document.querySelectorAll('#stat-targets li')].map(i => i.dataset.target)})"
+        )
+        colour_after = page.eval_on_selector(swatch, "s => s.style.background")
+        page.click("#stop-button")
+    finally:
+        page.close()
+    assert not problems, problems
+    assert not after["errors"], after["errors"]
+    assert at_click["shown"] == ["t0"] and at_click["items"] == ["t0"]
+    results = after["results"]
+    assert [t["id"] for t in results[0]["targets"]] == ["t0", "t1"]
+    assert all([t["id"] for t in r["targets"]] == ["t0"] for r in results[at_click["count"] :])
+    assert after["items"] == ["t0"] and colour_after == colour_before
+    # the server freed it: the session lists the first target only
+    body = httpx.get(f"{service_url}/v1/sessions/{after['sessionId']}", timeout=10).json()
+    assert [t["target_id"] for t in body["targets"]] == ["t0"]

@@ -1,7 +1,8 @@
 // Live demo: a local video (or the webcam) -> canvas -> JPEG -> one WebSocket to /v1/stream
 // (session created in-band by an `init` message, realtime mode) -> boxes drawn on the canvas.
 // Several boxes drawn before Start make a several-target session (`init` with `boxes`); a box
-// drawn while tracking is sent with the next frame as an `add_target` message.
+// drawn while tracking is sent with the next frame as an `add_target` message, and the remove
+// control of a target in the list below the video sends a `remove_target` message.
 // Wire format (docs/api.md): binary [u32 big-endian header length][UTF-8 JSON header][JPEG].
 
 const MAX_SEND_WIDTH = 640;   // frames wider than this are scaled down before encoding
@@ -31,6 +32,7 @@ const demo = {
   boxes: [],              // every box drawn before Start: {box, label}
   pendingAdd: null,       // a box drawn while tracking, sent with the next frame: {box, label}
   colours: new Map(),     // target id -> its colour, in the order the targets appeared
+  removed: new Set(),     // ids of the targets removed in this session (ids are never reused)
   sendScale: 1,
   sessionId: null,
   ws: null,
@@ -40,7 +42,8 @@ const demo = {
   lastSentTime: -1,
   results: [],            // {seq, tsMs, box: [x, y, w, h] in video pixels, confidence, state, rttMs,
                           //  serverMs, targets: [{id, label, box, confidence, state}]}; box,
-                          //  confidence and state are the first target's
+                          //  confidence and state are the first target's (null, 0, "none"
+                          //  once every target was removed)
   last: null,
   dropped: 0,
   errors: [],
@@ -87,6 +90,7 @@ function resetTracking() {
   demo.boxes = [];
   demo.pendingAdd = null;
   demo.colours = new Map();
+  demo.removed = new Set();
   demo.seq = 0;
   for (const entry of demo.inFlight.values()) if (entry.bitmap) entry.bitmap.close();
   demo.inFlight.clear();
@@ -254,7 +258,8 @@ function render() {
     ctx.drawImage(synced ? demo.shownFrame : video, 0, 0, view.width, view.height);
     if (demo.last && demo.phase !== "select") {
       const r = demo.last;
-      if (r.targets.length === 1 && !r.targets[0].label) {  // one target: coloured by its state
+      // one target (and never more): coloured by its state; else each target keeps its colour
+      if (r.targets.length === 1 && !r.targets[0].label && demo.colours.size <= 1) {
         drawBox(r.box, STATE_COLOURS[r.state] || "#ffffff", `${r.state} ${r.confidence.toFixed(2)}`);
       } else {
         for (const t of r.targets) {
@@ -428,6 +433,8 @@ function onMessage(ws, event) {
       onResult(message);
       break;
     case "target_removed":
+      demo.removed.add(message.target_id);
+      hint(`Target ${message.target_id} removed.`);
       break;
     case "dropped":
       demo.dropped += 1;
@@ -464,14 +471,16 @@ function onResult(message) {
   if (sent) showFrame(sent.bitmap);
   const now = performance.now();
   const s = demo.sendScale;
-  const targets = (message.targets || []).map((t) => ({
+  // A frame tracked before the server applied a removal still lists that target: leave it out,
+  // so the box disappears when the user removes it, not a frame or two later.
+  const targets = (message.targets || []).filter((t) => !demo.removed.has(t.target_id)).map((t) => ({
     id: t.target_id,
     label: t.label,
     box: [t.box.x / s, t.box.y / s, t.box.w / s, t.box.h / s],
     confidence: Number(t.confidence),
     state: t.state,
   }));
-  const first = targets[0] || { box: [0, 0, 0, 0], confidence: 0, state: "lost" };
+  const first = targets[0] || { box: null, confidence: 0, state: "none" };
   const result = {
     seq: message.seq,
     tsMs: sent ? sent.tsMs : null,
@@ -526,6 +535,29 @@ async function pump() {
   }
 }
 
+// A target's remove control: the server frees it after the frames already sent, and answers
+// `target_removed`; the page stops drawing it at once.
+function removeTarget(id) {
+  const ws = demo.ws;
+  if (demo.phase !== "tracking" || !ws || ws.readyState !== WebSocket.OPEN || demo.removed.has(id)) return;
+  ws.send(JSON.stringify({ type: "remove_target", target_id: id }));
+  demo.removed.add(id);
+  const r = demo.last;
+  if (r) {
+    // drop it from the latest result (what is drawn and listed) without rewriting older ones
+    const kept = r.targets.filter((t) => t.id !== id);
+    const first = kept[0] || { box: null, confidence: 0, state: "none" };
+    demo.last = { ...r, targets: kept, box: first.box, confidence: first.confidence, state: first.state };
+  }
+  hint(`Removing target ${id}…`);
+  updateStats();
+}
+
+$("stat-targets").addEventListener("click", (event) => {
+  const button = event.target.closest("button[data-remove]");
+  if (button) removeTarget(button.dataset.remove);
+});
+
 // ---------------------------------------------------------------- readouts
 
 function updateStats() {
@@ -543,16 +575,41 @@ function updateStats() {
   $("stat-frames").textContent = `${demo.results.length} / ${demo.dropped}`;
   $("stat-session").textContent = demo.sessionId || "–";
   $("stat-retries").textContent = String(demo.retries);
+  updateTargetList(r ? r.targets : []);
+}
+
+// One list item per live target, kept across results: rebuilding them on every result would
+// replace a remove control under the pointer between press and release, and lose the click.
+function updateTargetList(targets) {
   const list = $("stat-targets");
-  list.replaceChildren(...(r ? r.targets : []).map((t) => {
-    const item = document.createElement("li");
-    item.dataset.target = t.id;
-    const swatch = document.createElement("span");
-    swatch.className = "swatch";
-    swatch.style.background = targetColour(t.id);
-    item.append(swatch, `${t.label || t.id}: ${t.state} ${t.confidence.toFixed(2)}`);
-    return item;
-  }));
+  const items = new Map([...list.children].map((item) => [item.dataset.target, item]));
+  const wanted = targets.map((t) => items.get(t.id) || targetItem(t));
+  if (wanted.length !== list.children.length || wanted.some((item, i) => list.children[i] !== item)) {
+    list.replaceChildren(...wanted);
+  }
+  targets.forEach((t, i) => {
+    wanted[i].querySelector(".text").textContent = `${t.label || t.id}: ${t.state} ${t.confidence.toFixed(2)}`;
+    wanted[i].querySelector(".remove").disabled = demo.phase !== "tracking";
+  });
+}
+
+function targetItem(t) {
+  const item = document.createElement("li");
+  item.dataset.target = t.id;
+  const swatch = document.createElement("span");
+  swatch.className = "swatch";
+  swatch.style.background = targetColour(t.id);
+  const text = document.createElement("span");
+  text.className = "text";
+  const remove = document.createElement("button");
+  remove.type = "button";
+  remove.className = "remove";
+  remove.dataset.remove = t.id;
+  remove.title = `Stop tracking ${t.label || t.id}`;
+  remove.setAttribute("aria-label", `remove target ${t.label || t.id}`);
+  remove.textContent = "×";
+  item.append(swatch, text, remove);
+  return item;
 }
 
 setPhase("empty");
