@@ -101,6 +101,14 @@ def _jpeg(frame: Frame) -> bytes:
     return frame.jpeg if frame.jpeg is not None else encode_array(frame.image)
 
 
+def _create_targets(boxes, labels) -> dict[str, Any]:
+    """The clients' keyword arguments for the --box / --label targets: one unlabelled box makes a
+    v1 one-target session (`box`), anything else `boxes` with `labels`."""
+    if len(boxes) == 1 and labels[0] is None:
+        return {"box": tuple(boxes[0])}
+    return {"box": None, "boxes": [tuple(b) for b in boxes], "labels": labels}
+
+
 class RestBackend:
     """One session on a service over REST (one request per frame; re-created on 404/410)."""
 
@@ -112,12 +120,9 @@ class RestBackend:
         self.client = TrackerClient(server, api_key, retry=retry)
 
     def init(self, frame: Frame, boxes, labels) -> list[dict[str, Any]]:
-        if len(boxes) == 1 and labels[0] is None:
-            r = self.client.create_session(_jpeg(frame), tuple(boxes[0]), self.config or None)
-        else:
-            r = self.client.create_session(
-                _jpeg(frame), None, self.config or None, boxes=boxes, labels=labels
-            )
+        r = self.client.create_session(
+            _jpeg(frame), config=self.config or None, **_create_targets(boxes, labels)
+        )
         return _rows(frame.index, r)
 
     def update(self, frame: Frame) -> list[dict[str, Any]]:
@@ -132,7 +137,7 @@ class RestBackend:
 
 
 class StreamBackend:
-    """One lossless WebSocket stream: every frame is tracked, in order (one target)."""
+    """One lossless WebSocket stream: every frame is tracked, in order."""
 
     def __init__(self, server: str, api_key: str | None, config: dict[str, Any], retry: RetryPolicy):
         from .stream import TrackerStream
@@ -142,14 +147,11 @@ class StreamBackend:
         self.stream = TrackerStream(server, api_key, mode="lossless", retry=retry)
 
     def init(self, frame: Frame, boxes, labels) -> list[dict[str, Any]]:
-        if len(boxes) != 1:
-            raise ValueError("several --box: use REST (the default) or --local; --ws streams one target")
-        r = self.stream.start(_jpeg(frame), tuple(boxes[0]), self.config or None)
-        return [_row(frame.index, r.box, r.confidence, r.state, label=labels[0])]
+        r = self.stream.start(_jpeg(frame), config=self.config or None, **_create_targets(boxes, labels))
+        return _rows(frame.index, r)
 
     def update(self, frame: Frame) -> list[dict[str, Any]]:
-        r = self.stream.track(_jpeg(frame))
-        return [_row(frame.index, r.box, r.confidence, r.state)]
+        return _rows(frame.index, self.stream.track(_jpeg(frame)))
 
     def close(self) -> None:
         self.stream.close()

@@ -220,24 +220,28 @@ def test_several_boxes_one_row_per_target_per_frame_local_and_server(
     service_url, frame_folder, jpeg_sequence, local_rows, tmp_path
 ):
     """Two --box with labels: one row per target per frame (target, label columns), the same
-    boxes in-process and through the service, the first target equal to a one-box run, and an
-    annotated video with both boxes."""
+    boxes in-process and through the service (REST and --ws), the first target equal to a
+    one-box run, and an annotated video with both boxes."""
     second = "100,90,40,40"
     common = ["--box", _box_arg(jpeg_sequence), "--label", "walker", "--box", second, "--label", "tree"]
     runs = {}
-    for where in (["--local"], ["--server", service_url]):
-        out = tmp_path / f"{where[0].strip('-')}.csv"
+    for where in (["--local"], ["--server", service_url], ["--server", service_url, "--ws"]):
+        out = tmp_path / f"{'-'.join(w.strip('-') for w in where[::2])}.csv"
         args = [str(frame_folder), *common, *where, "--preset", PRESET, "--out", str(out), "--no-progress"]
         if where == ["--local"]:
             args += ["--video-out", str(tmp_path / "multi.mp4")]
         assert main(args) == 0
-        runs[where[0]] = _read_csv(out)
-    local, served = runs["--local"], runs["--server"]
+        runs[" ".join(where[::2])] = _read_csv(out)
+    local, served, streamed = runs["--local"], runs["--server"], runs["--server --ws"]
     assert list(local[0]) == ["frame", "target", "label", "x", "y", "w", "h", "confidence", "state"]
     assert [(int(r["frame"]), r["target"], r["label"]) for r in local] == [
         (i, t, label) for i in range(N_FRAMES) for t, label in (("t0", "walker"), ("t1", "tree"))
     ]
     assert _boxes(served) == pytest.approx(_boxes(local), abs=0.011)
+    assert [(r["frame"], r["target"], r["label"]) for r in streamed] == [
+        (r["frame"], r["target"], r["label"]) for r in local
+    ]
+    assert _boxes(streamed) == pytest.approx(_boxes(local), abs=0.011)
     assert _boxes([r for r in local if r["target"] == "t0"]) == pytest.approx(_boxes(local_rows), abs=0.011)
     import cv2
 
