@@ -265,15 +265,17 @@ class AsyncTrackerStream:
         self.session.last_seq = max(self.session.last_seq, seq)
 
     async def send_remove_target(self, target_id: str) -> None:
-        """Remove a target after the frames already sent. The server answers with a
-        `TargetRemoved` event (or a `FrameError` without seq, `target_not_found`); the target is
-        forgotten at once, so a re-created session does not bring it back."""
+        """Remove a target, without waiting. Lossless: after the frames already sent; realtime:
+        ahead of a frame still waiting there. The server answers with a `TargetRemoved` event,
+        or a `FrameError` without seq (`target_not_found`), which a `track` reading it raises.
+        The target is forgotten at once, so a re-created session does not bring it back."""
         await self._send(json.dumps({"type": "remove_target", "target_id": target_id}))
         self.session.forget_target(target_id)
 
     # -- receiving ------------------------------------------------------------------------
     async def receive(self, timeout: float | None = None) -> StreamEvent:
-        """The next result / drop / per-frame error (the hello is absorbed into self.hello)."""
+        """The next result / drop / per-frame error / applied removal (the hello is absorbed
+        into self.hello)."""
         while True:
             message = await self._next_message(timeout)
             kind = message.get("type")
