@@ -36,11 +36,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 # The library runs as a worker does: one thread per numeric library (numba would use every core
-# otherwise, and the comparison with the pool's one-thread workers would be off by that). Set
-# before numpy, OpenCV or numba load.
-from service.worker import THREAD_ENV  # noqa: E402
+# otherwise, and the comparison with the pool's one-thread workers would be off by that), and
+# the worker's malloc thresholds. Set before numpy, OpenCV or numba load.
+from service.worker import THREAD_ENV, tune_allocator  # noqa: E402
 
 os.environ.update(THREAD_ENV)
+tune_allocator()
 
 import cv2  # noqa: E402
 import httpx  # noqa: E402
