@@ -12,7 +12,8 @@ import asyncio
 import hashlib
 import secrets
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 
 from core import boxes
@@ -27,6 +28,11 @@ from service.stores.base import SessionRecord, SessionStore
 
 # seq must survive JSON (orjson: 64-bit ints; JavaScript: exact up to 2**53) and Redis round trips.
 MAX_SEQ = 2**53 - 1
+LOCAL_RECORDS = 4096  # sessions whose last committed record a replica keeps
+
+
+class _LocalRecordStale(Exception):
+    """An unleased commit was refused: another writer applied or holds the session."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +145,13 @@ class SessionManager:
         # `checkpoint` sessions whose live trackers, on this replica's workers, are newer than
         # their stored checkpoint: sid -> (committed version, monotonic time of that commit).
         self._dirty: dict[str, tuple[int, float]] = {}
+        # The record this replica committed last, per session (bounded): while the pool still
+        # holds that version's trackers, the next frame needs no read and no lease, only an
+        # unleased compare-and-set commit (one store round trip instead of two).
+        self._local: OrderedDict[str, SessionRecord] = OrderedDict()
+        # One frame per session at a time on this replica (what the lease does across replicas):
+        # a frame that finds another in progress waits for it, then starts from its result.
+        self._turns: dict[str, asyncio.Event] = {}
 
     # ------------------------------------------------------------------ helpers
 
@@ -356,6 +369,7 @@ class SessionManager:
             max_per_owner=self.limits.key_max_sessions,
         )
         self.pool.committed(sid, rec.ver)
+        self._keep_local(rec, sid)
         result["latency_ms"]["state_io"] = round((time.perf_counter() - t_io) * 1000.0, 3)
         result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
         return rec, result
@@ -419,6 +433,64 @@ class SessionManager:
 
     async def _apply(self, sid, seq, jpeg, *, owner, change: TargetChange | None, wait, dropped, t_start):
         t_start = t_start if t_start is not None else time.perf_counter()
+        await self._wait_turn(sid)
+        turn = self._turns[sid] = asyncio.Event()
+        try:
+            try:
+                return await self._apply_once(
+                    sid, seq, jpeg, owner=owner, change=change, wait=wait, dropped=dropped, t_start=t_start
+                )
+            except _LocalRecordStale:  # the session moved on elsewhere: read it, under the lease
+                return await self._apply_once(
+                    sid,
+                    seq,
+                    jpeg,
+                    owner=owner,
+                    change=change,
+                    wait=wait,
+                    dropped=dropped,
+                    t_start=t_start,
+                    local=False,
+                )
+        finally:
+            del self._turns[sid]
+            turn.set()
+
+    async def _wait_turn(self, sid: str) -> None:
+        """Wait while another frame of `sid` is in progress on this replica (409 session_busy
+        after lease_wait_ms, as for a lease held elsewhere)."""
+        deadline = time.monotonic() + self.limits.lease_wait_ms / 1000.0
+        while (turn := self._turns.get(sid)) is not None:
+            try:
+                await asyncio.wait_for(turn.wait(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise ServiceError(
+                    "session_busy", "another request holds this session", session_id=sid, retry_after_s=1
+                ) from None
+
+    def _local_record(self, sid: str) -> SessionRecord | None:
+        """This replica's last committed record of `sid`, if the pool still holds every target's
+        tracker of that version (otherwise the frame needs the store's blobs anyway)."""
+        rec = self._local.get(sid)
+        if rec is None:
+            return None
+        held = self.pool.held(sid, rec.ver)
+        if not all(t["target_id"] in held for t in rec.meta["targets"]):
+            return None
+        return rec
+
+    def _keep_local(self, rec: SessionRecord | None, sid: str) -> None:
+        if rec is None:
+            self._local.pop(sid, None)
+            return
+        self._local[sid] = rec
+        self._local.move_to_end(sid)
+        while len(self._local) > LOCAL_RECORDS:
+            self._local.popitem(last=False)
+
+    async def _apply_once(
+        self, sid, seq, jpeg, *, owner, change: TargetChange | None, wait, dropped, t_start, local=True
+    ):
         if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq <= MAX_SEQ:
             raise ServiceError("bad_request", "seq must be an integer in [0, 2**53 - 1]")
         info = self._check_jpeg(jpeg)
@@ -427,7 +499,12 @@ class SessionManager:
             name = "new" if change.kind == "add" else (change.target_id or "t0")
             box = target_box(change.box, info, name)
             check_label(change.label, name)
-        token, rec, lease_ms, io_ms = await self._acquire_read(sid)
+        known = self._local_record(sid) if local and change is None else None
+        token: str | None
+        if known is not None:
+            token, rec, lease_ms, io_ms = None, known, 0.0, 0.0
+        else:
+            token, rec, lease_ms, io_ms = await self._acquire_read(sid)
         committed = False
         try:
             self._check_owner(rec, owner)
@@ -501,6 +578,7 @@ class SessionManager:
                 new_meta["targets"] = targets
                 if changed is not None and targets[0]["target_id"] == changed:
                     new_meta["init_box"] = list(box)
+            self._keep_local(None, sid)  # superseded by this frame, whatever happens to it
             if steps:
                 states, results, frame = await self._compute(
                     jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep, sticky=ckpt is not None
@@ -530,20 +608,40 @@ class SessionManager:
                     new_meta = {**(new_meta or meta), "checkpoint": after}
                     ckpt = after
             t_io = time.perf_counter()
-            new_ver = await self.store.commit(
-                sid,
-                token=token,
-                ver=rec.ver,
-                seq=seq,
-                # b"": the worker kept the live tracker unserialised; the store keeps its blob
-                states={tid: states.get(tid) or None for tid in live},
-                last=result,
-                ttl_ms=self.limits.ttl_ms,
-                meta=new_meta or None,
-                dropped=dropped,
-            )
+            try:
+                new_ver = await self.store.commit(
+                    sid,
+                    token=token,
+                    ver=rec.ver,
+                    seq=seq,
+                    # b"": the worker kept the live tracker unserialised; the store keeps its blob
+                    states={tid: states.get(tid) or None for tid in live},
+                    last=result,
+                    ttl_ms=self.limits.ttl_ms,
+                    meta=new_meta or None,
+                    dropped=dropped,
+                )
+            except ServiceError as err:
+                if token is None and err.code == "session_busy":
+                    raise _LocalRecordStale() from None
+                raise
             committed = True
             self.pool.committed(sid, new_ver)
+            if change is None:
+                self._keep_local(
+                    replace(
+                        rec,
+                        ver=new_ver,
+                        seq=seq,
+                        meta=new_meta or meta,
+                        states={tid: states.get(tid) or rec.states[tid] for tid in live},
+                        last={**result, "latency_ms": dict(result["latency_ms"])},
+                        processed=rec.processed + 1,
+                        dropped=rec.dropped + dropped,
+                        expires_at_ms=int(time.time() * 1000) + self.limits.ttl_ms,
+                    ),
+                    sid,
+                )
             self._note_checkpoint(sid, new_ver, ckpt, live, seq)
             io_ms += (time.perf_counter() - t_io) * 1000.0
             # The stored copy carries the pre-commit timings; the live reply the full ones.
@@ -551,7 +649,7 @@ class SessionManager:
             result["latency_ms"]["total"] = round((time.perf_counter() - t_start) * 1000.0, 3)
             return result, False
         finally:
-            if not committed:
+            if not committed and token is not None:
                 try:
                     await self.store.release(sid, token)
                 except ServiceError:
@@ -583,11 +681,14 @@ class SessionManager:
         return flushed
 
     async def _flush(self, sid: str, ver: int) -> int:
+        if sid in self._turns:
+            return 0  # a frame is running here: it commits (and schedules) its own checkpoint
         got = await self.store.acquire_read(sid, self.limits.lease_ms)
         if got is None:
             return 0  # a frame is running: it commits (and schedules) its own checkpoint
         token, rec = got
         committed = False
+        self._keep_local(None, sid)
         try:
             ckpt = rec.meta.get("checkpoint")
             if rec.ver != ver or ckpt is None:
@@ -631,6 +732,7 @@ class SessionManager:
         `seq` and the stored last result stay (a replay of that frame answers as it did)."""
         token, rec, _, _ = await self._acquire_read(sid)
         committed = False
+        self._keep_local(None, sid)
         try:
             self._check_owner(rec, owner)
             targets = rec.meta["targets"]
@@ -680,3 +782,4 @@ class SessionManager:
         await self.store.delete(sid)
         self.pool.forget(sid)
         self._dirty.pop(sid, None)
+        self._keep_local(None, sid)

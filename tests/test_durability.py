@@ -49,12 +49,13 @@ def _env(redis_url: str, **extra) -> dict:
 def cluster():
     """A private Redis, the shared survivor and three replicas to lose, started together."""
     server = RedisServer()
-    with ThreadPoolExecutor(4) as ex:
+    with ThreadPoolExecutor(5) as ex:
         futures = {
             "survivor": ex.submit(Replica, _env(server.url, TRACKER_POOL_SIZE=2)),
             "killed": ex.submit(Replica, _env(server.url)),
             "stopped": ex.submit(Replica, _env(server.url)),
             "idle": ex.submit(Replica, _env(server.url, TRACKER_CHECKPOINT_MS=IDLE_T_MS)),
+            "peer": ex.submit(Replica, _env(server.url)),
         }
         replicas = {name: f.result() for name, f in futures.items()}
     yield server, replicas
@@ -216,3 +217,40 @@ def test_every_frame_stays_the_rest_default_and_durability_is_checked(cluster, j
             timeout=60,
         )
         assert r.status_code == 422 and r.json()["code"] == "invalid_config", r.text
+
+
+def _redis_calls(server, command: str) -> int:
+    stats = redis.Redis.from_url(server.url).info("commandstats")
+    return int(stats.get(f"cmdstat_{command}", {}).get("calls", 0))
+
+
+@pytest.mark.parametrize("durability", ["every_frame", "checkpoint"])
+def test_a_frame_on_the_replica_that_holds_the_session_is_one_store_call(cluster, jpeg_sequence, durability):
+    """The replica knows the record it committed and its worker holds the tracker: no lease
+    and no read, one compare-and-set script per frame (the lease + read script is gone)."""
+    server, replicas = cluster
+    seq, url = jpeg_sequence, replicas["survivor"].url
+    sid = _create(url, seq, durability)
+    _push(url, sid, seq, 1, 2)
+    before = _redis_calls(server, "evalsha")
+    _push(url, sid, seq, 3, 12)
+    assert _redis_calls(server, "evalsha") - before == 10
+
+
+@pytest.mark.parametrize("durability", ["every_frame", "checkpoint"])
+def test_frames_alternating_between_two_replicas_stay_exact(cluster, jpeg_sequence, durability):
+    """No affinity at all: each replica's own last record is stale by the time its next frame
+    comes, its unleased commit is refused, and the frame is done again from the store, under
+    the lease: the boxes are still the library's, in both modes, and nothing resumes."""
+    _, replicas = cluster
+    seq = jpeg_sequence
+    urls = [replicas["survivor"].url, replicas["peer"].url]
+    expected = _library_boxes(seq, 13)
+    sid = _create(urls[0], seq, durability)
+    results = []
+    for i in range(1, 13):
+        results += _push(urls[i % 2], sid, seq, i, i)
+    assert not any("resumed_from_seq" in r for r in results)
+    assert [_box(r) for r in results] == [pytest.approx(b, abs=1e-6) for b in expected]
+    body = info(urls[0], sid).json()
+    assert body["last_seq"] == 12 and body["version"] == 13

@@ -126,6 +126,47 @@ async def test_commit_after_lease_expired_is_refused(store):
     assert (await store.read("s1")).states["t0"] == b"fast"
 
 
+async def test_an_unleased_commit_needs_the_version_and_nobody_holding_the_lease(store):
+    """The one-round-trip frame of a writer that knows the record it committed last: it wins
+    only on an unchanged version while no lease is held, so it can never overwrite a frame
+    another writer applied or is applying."""
+    await _create(store)
+    assert (
+        await store.commit(
+            "s1", token=None, ver=1, seq=1, states={"t0": b"one"}, last={"seq": 1}, ttl_ms=TTL_MS
+        )
+        == 2
+    )
+    rec = await store.read("s1")
+    assert (rec.ver, rec.seq, rec.states, rec.processed) == (2, 1, {"t0": b"one"}, 2)
+    with pytest.raises(ServiceError) as err:  # another writer committed version 2 meanwhile
+        await store.commit("s1", token=None, ver=1, seq=2, states={"t0": b"late"}, last={}, ttl_ms=TTL_MS)
+    assert err.value.code == "session_busy"
+    token = await store.acquire("s1", 2000)
+    with pytest.raises(ServiceError) as err:  # another writer holds the lease
+        await store.commit("s1", token=None, ver=2, seq=2, states={"t0": b"racing"}, last={}, ttl_ms=TTL_MS)
+    assert err.value.code == "session_busy"
+    assert (await store.read("s1")).states["t0"] == b"one"
+    # the lease holder is not disturbed, and after it the unleased writer can go on
+    assert (
+        await store.commit("s1", token=token, ver=2, seq=2, states={"t0": b"two"}, last={}, ttl_ms=TTL_MS)
+        == 3
+    )
+    assert (
+        await store.commit("s1", token=None, ver=3, seq=3, states={"t0": None}, last={}, ttl_ms=TTL_MS) == 4
+    )
+    rec = await store.read("s1")
+    assert (rec.ver, rec.seq, rec.states) == (4, 3, {"t0": b"two"})
+
+
+async def test_an_unleased_commit_on_a_session_gone_is_404_or_410(store):
+    await _create(store)
+    await store.delete("s1")
+    with pytest.raises(ServiceError) as err:
+        await store.commit("s1", token=None, ver=1, seq=1, states={"t0": b"x"}, last={}, ttl_ms=TTL_MS)
+    assert err.value.code in ("session_expired", "session_not_found")
+
+
 async def test_release_only_own_lease(store):
     await _create(store)
     token = await store.acquire("s1", 2000)

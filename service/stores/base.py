@@ -72,7 +72,7 @@ class SessionStore(Protocol):
         self,
         sid: str,
         *,
-        token: str,
+        token: str | None,
         ver: int,
         seq: int,
         states: dict[str, bytes | None],
@@ -84,6 +84,11 @@ class SessionStore(Protocol):
     ) -> int:
         """Compare-and-set write: lease token still ours and ver unchanged -> ver + 1, sliding TTL
         refreshed, lease released. Otherwise ServiceError session_busy (nothing written).
+
+        `token=None`: an unleased commit, for a writer that already knows the record of `ver`
+        (it wrote it): it succeeds only while nobody holds the lease and ver is unchanged, so
+        a frame costs one round trip instead of two, with the same guarantee against lost
+        updates.
 
         `states` is the session's whole set of targets after this commit: a blob replaces that
         target's state, None keeps the stored one, and a stored target left out is removed (its

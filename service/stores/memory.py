@@ -117,7 +117,12 @@ class MemoryStore:
     async def commit(self, sid, *, token, ver, seq, states, last, ttl_ms, meta=None, dropped=0, processed=1):
         now = _now_ms()
         lease = self._leases.get(sid)
-        if lease is None or lease.token != token or lease.until_ms <= now:
+        if lease is not None and lease.until_ms <= now:
+            lease = None  # expired: nobody holds it
+        if token is None:
+            if lease is not None:
+                raise ServiceError("session_busy", "another writer holds the lease", session_id=sid)
+        elif lease is None or lease.token != token:
             raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         rec = self._live(sid)
         if rec is None:
@@ -138,7 +143,7 @@ class MemoryStore:
         rec.dropped += dropped
         rec.expires_at_ms = now + ttl_ms
         self._known[sid] = ("created", now + ttl_ms + self._grace_ms)
-        del self._leases[sid]
+        self._leases.pop(sid, None)
         return rec.ver
 
     async def delete(self, sid):

@@ -87,7 +87,10 @@ return 1
 # (the old blobs too: blob key prefix) carries the session's {sid} tag.
 # Every check comes before the first write, so a refused commit changes nothing.
 _COMMIT = """
-if redis.call('GET', KEYS[2]) ~= ARGV[1] then return -1 end
+local holder = redis.call('GET', KEYS[2])
+if ARGV[1] == '' then
+  if holder then return -1 end
+elseif holder ~= ARGV[1] then return -1 end
 local f = redis.call('HMGET', KEYS[1], 'ver', 'blobs')
 if not f[1] then return -2 end
 if tonumber(f[1]) ~= tonumber(ARGV[2]) then return -3 end
@@ -425,8 +428,10 @@ class RedisStore:
 
     async def commit(self, sid, *, token, ver, seq, states, last, ttl_ms, meta=None, dropped=0, processed=1):
         s, lock, known = self._keys(sid)
-        # The token is unique per writer, so racing writers never share a blob key.
-        ids = {tid: "" if blob is None else f"{tid}.{token}" for tid, blob in states.items()}
+        # The token is unique per writer, so racing writers never share a blob key (an unleased
+        # commit names its blobs with a nonce of its own).
+        tag = token or secrets.token_hex(16)
+        ids = {tid: "" if blob is None else f"{tid}.{tag}" for tid, blob in states.items()}
         blobs = {
             self._blob_prefix(sid) + ids[tid]: bytes(blob) for tid, blob in states.items() if blob is not None
         }
@@ -445,7 +450,7 @@ class RedisStore:
             self._commit,
             [s, lock, known, *blobs],
             [
-                token,
+                token or "",
                 ver,
                 seq,
                 json.dumps(last),
