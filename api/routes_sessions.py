@@ -173,13 +173,17 @@ async def read_jpeg_body(request: Request, cap: int) -> bytes:
     return b"".join(chunks)
 
 
-async def read_form(request: Request, cap: int, *, max_files: int, max_part: int):
+async def read_form(request: Request, cap: int, *, max_files: int, max_part: int, max_fields: int = 8):
+    """The multipart body, within `cap` bytes, `max_files` files and `max_fields` text fields
+    (beyond one per file)."""
     content_type = request.headers.get("content-type", "").lower()
     if not content_type.startswith("multipart/form-data"):
         raise ServiceError("unsupported_media_type", "send multipart/form-data with an `image` JPEG part")
     _check_content_length(request, cap)
     try:
-        return await request.form(max_files=max_files, max_fields=max_files + 8, max_part_size=max_part)
+        return await request.form(
+            max_files=max_files, max_fields=max_files + max_fields, max_part_size=max_part
+        )
     except StarletteHTTPException as exc:
         if "maximum size" in str(exc.detail).lower():
             raise ServiceError("payload_too_large", str(exc.detail)) from None
@@ -273,7 +277,10 @@ async def create_session(
 ):
     t_start = time.perf_counter()
     cap = ctx.settings.max_image_bytes
-    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap)
+    # `box` may come once per target: room for twice the limit, so that a create over it is
+    # answered 422 too_many_targets, not refused as an unreadable body
+    fields = 8 + 2 * ctx.settings.max_targets_per_session
+    form = await read_form(request, cap + MULTIPART_OVERHEAD, max_files=1, max_part=cap, max_fields=fields)
     jpeg = await _image_part(form)
     box, boxes, labels = _targets_fields(form)
     config = _config_field(form)

@@ -166,6 +166,30 @@ def test_replay_returns_the_whole_frame_and_a_repeated_add_adds_nothing(url, jpe
     assert len(info(url, sid).json()["targets"]) == 3
 
 
+def test_a_create_with_a_box_field_per_target_is_read_whole(url, jpeg_sequence):
+    """`box` once per target, with labels, config and durability beside it: up to twice the
+    target limit the body is read, and the answer is the limit's 422, never an unreadable 400."""
+    seq = jpeg_sequence
+    boxes = [seq.first_box] * (2 * MAX_TARGETS)
+    data = {
+        "box": [box_text(b) for b in boxes],
+        "labels": json.dumps([f"t{i}" for i in range(len(boxes))]),
+        "config": json.dumps(FAST_CONFIG),
+        "durability": "checkpoint",
+    }
+    r = httpx.post(
+        f"{url}/v1/sessions", files={"image": ("f.jpg", seq.frames[0], "image/jpeg")}, data=data, timeout=60
+    )
+    assert_problem(r, 422, "too_many_targets")
+    data["box"] = data["box"][:MAX_TARGETS]
+    data["labels"] = json.dumps([f"t{i}" for i in range(MAX_TARGETS)])
+    r = httpx.post(
+        f"{url}/v1/sessions", files={"image": ("f.jpg", seq.frames[0], "image/jpeg")}, data=data, timeout=60
+    )
+    assert r.status_code == 201, r.text
+    assert len(r.json()["result"]["targets"]) == MAX_TARGETS
+
+
 def test_limits_and_errors_name_the_target(url, jpeg_sequence):
     seq = jpeg_sequence
     jpeg = seq.frames[0]
