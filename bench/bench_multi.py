@@ -88,7 +88,7 @@ def parallel_share(processes: int, seconds: float = 2.0) -> float:
 
 
 def lockstep_round(
-    url: str, frames: list[bytes], boxes, config: dict
+    url: str, frames: list[bytes], boxes, config: dict, durability: str
 ) -> tuple[list[float], list[dict], float]:
     """(library sum of the targets' `update` ms per frame, the multi session's rows per frame,
     its target-updates/s counting only the service's frames), frames 1.. alternating."""
@@ -100,7 +100,7 @@ def lockstep_round(
         tracker.init(decoded[0], box)
     sums, rows, service_s = [], [], 0.0
     with httpx.Client() as client:
-        sid = _create(client, url, frames[0], boxes, config)
+        sid = _create(client, url, frames[0], boxes, config, durability)
         for i in range(1, len(frames)):
             total = 0.0
             for tracker in trackers:
@@ -115,11 +115,15 @@ def lockstep_round(
     return sums, rows, len(boxes) * (len(frames) - 1) / service_s
 
 
-def _create(client: httpx.Client, url: str, jpeg: bytes, boxes, config: dict) -> str:
+def _create(client: httpx.Client, url: str, jpeg: bytes, boxes, config: dict, durability: str) -> str:
     r = client.post(
         f"{url}/v1/sessions",
         files={"image": ("f.jpg", jpeg, "image/jpeg")},
-        data={"box": [",".join(f"{v:.3f}" for v in b) for b in boxes], "config": json.dumps(config)},
+        data={
+            "box": [",".join(f"{v:.3f}" for v in b) for b in boxes],
+            "config": json.dumps(config),
+            "durability": durability,
+        },
         timeout=120,
     )
     r.raise_for_status()
@@ -146,11 +150,11 @@ def _stream(client: httpx.Client, url: str, sid: str, frames: list[bytes]) -> li
     return [_push(client, url, sid, i, frames[i]) for i in range(1, len(frames))]
 
 
-def singles_round(url: str, frames, boxes, config) -> float:
+def singles_round(url: str, frames, boxes, config, durability: str) -> float:
     """Target-updates/s of one single-target session per box, all streaming at once."""
     clients = [httpx.Client() for _ in boxes]
     try:
-        sids = [_create(c, url, frames[0], [b], config) for c, b in zip(clients, boxes)]
+        sids = [_create(c, url, frames[0], [b], config, durability) for c, b in zip(clients, boxes)]
         t0 = time.perf_counter()
         with ThreadPoolExecutor(len(boxes)) as ex:
             list(ex.map(lambda cs: _stream(cs[0], url, cs[1], frames), zip(clients, sids)))
@@ -172,6 +176,12 @@ def main() -> None:
     ap.add_argument("--pool-size", type=int, default=2)
     ap.add_argument("--redis-url", default="", help="empty: the embedded memory store")
     ap.add_argument("--json", default="")
+    ap.add_argument(
+        "--durability",
+        default="every_frame",
+        choices=("every_frame", "checkpoint"),
+        help="the sessions' durability (docs/api.md); checkpoint skips the state on most frames",
+    )
     args = ap.parse_args()
     load_start = os.getloadavg()[0]
 
@@ -190,12 +200,12 @@ def main() -> None:
     lib, totals, rtts, multi_rate, single_rate = [], [], [], [], []
     try:
         for _ in range(args.rounds):
-            sums, rows, rate = lockstep_round(service.url, frames, boxes, config)
+            sums, rows, rate = lockstep_round(service.url, frames, boxes, config, args.durability)
             lib += sums[WARMUP_FRAMES:]
             totals += [r["total"] for r in rows[WARMUP_FRAMES:]]
             rtts += [r["rtt"] for r in rows[WARMUP_FRAMES:]]
             multi_rate.append(rate)
-            single_rate.append(singles_round(service.url, frames, boxes, config))
+            single_rate.append(singles_round(service.url, frames, boxes, config, args.durability))
     finally:
         service.stop()
 
@@ -207,7 +217,7 @@ def main() -> None:
     print(f"load average: {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end")
     print(
         f"{N_TARGETS} targets, {args.sequence} 640x480, preset {args.preset}, pool {args.pool_size}, "
-        f"store {store}, {args.frames} frames x {args.rounds} rounds"
+        f"store {store}, durability {args.durability}, {args.frames} frames x {args.rounds} rounds"
     )
     print(
         f"library: sum of {N_TARGETS} updates per frame   mean {lib_sum:7.1f} ms  (p50 {statistics.median(lib):.1f})"
