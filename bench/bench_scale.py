@@ -35,7 +35,7 @@ from pathlib import Path
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
 
-from bench_service import REPO, Service, _proc_cpu_s, _tree, free_port, load_frames, pct  # noqa: E402
+from bench_service import REPO, Service, _proc_cpu_s, _tree, create, free_port, load_frames, pct  # noqa: E402
 
 sys.path.insert(0, str(REPO))
 from service.framing import encode_message  # noqa: E402
@@ -77,23 +77,6 @@ class PrivateRedis:
     def stop(self) -> None:
         self.proc.kill()
         self.proc.wait(10)
-
-
-def create(url: str, jpeg: bytes, box, config: dict, durability: str) -> str:
-    import httpx
-
-    r = httpx.post(
-        f"{url}/v1/sessions",
-        files={"image": ("f.jpg", jpeg, "image/jpeg")},
-        data={
-            "box": ",".join(f"{v:.3f}" for v in box),
-            "config": json.dumps(config),
-            "durability": durability,
-        },
-        timeout=120,
-    )
-    r.raise_for_status()
-    return r.json()["session_id"]
 
 
 async def stream(url: str, sid: str, frames: list[bytes], fps: float, rtts: list[float]) -> None:

@@ -9,6 +9,7 @@ every failure path; the commit's version check makes correctness independent of 
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
 import secrets
 import time
@@ -436,22 +437,21 @@ class SessionManager:
         await self._wait_turn(sid)
         turn = self._turns[sid] = asyncio.Event()
         try:
+            attempt = functools.partial(
+                self._apply_once,
+                sid,
+                seq,
+                jpeg,
+                owner=owner,
+                change=change,
+                wait=wait,
+                dropped=dropped,
+                t_start=t_start,
+            )
             try:
-                return await self._apply_once(
-                    sid, seq, jpeg, owner=owner, change=change, wait=wait, dropped=dropped, t_start=t_start
-                )
+                return await attempt()
             except _LocalRecordStale:  # the session moved on elsewhere: read it, under the lease
-                return await self._apply_once(
-                    sid,
-                    seq,
-                    jpeg,
-                    owner=owner,
-                    change=change,
-                    wait=wait,
-                    dropped=dropped,
-                    t_start=t_start,
-                    local=False,
-                )
+                return await attempt(local=False)
         finally:
             del self._turns[sid]
             turn.set()
@@ -479,10 +479,7 @@ class SessionManager:
             return None
         return rec
 
-    def _keep_local(self, rec: SessionRecord | None, sid: str) -> None:
-        if rec is None:
-            self._local.pop(sid, None)
-            return
+    def _keep_local(self, rec: SessionRecord, sid: str) -> None:
         self._local[sid] = rec
         self._local.move_to_end(sid)
         while len(self._local) > LOCAL_RECORDS:
@@ -578,7 +575,7 @@ class SessionManager:
                 new_meta["targets"] = targets
                 if changed is not None and targets[0]["target_id"] == changed:
                     new_meta["init_box"] = list(box)
-            self._keep_local(None, sid)  # superseded by this frame, whatever happens to it
+            self._local.pop(sid, None)  # superseded by this frame, whatever happens to it
             if steps:
                 states, results, frame = await self._compute(
                     jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep, sticky=ckpt is not None
@@ -650,10 +647,14 @@ class SessionManager:
             return result, False
         finally:
             if not committed and token is not None:
-                try:
-                    await self.store.release(sid, token)
-                except ServiceError:
-                    pass  # the store is down; the lease expires on its own
+                await self._release(sid, token)
+
+    async def _release(self, sid: str, token: str) -> None:
+        """Give a lease back on a failure path; if the store is down, it expires on its own."""
+        try:
+            await self.store.release(sid, token)
+        except ServiceError:
+            pass
 
     def _note_checkpoint(self, sid: str, ver: int, ckpt: dict | None, live: list[str], seq: int) -> None:
         """Keep `_dirty` in step with a commit: a `checkpoint` session some of whose targets'
@@ -688,7 +689,7 @@ class SessionManager:
             return 0  # a frame is running: it commits (and schedules) its own checkpoint
         token, rec = got
         committed = False
-        self._keep_local(None, sid)
+        self._local.pop(sid, None)
         try:
             ckpt = rec.meta.get("checkpoint")
             if rec.ver != ver or ckpt is None:
@@ -722,17 +723,14 @@ class SessionManager:
             return 1
         finally:
             if not committed:
-                try:
-                    await self.store.release(sid, token)
-                except ServiceError:
-                    pass
+                await self._release(sid, token)
 
     async def remove_target(self, sid: str, target_id: str, *, owner: str | None) -> None:
         """Remove one target: its state blob is freed in the same commit; nothing is tracked,
         `seq` and the stored last result stay (a replay of that frame answers as it did)."""
         token, rec, _, _ = await self._acquire_read(sid)
         committed = False
-        self._keep_local(None, sid)
+        self._local.pop(sid, None)
         try:
             self._check_owner(rec, owner)
             targets = rec.meta["targets"]
@@ -761,10 +759,7 @@ class SessionManager:
                 self._dirty[sid] = (new_ver, self._dirty[sid][1])
         finally:
             if not committed:
-                try:
-                    await self.store.release(sid, token)
-                except ServiceError:
-                    pass
+                await self._release(sid, token)
 
     async def info(self, sid: str, *, owner: str | None) -> dict:
         rec = await self.store.read(sid)
@@ -782,4 +777,4 @@ class SessionManager:
         await self.store.delete(sid)
         self.pool.forget(sid)
         self._dirty.pop(sid, None)
-        self._keep_local(None, sid)
+        self._local.pop(sid, None)

@@ -19,7 +19,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
-import httpx
 import numpy as np
 import pytest
 import redis
@@ -27,7 +26,7 @@ import redis
 from core import Tracker, TrackerConfig
 
 from helpers.processes import RedisServer, Replica
-from helpers.rest import FAST_CONFIG, box_text, frame, info
+from helpers.rest import FAST_CONFIG, create, create_sid, frame, info
 
 pytestmark = pytest.mark.slow
 
@@ -73,14 +72,7 @@ def _library_boxes(seq, n: int) -> list[tuple[float, ...]]:
 
 
 def _create(url: str, seq, durability: str = "checkpoint") -> str:
-    r = httpx.post(
-        f"{url}/v1/sessions",
-        files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
-        data={"box": box_text(seq.first_box), "config": '{"preset": "baseline"}', "durability": durability},
-        timeout=60,
-    )
-    assert r.status_code == 201, r.text
-    return r.json()["session_id"]
+    return create_sid(url, seq.frames[0], seq.first_box, FAST_CONFIG, durability=durability)
 
 
 def _push(url: str, sid: str, seq, first: int, last: int) -> list[dict]:
@@ -198,24 +190,10 @@ def test_every_frame_stays_the_rest_default_and_durability_is_checked(cluster, j
     _push(url, sid, seq, 1, 3)
     assert info(url, sid).json()["checkpoint_seq"] == 3
     # also accepted inside `config`, and refused when unknown or given twice differently
-    r = httpx.post(
-        f"{url}/v1/sessions",
-        files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
-        data={"box": box_text(seq.first_box), "config": '{"preset": "baseline", "durability": "checkpoint"}'},
-        timeout=60,
-    )
-    assert r.status_code == 201, r.text
-    assert info(url, r.json()["session_id"]).json()["durability"] == "checkpoint"
-    for data in (
-        {"durability": "sometimes"},
-        {"durability": "every_frame", "config": '{"durability": "checkpoint"}'},
-    ):
-        r = httpx.post(
-            f"{url}/v1/sessions",
-            files={"image": ("f.jpg", seq.frames[0], "image/jpeg")},
-            data={"box": box_text(seq.first_box), **data},
-            timeout=60,
-        )
+    sid = create_sid(url, seq.frames[0], seq.first_box, {**FAST_CONFIG, "durability": "checkpoint"})
+    assert info(url, sid).json()["durability"] == "checkpoint"
+    for config, durability in ((None, "sometimes"), ({"durability": "checkpoint"}, "every_frame")):
+        r = create(url, seq.frames[0], seq.first_box, config, durability=durability)
         assert r.status_code == 422 and r.json()["code"] == "invalid_config", r.text
 
 

@@ -20,12 +20,15 @@ def box_text(box) -> str:
     return ",".join(str(v) for v in box)
 
 
-def create(url, jpeg, box, config=None, *, headers=None, timeout=60) -> httpx.Response:
+def create(url, jpeg, box, config=None, *, headers=None, timeout=60, durability=None) -> httpx.Response:
     """POST /v1/sessions. `box`: four numbers or the raw field text; `config`: a dict, the raw
-    field text (to send malformed JSON), or None for the service's default config."""
+    field text (to send malformed JSON), or None for the service's default config;
+    `durability`: the field's text, or None to leave it out."""
     data = {"box": box if isinstance(box, str) else box_text(box)}
     if config is not None:
         data["config"] = config if isinstance(config, str) else json.dumps(config)
+    if durability is not None:
+        data["durability"] = durability
     return httpx.post(
         f"{url}/v1/sessions",
         files={"image": ("f.jpg", jpeg, "image/jpeg")},
