@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from service.admission import Admission, Observer
 from service.errors import ServiceError
 from service.framing import decode_message
+from service.placement import place
 from service.worker import pack, worker_main
 
 log = logging.getLogger(__name__)
@@ -44,11 +45,13 @@ class WorkerDied(Exception):
 @dataclass(frozen=True)
 class TargetStep:
     """One target's part of a frame: its id, its step params ({op, box, config}) and its
-    committed state blob (None for an init)."""
+    committed state blob (None for an init). `current`: the blob is the state of the tracker a
+    worker holds for it (False: an older checkpoint, so the target must stay with that worker)."""
 
     tid: str
     params: dict
     state: bytes | None
+    current: bool = True
 
 
 def _retrieve(task: asyncio.Task) -> None:
@@ -141,6 +144,8 @@ class WorkerPool:
         # same for frames not yet committed (`committed()` promotes them).
         self._holders: OrderedDict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = OrderedDict()
         self._pending: dict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = {}
+        # sid -> {target id: its last update time (ms)}, what the next frame's split weighs
+        self._costs: OrderedDict[str, dict[str, float]] = OrderedDict()
         self._replacing: set[asyncio.Task] = set()  # held so the tasks are not collected
         self._closed = False
         self.inflight = 0
@@ -342,31 +347,30 @@ class WorkerPool:
         sid: str | None = None,
         ver: int | None = None,
         keep: list[str] | None = None,
-        sticky: bool = False,
     ):
         """One frame of a session for `targets` -> ({target id: new state}, [result per target, in
         order], frame dict {frame_size, latency_ms}); on a failure (None, None, {"error": ...}).
 
         The targets are split over as many workers as are idle now (at least one request, at
-        most one per target), so a frame's targets are tracked in parallel when cores are free;
-        each request decodes the JPEG once. `sid`, `ver` name the session and the committed
-        version the states belong to: a worker that holds a target's tracker of exactly that
-        version gets it without the blob. `keep`: the session's other live targets, not stepped
-        on this frame (their trackers stay where they are). `sticky`: the blobs are checkpoints
-        older than the held trackers (durability `checkpoint`), so each held target waits for
-        its holder instead of travelling. Call `committed(sid, new_ver)` after the store
-        accepted the frame."""
+        most one per target) by their last measured cost (`service.placement`), so a frame's
+        targets are tracked in parallel when cores are free; each request decodes the JPEG
+        once. `sid`, `ver` name the session and the committed version the states belong to: a
+        worker that holds a target's tracker of exactly that version gets it without the blob.
+        `keep`: the session's other live targets, not stepped on this frame (their trackers stay
+        where they are). A held target whose blob is not `current` waits for its holder instead
+        of travelling. Call `committed(sid, new_ver)` after the store accepted the frame."""
         params = {**params, "submitted": time.perf_counter()}
         t0 = time.perf_counter()
         held = self._holders.get(sid) if sid is not None else None
         held_targets = held[1] if held is not None and held[0] == ver else {}
-        chunks = self._split(targets, held_targets, sticky)
+        costs = self._costs.get(sid, {}) if sid is not None else {}
+        chunks = self._split(targets, held_targets, costs)
         keep = keep or []
         live = [t.tid for t in targets] + keep
         replies = await asyncio.gather(
             *(
-                self._step_chunk(jpeg, chunk, params, held_targets, live, wait=wait, sid=sid, sticky=sticky)
-                for chunk in chunks
+                self._step_chunk(jpeg, worker, chunk, params, held_targets, live, wait=wait, sid=sid)
+                for worker, chunk in chunks
             ),
             return_exceptions=True,
         )
@@ -385,7 +389,7 @@ class WorkerPool:
         pending = {tid: held_targets[tid] for tid in keep if tid in held_targets}
         latency = {"queue": 0.0, "decode": 0.0, "worker": 0.0}
         frame_size = None
-        for chunk, (header, payload, worker) in zip(chunks, done):
+        for (_, chunk), (header, payload, worker) in zip(chunks, done):
             offset = 0
             for target, out, n in zip(chunk, header["results"], header["lens"]):
                 states[target.tid] = payload[offset : offset + n]
@@ -401,84 +405,76 @@ class WorkerPool:
             latency["worker"] = max(latency["worker"], lat["worker"])  # the requests ran side by side
         if sid is not None:
             self._pending[sid] = ((ver or 0) + 1, pending)
+            measured = {tid: out["latency_ms"]["track"] for tid, out in by_tid.items()}
+            self._costs[sid] = {**{tid: c for tid, c in costs.items() if tid in keep}, **measured}
+            self._costs.move_to_end(sid)
+            while len(self._costs) > HOLDERS_MAX:
+                self._costs.popitem(last=False)
         # the way back from the workers: their reply on the socket, the event loop
         pool_ms = (time.perf_counter() - t0) * 1000.0
         latency["return"] = max(0.0, pool_ms - latency["queue"] - latency["worker"])
         return states, [by_tid[t.tid] for t in targets], {"frame_size": frame_size, "latency_ms": latency}
 
     def _split(
-        self, targets: list[TargetStep], held: dict[str, tuple[_Worker, str]], sticky: bool = False
-    ) -> list[list[TargetStep]]:
-        """One request per worker idle now (at least one, at most one per target): the targets a
-        worker holds stay together (up to an even share), so each request can go to its holder
-        without blobs; the others are dealt to the smallest requests. `sticky`: every held
-        target stays with its holder, and the others go in requests of their own."""
+        self, targets: list[TargetStep], held: dict[str, tuple[_Worker, str]], costs: dict[str, float]
+    ) -> list[tuple[_Worker | None, list[TargetStep]]]:
+        """[(worker, its targets)]: one request per worker idle now (at least one, at most one
+        per target). The workers used are those holding a pinned target (a held target whose
+        blob is not current), then the other holders, the most held cost first, then idle ones;
+        `service.placement.place` decides which targets each steps. None: no worker is free or
+        holds any, the request takes the first that frees up."""
+        home = {
+            t.tid: held[t.tid][0]
+            for t in targets
+            if t.tid in held and t.state and held[t.tid][0] in self._workers
+        }
+        pinned = {t.tid for t in targets if t.tid in home and not t.current}
         k = max(1, min(len(targets), self.size, len(self._idle)))
-        groups: dict[_Worker, list[TargetStep]] = {}
-        loose = []
-        for t in targets:
-            if t.tid in held and t.state:
-                groups.setdefault(held[t.tid][0], []).append(t)
-            else:
-                loose.append(t)
-        if sticky:
-            share = max(1, k - len(groups))
-            return list(groups.values()) + [c for c in (loose[i::share] for i in range(share)) if c]
-        if len(groups) > k:
-            return [targets[i::k] for i in range(k)]
-        # Balanced beats cached: a worker holding more than its share gives the rest up (they
-        # travel with their blobs once, then stay with their new worker).
-        cap = -(-len(targets) // k)
-        chunks = []
-        for group in groups.values():
-            chunks.append(group[:cap])
-            loose += group[cap:]
-        chunks += [[] for _ in range(k - len(chunks))]
-        for t in loose:
-            min(chunks, key=len).append(t)
-        return [chunk for chunk in chunks if chunk]
+        must = list(dict.fromkeys(home[tid] for tid in home if tid in pinned))
+        held_cost: dict[_Worker, float] = {}
+        for tid, worker in home.items():
+            held_cost[worker] = held_cost.get(worker, 0.0) + costs.get(tid, 0.0)
+        others = sorted((w for w in held_cost if w not in must), key=lambda w: -held_cost[w])
+        idle = [w for w in self._idle if w not in held_cost]
+        workers: list[_Worker | None] = [*must, *(others + idle)[: max(0, k - len(must))]]
+        if not workers:
+            workers = [None]
+        return place(targets, workers, cost=costs, home=home, pinned=pinned)
 
-    async def _step_chunk(self, jpeg, chunk, params, held_targets, live, *, wait, sid, sticky=False):
-        """One worker request for `chunk` (some targets of one frame): (header, payload, worker)."""
+    async def _step_chunk(self, jpeg, worker, chunk, params, held_targets, live, *, wait, sid):
+        """One worker request for `chunk` (some targets of one frame), meant for `worker`:
+        (header, payload, worker it ran on). The targets `worker` holds go without their blobs."""
 
-        def full_request():
-            blobs = [t.state or b"" for t in chunk]
-            header = {
-                "op": "frame",
-                "sid": sid,
-                "params": params,
-                "live": live,
-                "targets": [
-                    {"tid": t.tid, "params": t.params, "state_len": len(b)} for t, b in zip(chunk, blobs)
-                ],
-            }
+        def request(cached: dict[str, str]):
+            blobs = [b"" if t.tid in cached else (t.state or b"") for t in chunk]
+            entries = []
+            for t, b in zip(chunk, blobs):
+                entry = {"tid": t.tid, "params": t.params, "state_len": len(b)}
+                if t.tid in cached:
+                    entry["cached"] = cached[t.tid]
+                entries.append(entry)
+            header = {"op": "frame", "sid": sid, "params": params, "live": live, "targets": entries}
             return header, b"".join(blobs) + jpeg
 
-        holders = {held_targets[t.tid][0] for t in chunk if t.tid in held_targets and t.state}
-        cached = len(holders) == 1 and all(t.tid in held_targets and t.state for t in chunk)
-        if cached:
-            prefer = holders.pop()
-            header = {
-                "op": "frame",
-                "sid": sid,
-                "params": params,
-                "live": live,
-                "targets": [
-                    {"tid": t.tid, "params": t.params, "state_len": 0, "cached": held_targets[t.tid][1]}
-                    for t in chunk
-                ],
-            }
-            request = (header, jpeg)
-        else:
-            request, prefer = full_request(), None
-        header, payload, worker = await self.call(
-            *request, wait=wait, prefer=prefer, fallback=full_request, sticky=sticky
+        cached = {
+            t.tid: held_targets[t.tid][1]
+            for t in chunk
+            if worker is not None and t.tid in held_targets and t.state and held_targets[t.tid][0] is worker
+        }
+        # a pinned target's holder is waited for: its live tracker is the only current copy
+        sticky = any(not t.current for t in chunk if t.tid in cached)
+        header, payload, ran_on = await self.call(
+            *request(cached),
+            wait=wait,
+            prefer=worker,
+            fallback=(lambda: request({})) if cached else None,
+            sticky=sticky,
         )
         if not header.get("ok"):
             raise ServiceError("internal", f"worker refused the request: {header.get('error')}")
         if header.get("cached_hit"):
             self.affinity_hits += 1
-        return header, payload, worker
+        return header, payload, ran_on
 
     def committed(self, sid: str, ver: int) -> None:
         """The store accepted the frame just stepped for `sid` as version `ver`."""
@@ -527,6 +523,7 @@ class WorkerPool:
     def forget(self, sid: str) -> None:
         self._holders.pop(sid, None)
         self._pending.pop(sid, None)
+        self._costs.pop(sid, None)
 
     async def ping(self, *, wait: bool = True) -> int:
         """The pid of the worker that answered (tests, health checks)."""

@@ -195,13 +195,12 @@ class SessionManager:
         sid: str,
         ver: int,
         keep: list[str],
-        sticky: bool = False,
     ) -> tuple[dict[str, bytes], dict[str, dict], dict]:
         """Step `steps` (some or all targets) on one frame: ({tid: state}, {tid: result}, frame);
         a state is b"" where the worker kept the live tracker without serialising it."""
         params = {"delay_ms": self.step_delay_ms} if self.step_delay_ms else {}
         states, results, frame = await self.pool.step_frame(
-            jpeg, steps, params, wait=wait, sid=sid, ver=ver, keep=keep, sticky=sticky
+            jpeg, steps, params, wait=wait, sid=sid, ver=ver, keep=keep
         )
         if results is None:
             raise ServiceError(frame["error"]["code"], frame["error"]["detail"])
@@ -554,7 +553,9 @@ class SessionManager:
                     keep.append(tid)
                 elif ckpt is not None:
                     params = self.checkpoints.update_params(ckpt, tid, rec.seq, boxes_now.get(tid), emit=emit)
-                    steps.append(TargetStep(tid, params, rec.states[tid]))
+                    # a blob older than the last frame must not replace the live tracker
+                    current = ckpt["seqs"].get(tid) == rec.seq
+                    steps.append(TargetStep(tid, params, rec.states[tid], current))
                 else:
                     steps.append(TargetStep(tid, {"op": "update"}, rec.states[tid]))
             new_meta: dict = {}  # the meta to store when the change alters it, {} = unchanged
@@ -578,7 +579,7 @@ class SessionManager:
             self._local.pop(sid, None)  # superseded by this frame, whatever happens to it
             if steps:
                 states, results, frame = await self._compute(
-                    jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep, sticky=ckpt is not None
+                    jpeg, steps, wait=wait, sid=sid, ver=rec.ver, keep=keep
                 )
             else:  # nothing to track (no targets left): the frame is only counted
                 states, results = {}, {}

@@ -243,3 +243,56 @@ async def test_a_frames_targets_go_to_the_workers_holding_them_in_any_order(jpeg
         assert [got[t] for t in tids] == refs
     finally:
         await pool.close()
+
+
+async def test_a_frames_targets_are_split_by_cost_not_by_count(jpeg_sequence):
+    """Three targets on two workers, one `full` with ten ADMM iterations (several times a
+    `baseline` update) and two `baseline`. The init deals them by count (slow + baseline |
+    baseline); once placed by their measured update times, the slow target's worker steps it
+    alone, and the baseline target that moved (its blob travelled once) gives the same
+    boxes as the pure step()."""
+    from service.pool import TargetStep
+    from service.step import step
+
+    seq = jpeg_sequence
+    configs = [{"preset": "full", "admm_iterations": 10}, {"preset": "baseline"}, {"preset": "baseline"}]
+    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0)]
+    refs = []
+    for box, config in zip(boxes, configs):
+        state, out = step(None, seq.frames[0], {"op": "init", "config": config, "box": list(box)})
+        ref = [out["box"]]
+        for i in range(1, 5):
+            state, out = step(state, seq.frames[i], {"op": "update"})
+            ref.append(out["box"])
+        refs.append(ref)
+    pool = WorkerPool(
+        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        tids = ["t0", "t1", "t2"]
+        steps = [
+            TargetStep(t, {"op": "init", "config": c, "box": list(b)}, None)
+            for t, c, b in zip(tids, configs, boxes)
+        ]
+        states, results, _ = await pool.step_frame(seq.frames[0], steps, {}, sid="c", ver=0)
+        pool.committed("c", 1)
+        held = pool.held("c", 1)
+        assert held["t0"][0] is held["t2"][0] is not held["t1"][0], "the init is dealt by count"
+        got = {t: [r["box"]] for t, r in zip(tids, results)}
+        for i in range(1, 5):
+            steps = [TargetStep(t, {"op": "update"}, states[t]) for t in tids]
+            costs = dict(pool._costs["c"])
+            states, results, _ = await pool.step_frame(seq.frames[i], steps, {}, sid="c", ver=i)
+            pool.committed("c", i + 1)
+            held = pool.held("c", i + 1)
+            alone = [t for t in tids if held[t][0] is held["t0"][0]]
+            if i >= 2:  # placed by update times (frame 1 is placed by the init's)
+                assert alone == ["t0"], (
+                    f"frame {i}: the slow target's worker also steps {alone[1:]} ({costs})"
+                )
+            for t, r in zip(tids, results):
+                got[t].append(r["box"])
+        assert [got[t] for t in tids] == refs
+    finally:
+        await pool.close()
