@@ -23,7 +23,7 @@ import socket
 import struct
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from service.admission import Admission, Observer
 from service.errors import ServiceError
@@ -199,9 +199,12 @@ class WorkerPool:
         if worker not in self._workers:
             return
         self._workers.discard(worker)
+        # Only the trackers this worker held are lost: a session's targets on the other workers
+        # keep theirs (under `checkpoint` those are the only current copies).
         for table in (self._holders, self._pending):
-            for sid in [sid for sid, held in table.items() if any(w is worker for w, _ in held[1].values())]:
-                del table[sid]
+            for sid, (ver, held) in list(table.items()):
+                if any(w is worker for w, _ in held.values()):
+                    table[sid] = (ver, {tid: h for tid, h in held.items() if h[0] is not worker})
         worker.kill()
         if self._closed:
             return
@@ -422,7 +425,8 @@ class WorkerPool:
         per target). The workers used are those holding a pinned target (a held target whose
         blob is not current), then the other holders, the most held cost first, then idle ones;
         `service.placement.place` decides which targets each steps. None: no worker is free or
-        holds any, the request takes the first that frees up."""
+        holds any, the request takes the first that frees up. A pinned target the split would
+        rather move is asked for its state (`emit_state`), which unpins it from the next frame."""
         home = {
             t.tid: held[t.tid][0]
             for t in targets
@@ -439,7 +443,17 @@ class WorkerPool:
         workers: list[_Worker | None] = [*must, *(others + idle)[: max(0, k - len(must))]]
         if not workers:
             workers = [None]
-        return place(targets, workers, cost=costs, home=home, pinned=pinned)
+        plan = place(targets, workers, cost=costs, home=home, pinned=pinned)
+        if not pinned:
+            return plan
+        # A pinned target that would be moved if it could hands its state back this frame (its
+        # blob then becomes the stored, current one), so that it can move on the next.
+        wish = place(targets, workers, cost=costs, home=home)
+        release = {t.tid for w, ts in wish for t in ts if t.tid in pinned and home[t.tid] is not w}
+        return [
+            (w, [replace(t, params={**t.params, "emit_state": True}) if t.tid in release else t for t in ts])
+            for w, ts in plan
+        ]
 
     async def _step_chunk(self, jpeg, worker, chunk, params, held_targets, live, *, wait, sid):
         """One worker request for `chunk` (some targets of one frame), meant for `worker`:

@@ -296,3 +296,103 @@ async def test_a_frames_targets_are_split_by_cost_not_by_count(jpeg_sequence):
         assert [got[t] for t in tids] == refs
     finally:
         await pool.close()
+
+
+async def test_a_crashed_worker_loses_only_the_trackers_it_held(jpeg_sequence):
+    """Two targets of one session on two workers; the worker holding t1 crashes (serving
+    another request). t0's tracker, on the other worker, stays held: the next frame steps it
+    there without its blob, in the same request as t1 coming back from its blob, and both
+    boxes are the pure step()'s."""
+    from service.pool import TargetStep
+    from service.step import step
+
+    seq = jpeg_sequence
+    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0)]
+    init = {"op": "init", "config": {"preset": "baseline"}}
+    refs = []
+    for box in boxes:
+        state, out = step(None, seq.frames[0], {**init, "box": list(box)})
+        _, out1 = step(state, seq.frames[1], {"op": "update"})
+        refs.append([out["box"], out1["box"]])
+    pool = WorkerPool(
+        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        tids = ["t0", "t1"]
+        steps = [TargetStep(t, {**init, "box": list(b)}, None) for t, b in zip(tids, boxes)]
+        states, results, _ = await pool.step_frame(seq.frames[0], steps, {}, sid="m", ver=0)
+        pool.committed("m", 1)
+        held = pool.held("m", 1)
+        assert held["t0"][0] is not held["t1"][0]
+        with pytest.raises(ServiceError):
+            await pool.call({"op": "crash"}, prefer=held["t1"][0])
+        assert pool.restarts == 1
+        assert set(pool.held("m", 1)) == {"t0"}, "the other worker's tracker is still held"
+        hits = pool.affinity_hits
+        steps = [TargetStep(t, {"op": "update"}, states[t]) for t in tids]
+        _, results1, _ = await pool.step_frame(seq.frames[1], steps, {}, sid="m", ver=1)
+        assert pool.affinity_hits == hits + 1
+        assert [[r0["box"], r1["box"]] for r0, r1 in zip(results, results1)] == refs
+    finally:
+        await pool.close()
+
+
+async def test_a_pinned_target_the_split_would_move_hands_its_state_back_then_moves(jpeg_sequence):
+    """Durability `checkpoint` between checkpoints: every target's stored blob is older than its
+    live tracker, so each is pinned to its worker. The slow target's worker also holds a
+    baseline one; that one is asked for its state (`emit_state`) on the next frame, and on the
+    frame after, its blob current again, it moves. Boxes stay the pure step()'s."""
+    from service.pool import TargetStep
+    from service.step import step
+
+    seq = jpeg_sequence
+    configs = [{"preset": "full", "admm_iterations": 10}, {"preset": "baseline"}, {"preset": "baseline"}]
+    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0)]
+    n = 6
+    refs = []
+    for box, config in zip(boxes, configs):
+        state, out = step(None, seq.frames[0], {"op": "init", "config": config, "box": list(box)})
+        ref = [out["box"]]
+        for i in range(1, n):
+            state, out = step(state, seq.frames[i], {"op": "update"})
+            ref.append(out["box"])
+        refs.append(ref)
+    pool = WorkerPool(
+        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        tids = ["t0", "t1", "t2"]
+        steps = [
+            TargetStep(t, {"op": "init", "config": c, "box": list(b)}, None)
+            for t, c, b in zip(tids, configs, boxes)
+        ]
+        states, results, _ = await pool.step_frame(seq.frames[0], steps, {}, sid="p", ver=0)
+        pool.committed("p", 1)
+        stored = dict(states)  # what the store holds: the init states (the first checkpoint)
+        # as on the frames between two checkpoints: no stored blob is the live tracker's
+        current = dict.fromkeys(tids, False)
+        got = {t: [r["box"]] for t, r in zip(tids, results)}
+        emitted_at, alone_at = {}, None
+        for i in range(1, n):
+            steps = [
+                TargetStep(t, {"op": "update", "emit_state": False}, stored[t], current[t]) for t in tids
+            ]
+            states, results, _ = await pool.step_frame(seq.frames[i], steps, {}, sid="p", ver=i)
+            pool.committed("p", i + 1)
+            for t in tids:  # as the session manager keeps them
+                current[t] = bool(states[t])
+                if states[t]:
+                    stored[t] = states[t]
+                    emitted_at.setdefault(t, i)
+            held = pool.held("p", i + 1)
+            if alone_at is None and [t for t in tids if held[t][0] is held["t0"][0]] == ["t0"]:
+                alone_at = i
+            for t, r in zip(tids, results):
+                got[t].append(r["box"])
+        assert "t2" in emitted_at and "t0" not in emitted_at, emitted_at
+        assert alone_at is not None and alone_at > emitted_at["t2"], (emitted_at, alone_at)
+        assert [got[t] for t in tids] == refs
+    finally:
+        await pool.close()
