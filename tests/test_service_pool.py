@@ -16,6 +16,51 @@ from helpers.warmup import first_frames_after
 QUEUE = {"queue_max": 64, "queue_wait_s": 2.0}  # the admission queue of the tests that wait
 
 
+# Three targets of very different cost: one `full` with ten ADMM iterations (several times a
+# `baseline` update) and two `baseline`.
+UNEVEN_CONFIGS = [{"preset": "full", "admm_iterations": 10}, {"preset": "baseline"}, {"preset": "baseline"}]
+
+
+def _uneven_boxes(seq) -> list[tuple[float, ...]]:
+    return [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0)]
+
+
+def _pure_boxes(seq, boxes, configs, n: int) -> list[list]:
+    """Each target's boxes on frames 0..n-1 from the pure step(), one target at a time."""
+    from service.step import step
+
+    refs = []
+    for box, config in zip(boxes, configs):
+        state, out = step(None, seq.frames[0], {"op": "init", "config": config, "box": list(box)})
+        ref = [out["box"]]
+        for i in range(1, n):
+            state, out = step(state, seq.frames[i], {"op": "update"})
+            ref.append(out["box"])
+        refs.append(ref)
+    return refs
+
+
+async def _init_targets(pool: WorkerPool, sid: str, jpeg: bytes, boxes, configs):
+    """Session `sid`'s targets t0, t1, ... initialised on `jpeg` and committed as version 1:
+    (target ids, their states, their results)."""
+    from service.pool import TargetStep
+
+    tids = [f"t{i}" for i in range(len(boxes))]
+    steps = [
+        TargetStep(t, {"op": "init", "config": c, "box": list(b)}, None)
+        for t, c, b in zip(tids, configs, boxes)
+    ]
+    states, results, _ = await pool.step_frame(jpeg, steps, {}, sid=sid, ver=0)
+    pool.committed(sid, 1)
+    return tids, states, results
+
+
+def _two_workers() -> WorkerPool:
+    return WorkerPool(
+        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+
+
 @pytest.fixture
 async def pool():
     p = WorkerPool(1, max_inflight=1, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=5.0, **QUEUE)
@@ -252,45 +297,25 @@ async def test_a_frames_targets_are_split_by_cost_not_by_count(jpeg_sequence):
     alone, and the baseline target that moved (its blob travelled once) gives the same
     boxes as the pure step()."""
     from service.pool import TargetStep
-    from service.step import step
 
-    seq = jpeg_sequence
-    configs = [{"preset": "full", "admm_iterations": 10}, {"preset": "baseline"}, {"preset": "baseline"}]
-    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0)]
-    refs = []
-    for box, config in zip(boxes, configs):
-        state, out = step(None, seq.frames[0], {"op": "init", "config": config, "box": list(box)})
-        ref = [out["box"]]
-        for i in range(1, 5):
-            state, out = step(state, seq.frames[i], {"op": "update"})
-            ref.append(out["box"])
-        refs.append(ref)
-    pool = WorkerPool(
-        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
-    )
+    seq, configs = jpeg_sequence, UNEVEN_CONFIGS
+    boxes = _uneven_boxes(seq)
+    refs = _pure_boxes(seq, boxes, configs, 5)
+    pool = _two_workers()
     await pool.start()
     try:
-        tids = ["t0", "t1", "t2"]
-        steps = [
-            TargetStep(t, {"op": "init", "config": c, "box": list(b)}, None)
-            for t, c, b in zip(tids, configs, boxes)
-        ]
-        states, results, _ = await pool.step_frame(seq.frames[0], steps, {}, sid="c", ver=0)
-        pool.committed("c", 1)
+        tids, states, results = await _init_targets(pool, "c", seq.frames[0], boxes, configs)
         held = pool.held("c", 1)
         assert held["t0"][0] is held["t2"][0] is not held["t1"][0], "the init is dealt by count"
         got = {t: [r["box"]] for t, r in zip(tids, results)}
         for i in range(1, 5):
             steps = [TargetStep(t, {"op": "update"}, states[t]) for t in tids]
-            costs = dict(pool._costs["c"])
             states, results, _ = await pool.step_frame(seq.frames[i], steps, {}, sid="c", ver=i)
             pool.committed("c", i + 1)
             held = pool.held("c", i + 1)
             alone = [t for t in tids if held[t][0] is held["t0"][0]]
             if i >= 2:  # placed by update times (frame 1 is placed by the init's)
-                assert alone == ["t0"], (
-                    f"frame {i}: the slow target's worker also steps {alone[1:]} ({costs})"
-                )
+                assert alone == ["t0"], f"frame {i}: the slow target's worker also steps {alone[1:]}"
             for t, r in zip(tids, results):
                 got[t].append(r["box"])
         assert [got[t] for t in tids] == refs
@@ -314,9 +339,7 @@ async def test_a_crashed_worker_loses_only_the_trackers_it_held(jpeg_sequence):
         state, out = step(None, seq.frames[0], {**init, "box": list(box)})
         _, out1 = step(state, seq.frames[1], {"op": "update"})
         refs.append([out["box"], out1["box"]])
-    pool = WorkerPool(
-        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
-    )
+    pool = _two_workers()
     await pool.start()
     try:
         tids = ["t0", "t1"]
@@ -344,32 +367,14 @@ async def test_a_pinned_target_the_split_would_move_hands_its_state_back_then_mo
     baseline one; that one is asked for its state (`emit_state`) on the next frame, and on the
     frame after, its blob current again, it moves. Boxes stay the pure step()'s."""
     from service.pool import TargetStep
-    from service.step import step
 
-    seq = jpeg_sequence
-    configs = [{"preset": "full", "admm_iterations": 10}, {"preset": "baseline"}, {"preset": "baseline"}]
-    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0), (280.0, 60.0, 30.0, 36.0)]
-    n = 6
-    refs = []
-    for box, config in zip(boxes, configs):
-        state, out = step(None, seq.frames[0], {"op": "init", "config": config, "box": list(box)})
-        ref = [out["box"]]
-        for i in range(1, n):
-            state, out = step(state, seq.frames[i], {"op": "update"})
-            ref.append(out["box"])
-        refs.append(ref)
-    pool = WorkerPool(
-        2, max_inflight=4, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
-    )
+    seq, configs, n = jpeg_sequence, UNEVEN_CONFIGS, 6
+    boxes = _uneven_boxes(seq)
+    refs = _pure_boxes(seq, boxes, configs, n)
+    pool = _two_workers()
     await pool.start()
     try:
-        tids = ["t0", "t1", "t2"]
-        steps = [
-            TargetStep(t, {"op": "init", "config": c, "box": list(b)}, None)
-            for t, c, b in zip(tids, configs, boxes)
-        ]
-        states, results, _ = await pool.step_frame(seq.frames[0], steps, {}, sid="p", ver=0)
-        pool.committed("p", 1)
+        tids, states, results = await _init_targets(pool, "p", seq.frames[0], boxes, configs)
         stored = dict(states)  # what the store holds: the init states (the first checkpoint)
         # as on the frames between two checkpoints: no stored blob is the live tracker's
         current = dict.fromkeys(tids, False)
