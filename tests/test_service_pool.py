@@ -16,9 +16,13 @@ from helpers.warmup import first_frames_after
 QUEUE = {"queue_max": 64, "queue_wait_s": 2.0}  # the admission queue of the tests that wait
 
 
-# Three targets of very different cost: one `full` with ten ADMM iterations (several times a
-# `baseline` update) and two `baseline`.
-UNEVEN_CONFIGS = [{"preset": "full", "admm_iterations": 10}, {"preset": "baseline"}, {"preset": "baseline"}]
+# Three targets of very different cost: one `full` with ten ADMM iterations and 15 scales (22-30
+# ms an update here, where each `baseline` one takes 5-10 ms), and two `baseline`.
+UNEVEN_CONFIGS = [
+    {"preset": "full", "admm_iterations": 10, "num_scales": 15},
+    {"preset": "baseline"},
+    {"preset": "baseline"},
+]
 
 
 def _uneven_boxes(seq) -> list[tuple[float, ...]]:
@@ -291,8 +295,7 @@ async def test_a_frames_targets_go_to_the_workers_holding_them_in_any_order(jpeg
 
 
 async def test_a_frames_targets_are_split_by_cost_not_by_count(jpeg_sequence):
-    """Three targets on two workers, one `full` with ten ADMM iterations (several times a
-    `baseline` update) and two `baseline`. The init deals them by count (slow + baseline |
+    """Three targets on two workers, one slow and two `baseline` (UNEVEN_CONFIGS). The init deals them by count (slow + baseline |
     baseline); once placed by their measured update times, the slow target's worker steps it
     alone, and the baseline target that moved (its blob travelled once) gives the same
     boxes as the pure step()."""
