@@ -25,9 +25,7 @@ import argparse
 import asyncio
 import json
 import os
-import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,36 +33,24 @@ from pathlib import Path
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
 
-from bench_service import REPO, Service, _proc_cpu_s, _tree, create, free_port, load_frames, pct  # noqa: E402
+from bench_service import REPO, Service, _proc_cpu_s, _tree, create, load_frames, pct  # noqa: E402
 
 sys.path.insert(0, str(REPO))
 from service.framing import encode_message  # noqa: E402
+from tools.redis_server import PrivateRedis  # noqa: E402
 
 
-class PrivateRedis:
+class BenchRedis(PrivateRedis):
+    """The bench's own redis-server (tools.redis_server), with the INFO figures it reports."""
+
     def __init__(self):
-        exe = shutil.which("redis-server")
-        if exe is None:
-            raise SystemExit("redis-server is not installed (apt-get install redis-server)")
-        self.port = free_port()
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        self.proc = subprocess.Popen(
-            [exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
+        try:
+            super().__init__()
+        except FileNotFoundError as exc:
+            raise SystemExit(str(exc)) from None
         import redis
 
         self.client = redis.Redis(port=self.port)
-        deadline = time.monotonic() + 10
-        while True:
-            try:
-                self.client.ping()
-                return
-            except redis.exceptions.RedisError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.05)
 
     def stats(self) -> dict[str, float]:
         info = self.client.info()
@@ -73,10 +59,6 @@ class PrivateRedis:
             "cpu_s": float(info["used_cpu_user"]) + float(info["used_cpu_sys"]),
             "used_memory": float(info["used_memory"]),
         }
-
-    def stop(self) -> None:
-        self.proc.kill()
-        self.proc.wait(10)
 
 
 async def stream(url: str, sid: str, frames: list[bytes], fps: float, rtts: list[float]) -> None:
@@ -101,7 +83,7 @@ async def stream(url: str, sid: str, frames: list[bytes], fps: float, rtts: list
 
 
 def measure(
-    replicas: list[Service], redis: PrivateRedis, sessions: int, durability: str, args, frames, box
+    replicas: list[Service], redis: BenchRedis, sessions: int, durability: str, args, frames, box
 ) -> dict:
     config = {"preset": args.preset}
     base = redis.stats()
@@ -166,7 +148,7 @@ def main(argv=None) -> int:
         f"# {args.sequence}: {len(frames)} frames at 640x480, preset {args.preset}, pool {args.pool_size} "
         f"per replica, {args.fps:g} fps per session"
     )
-    redis = PrivateRedis()
+    redis = BenchRedis()
     services: list[Service] = []
     rows = []
     try:
