@@ -22,7 +22,6 @@ import asyncio
 import json
 import os
 import secrets
-import socket
 import statistics
 import subprocess
 import sys
@@ -45,6 +44,7 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
 from service.framing import encode_message  # noqa: E402
+from tools.ports import free_port  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data" / "sequences"
 WARMUP_FRAMES = 5  # first frames of a session are excluded from latency statistics
@@ -69,12 +69,6 @@ def load_frames(name: str, n: int, size=(640, 480), quality=90):
         img = cv2.resize(cv2.imread(str(p)), size, interpolation=cv2.INTER_AREA)
         frames.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])[1].tobytes())
     return frames, box
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Service:

@@ -12,17 +12,12 @@ It listens on a free loopback port, with persistence off as in production, and `
 from __future__ import annotations
 
 import shutil
-import socket
 import subprocess
 import time
 
+from tools.ports import free_port
+
 START_TIMEOUT_S = 10.0
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 class PrivateRedis:

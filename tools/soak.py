@@ -28,7 +28,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,18 +38,15 @@ from pathlib import Path
 import httpx
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from tools.ports import free_port  # noqa: E402
+
 DATA = REPO.parent / "shared" / "data" / "sequences"
 RSS_GROWTH_LIMIT = 0.10
 BURST_SETTLE_S = 10.0
 
 
 # ---------------------------------------------------------------- the service under test
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 class Service:
@@ -187,7 +183,6 @@ class Bursts:
 async def create_session(client: httpx.AsyncClient, frames, box, preset, bursts: Bursts, gen: int) -> str:
     """Create a session with the project's client at its default retry settings (all sessions
     start at once, at the beginning and in every burst); its retries are counted."""
-    sys.path.insert(0, str(REPO))
     from client import AsyncTrackerClient, RetryPolicy
 
     def count(_notice) -> None:
@@ -255,7 +250,6 @@ async def ws_frames(client, sid, frames, args, stop, measure, stats: SessionStat
     """One realtime stream at --fps until the soak stops or a burst makes this session reconnect."""
     from websockets.asyncio.client import connect
 
-    sys.path.insert(0, str(REPO))
     from service.framing import encode_message
 
     url = client.base_url.copy_with(scheme="ws", path=f"/v1/sessions/{sid}/stream")

@@ -24,7 +24,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tools.redis_server import PrivateRedis, free_port
+from tools.ports import free_port
+from tools.redis_server import PrivateRedis
 
 from helpers.rest import parse_metrics
 
