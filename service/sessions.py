@@ -707,24 +707,34 @@ class SessionManager:
                 self._dirty.pop(sid, None)
                 return 0
             after = self.checkpoints.after(ckpt, stale, rec.seq, scheduled=False, processed=0, now_ms=0)
-            new_ver = await self.store.commit(
-                sid,
-                token=token,
-                ver=rec.ver,
-                seq=rec.seq,
-                states={tid: blobs.get(tid) for tid in live},
-                last=rec.last or {},
-                ttl_ms=self.limits.ttl_ms,
-                meta={**rec.meta, "checkpoint": after},
-                processed=0,
-            )
+            states = {tid: blobs.get(tid) for tid in live}
+            await self._commit_unstepped(sid, token, rec, states, {**rec.meta, "checkpoint": after})
             committed = True
-            self.pool.carried(sid, rec.ver, new_ver)
             self._dirty.pop(sid, None)
             return 1
         finally:
             if not committed:
                 await self._release(sid, token)
+
+    async def _commit_unstepped(
+        self, sid: str, token: str, rec: SessionRecord, states: dict, meta: dict
+    ) -> int:
+        """Commit, under the lease, a change that tracks no frame (`seq`, the last result and the
+        counters stay; `states`: the new blobs, None = keep the stored one) and tell the pool
+        the trackers it holds for `rec.ver` are those of the new version. Returns it."""
+        new_ver = await self.store.commit(
+            sid,
+            token=token,
+            ver=rec.ver,
+            seq=rec.seq,
+            states=states,
+            last=rec.last or {},
+            ttl_ms=self.limits.ttl_ms,
+            meta=meta,
+            processed=0,
+        )
+        self.pool.carried(sid, rec.ver, new_ver)
+        return new_ver
 
     async def remove_target(self, sid: str, target_id: str, *, owner: str | None) -> None:
         """Remove one target: its state blob is freed in the same commit; nothing is tracked,
@@ -743,19 +753,9 @@ class SessionManager:
                     target=target_id,
                 )
             left = [t for t in targets if t["target_id"] != target_id]
-            new_ver = await self.store.commit(
-                sid,
-                token=token,
-                ver=rec.ver,
-                seq=rec.seq,
-                states={t["target_id"]: None for t in left},
-                last=rec.last or {},
-                ttl_ms=self.limits.ttl_ms,
-                meta={**rec.meta, "targets": left},
-                processed=0,
-            )
+            states = {t["target_id"]: None for t in left}
+            new_ver = await self._commit_unstepped(sid, token, rec, states, {**rec.meta, "targets": left})
             committed = True
-            self.pool.carried(sid, rec.ver, new_ver)
             if sid in self._dirty:
                 self._dirty[sid] = (new_ver, self._dirty[sid][1])
         finally:
