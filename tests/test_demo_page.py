@@ -125,6 +125,16 @@ def load_video(page, path: Path) -> str:
     return page.evaluate("window.trackerDemo.phase")
 
 
+def load_shared_video(page, tmp_path: Path) -> Path:
+    """Load the shared video, or its WebM transcode when this Chromium cannot decode H.264;
+    returns the file the page plays."""
+    if load_video(page, VIDEO) != "error":
+        return VIDEO
+    video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
+    assert load_video(page, video) == "select", "Chromium could not decode the WebM either"
+    return video
+
+
 @pytest.fixture(scope="module")
 def browser():
     # The fake media flags give getUserMedia a synthetic camera (for the webcam test) and no
@@ -154,10 +164,7 @@ def test_demo_page_tracks_a_video_live(browser, service_url, tmp_path):
         assert "ASTABSCF" in page.title()
         assert page.evaluate("window.trackerDemo.phase") == "empty"
 
-        video = VIDEO
-        if load_video(page, video) == "error":  # this Chromium cannot decode H.264
-            video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
-            assert load_video(page, video) == "select", "Chromium could not decode the WebM either"
+        video = load_shared_video(page, tmp_path)
         size = page.evaluate(
             "[document.getElementById('view').width, document.getElementById('view').height]"
         )
@@ -336,10 +343,7 @@ def test_demo_page_tracks_two_boxes_and_adds_one_while_streaming(browser, servic
     problems: list[str] = []
     page = open_page(browser, service_url, problems)
     try:
-        video = VIDEO
-        if load_video(page, video) == "error":
-            video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
-            assert load_video(page, video) == "select"
+        video = load_shared_video(page, tmp_path)
         page.select_option("#speed", PLAYBACK_RATE)
         page.fill("#label-input", "person")
         draw_box(page, FIRST_BOX)
@@ -414,10 +418,7 @@ def test_demo_page_removes_a_target_while_streaming(browser, service_url, tmp_pa
     problems: list[str] = []
     page = open_page(browser, service_url, problems)
     try:
-        video = VIDEO
-        if load_video(page, video) == "error":
-            video = transcode_to_webm(VIDEO, tmp_path / "oneperson.webm", TRACK_SECONDS)
-            assert load_video(page, video) == "select"
+        load_shared_video(page, tmp_path)
         page.select_option("#speed", PLAYBACK_RATE)
         draw_box(page, FIRST_BOX)
         draw_box(page, SECOND_BOX)
