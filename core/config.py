@@ -183,6 +183,11 @@ class TrackerConfig(BaseModel):
     deep_weight: float = Field(default=0.5, ge=0, le=1)  # 1 - β: weight of the deep response
     # adaptive fusion: the weight tilts per frame by (PSR_deep / PSR_HC) ** power (0 = fixed)
     deep_fusion_power: float = Field(default=0.0, ge=0, le=8)
+    # "a3dcf": instead, A3DCF's margin rule picks the weight per frame (core/filters/fusion.py)
+    deep_fusion_rule: Literal["psr", "a3dcf"] = "psr"
+    # True: the deep response is scaled by (HC filter's peak on its own model) / (deep filter's peak
+    # on its own model) before the weights apply, so that w = 0.5 weighs both blocks equally
+    deep_fusion_normalise: bool = False
     deep_weight_min: float = Field(default=0.1, ge=0, le=1)
     deep_weight_max: float = Field(default=0.9, ge=0, le=1)
     deep_sigma_factor: float = Field(default=0.125, gt=0, le=1)  # label σ / target size (measured)

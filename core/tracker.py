@@ -41,6 +41,7 @@ from core.config import TrackerConfig
 from core.errors import FrameSizeMismatchError, InvalidFrameError, NotInitializedError, StateFormatError
 from core.features.color import is_grey_frame
 from core.filters.bacf import Grid, irfft2
+from core.filters.fusion import a3dcf_deep_weight
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
 from core.filters.scale_dsst import ScaleFilter
@@ -252,15 +253,30 @@ class Tracker:
         response is sharper (PSR ** deep_fusion_power; power 0 keeps the weight fixed)."""
         cfg = self.config
         power = cfg.deep_fusion_power
-        if power <= 0:
+        if power <= 0 and cfg.deep_fusion_rule == "psr":
             return cfg.deep_weight
         assert self.hc is not None
         grid = self.hc.grid
-        hc_psr = _psr(irfft2(np.einsum("kmn,kmn->mn", detector.conj(), x_centre), grid))
-        deep_psr = _psr(irfft2(deep_r_hat, grid))
+        hc_r = irfft2(np.einsum("kmn,kmn->mn", detector.conj(), x_centre), grid)
+        deep_r = irfft2(deep_r_hat, grid)
+        if cfg.deep_fusion_rule == "a3dcf":
+            return a3dcf_deep_weight(hc_r, deep_r)
+        hc_psr, deep_psr = _psr(hc_r), _psr(deep_r)
         a = cfg.deep_weight * max(deep_psr, 1e-3) ** power
         b = (1 - cfg.deep_weight) * max(hc_psr, 1e-3) ** power
         return float(np.clip(a / (a + b), cfg.deep_weight_min, cfg.deep_weight_max))
+
+    def _deep_gain(self, detector: np.ndarray, deep: DeepBlock) -> np.float32:
+        """How much weaker the deep response is than the hand-crafted one at their usual strength:
+        the ratio of each filter's peak on its own feature model (the appearance it was trained
+        to answer). Derived from the state, so it follows the models as they learn."""
+        assert self.hc is not None
+        arrays, grid = self._arrays, self.hc.grid
+        hc_peak = irfft2(np.einsum("kmn,kmn->mn", detector.conj(), arrays[self.hc.name("model")]), grid).max()
+        deep_peak = irfft2(deep.response_on_hc_grid(arrays, arrays[deep.name("model")]), grid).max()
+        if not (hc_peak > 0 and deep_peak > 0):
+            return np.float32(1.0)
+        return np.float32(hc_peak / deep_peak)
 
     def _detect(
         self, s: TrackerScalars, image: np.ndarray, center: tuple[float, float], factors, with_deep=True
@@ -279,6 +295,8 @@ class Tracker:
             # 1 %, and the scale choice stays with the HC responses)
             deep_x = self._deep_features(s, deep, image, center=center)
             deep_r_hat = deep.response_on_hc_grid(arrays, deep_x)
+            if cfg.deep_fusion_normalise:
+                deep_r_hat = (deep_r_hat * self._deep_gain(detector, deep)).astype(np.complex64)
             weight = self._deep_weight(detector, x[len(scales) // 2], deep_r_hat)
         if cfg.scale_filter and len(scales) > 1:
             r_hat, r = self._respond(arrays["g_scale"], x)

@@ -46,6 +46,8 @@ HAND_CRAFTED = {
 DEEP = {
     "deep_weight": 0.2,
     "deep_fusion_power": 2.0,
+    "deep_fusion_rule": "a3dcf",
+    "deep_fusion_normalise": True,
     "deep_sigma_factor": 0.25,
     "deep_channels": 16,
     "deep_learning_rate": 0.03,

@@ -9,6 +9,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from golden.regenerate import clip as golden_clip
 from pydantic import ValidationError
 
 from core import Tracker, TrackerConfig, TrackerError
@@ -64,6 +65,42 @@ def test_deep_response_is_fused(clip):
         results[name] = [tracker.update(f) for f in frames[1:12]]
     assert [r.box for r in results["w0"]] == [r.box for r in results["full"]]
     assert [r.psr for r in results["w5"]] != [r.psr for r in results["full"]]
+
+
+def test_a3dcf_rule_picks_the_deep_share_per_frame():
+    # the fixed rule reports the configured share on every frame; A3DCF's rule picks one per frame
+    # from its grid (deep share 0.01 ... 0.70), and the response follows the choice. A real clip: on
+    # the synthetic one both maps have one clean peak, so the pull towards 0.5 always decides.
+    frames, box = golden_clip("Crossing")
+    shares, tracked = {}, {}
+    for rule in ("psr", "a3dcf"):
+        tracker = _tracker(preset="full-deep", deep_fusion_rule=rule)
+        tracker.record_diagnostics = True
+        tracker.init(frames[0], box)
+        shares[rule], tracked[rule] = [], []
+        for frame in frames[1:30]:
+            tracked[rule].append(tracker.update(frame).psr)
+            shares[rule].append(tracker.diagnostics["deep_share"])
+    assert set(shares["psr"]) == {0.5}
+    assert all(0.01 - 1e-9 <= w <= 0.70 + 1e-9 for w in shares["a3dcf"])
+    assert len(set(shares["a3dcf"])) > 1
+    assert tracked["a3dcf"] != tracked["psr"]
+
+
+def test_normalised_fusion_does_not_depend_on_the_deep_response_scale(clip):
+    # scaling the deep detector by 10 scales the deep response by 10: the normalised fusion
+    # divides it out (same detection), the plain weight does not
+    frames, boxes = clip
+    psr = {}
+    for normalise in (False, True):
+        for factor in (1.0, 10.0):
+            tracker = _tracker(preset="full-deep", deep_fusion_normalise=normalise)
+            tracker.init(frames[0], boxes[0])
+            name = tracker.deep.name("h_det")
+            tracker._arrays[name] = tracker._arrays[name] * np.float32(factor)
+            psr[normalise, factor] = tracker.update(frames[1]).psr
+    assert psr[True, 1.0] == pytest.approx(psr[True, 10.0], rel=1e-4)
+    assert abs(psr[False, 1.0] - psr[False, 10.0]) > 0.1
 
 
 @pytest.mark.parametrize(
