@@ -68,6 +68,10 @@ class _Worker:
         self.reader = reader
         self.writer = writer
         self.tasks_done = 0
+        # [sid, tid, tag] of trackers this worker holds that another worker has taken over (or
+        # whose session is gone): sent with its next request, so that it frees them at once
+        # instead of keeping them until its cache evicts them
+        self.stale: list[list[str]] = []
 
     @property
     def pid(self) -> int:
@@ -272,6 +276,8 @@ class WorkerPool:
             worker = await self._idle_worker(prefer, sticky)
             if prefer is not None and worker is not prefer and fallback is not None:
                 header, payload = fallback()
+            if worker.stale:
+                header, worker.stale = {**header, "drop": worker.stale}, []
             # The exchange runs in its own task: a caller that goes away (a WebSocket
             # closed mid-frame) must not leave a reply unread on the worker's socket.
             exchange = asyncio.get_running_loop().create_task(
@@ -398,6 +404,9 @@ class WorkerPool:
                 states[target.tid] = payload[offset : offset + n]
                 offset += n
                 by_tid[target.tid] = out
+                before = held_targets.get(target.tid)
+                if sid is not None and before is not None and before[0] is not worker:
+                    before[0].stale.append([sid, target.tid, before[1]])  # it moved: free the old one
                 if target.tid in header.get("tags", {}):
                     pending[target.tid] = (worker, header["tags"][target.tid])
             frame = header["frame"]
@@ -535,8 +544,11 @@ class WorkerPool:
         return blobs
 
     def forget(self, sid: str) -> None:
-        self._holders.pop(sid, None)
-        self._pending.pop(sid, None)
+        """The session is gone: its trackers are freed with each holder's next request."""
+        for table in (self._holders, self._pending):
+            _, held = table.pop(sid, (0, {}))
+            for tid, (worker, tag) in held.items():
+                worker.stale.append([sid, tid, tag])
         self._costs.pop(sid, None)
 
     async def ping(self, *, wait: bool = True) -> int:

@@ -120,6 +120,15 @@ class TrackerCache:
         entry = self._trackers.get((sid, tid))
         return entry[1] if entry is not None and entry[0] == tag else None
 
+    def drop(self, sid: str, tid: str, tag: str) -> None:
+        """Free the tracker held under `tag` (not a newer one of the same target)."""
+        entry = self._trackers.get((sid, tid))
+        if entry is not None and entry[0] == tag:
+            del self._trackers[(sid, tid)]
+
+    def keys(self) -> list[list[str]]:
+        return [list(key) for key in self._trackers]
+
     def keep_only(self, sid: str, live: set[str]) -> None:
         """Free the trackers of `sid`'s targets that are gone (removed since)."""
         for key in [key for key in self._trackers if key[0] == sid and key[1] not in live]:
@@ -183,6 +192,8 @@ def _export(header: dict, cache: TrackerCache) -> tuple[dict, bytes]:
 
 
 def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
+    for sid, tid, tag in header.get("drop", ()):  # trackers the pool moved elsewhere
+        cache.drop(sid, tid, tag)
     op = header.get("op")
     if op == "frame":
         return _step_frame(header, payload, cache)
@@ -190,7 +201,7 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
         return _export(header, cache)
     if op == "ping":  # also says what the worker set for itself (tests, debugging)
         env = {name: os.environ.get(name) for name in (*THREAD_ENV, PIXEL_CAP_ENV)}
-        return {"ok": True, "pid": os.getpid(), "env": env}, b""
+        return {"ok": True, "pid": os.getpid(), "env": env, "held": cache.keys()}, b""
     if op == "crash":  # test-only: die the way a native crash would
         os._exit(70)
     return {"ok": False, "error": f"unknown op {op!r}"}, b""

@@ -326,6 +326,45 @@ async def test_a_frames_targets_are_split_by_cost_not_by_count(jpeg_sequence):
         await pool.close()
 
 
+async def _trackers_on(pool: WorkerPool, worker) -> set[tuple[str, str]]:
+    """The (session, target) trackers `worker` holds, as it reports them."""
+    header, _, ran_on = await pool.call({"op": "ping"}, wait=True, prefer=worker, sticky=True)
+    assert ran_on is worker
+    return {(sid, tid) for sid, tid in header["held"]}
+
+
+async def test_a_moved_target_and_a_forgotten_session_free_their_trackers(jpeg_sequence):
+    """When the split moves a target to another worker, the worker it left frees its tracker with
+    its next request (not at cache eviction): every tracker is held by exactly one worker, the
+    one the pool sends it to. Forgetting the session frees all of them."""
+    from service.pool import TargetStep
+
+    seq, configs = jpeg_sequence, UNEVEN_CONFIGS
+    pool = _two_workers()
+    await pool.start()
+    try:
+        tids, states, _ = await _init_targets(pool, "c", seq.frames[0], _uneven_boxes(seq), configs)
+        workers = {w for w, _ in pool.held("c", 1).values()}
+        assert len(workers) == 2
+        moved = set()
+        for i in range(1, 5):
+            before = {t: w for t, (w, _) in pool.held("c", i).items()}
+            steps = [TargetStep(t, {"op": "update"}, states[t]) for t in tids]
+            states, _, _ = await pool.step_frame(seq.frames[i], steps, {}, sid="c", ver=i)
+            pool.committed("c", i + 1)
+            moved |= {t for t, (w, _) in pool.held("c", i + 1).items() if before[t] is not w}
+        assert moved, "the split moved no target (the slow one should end up alone)"
+        held = pool.held("c", 5)
+        for worker in workers:
+            expected = {("c", t) for t, (w, _) in held.items() if w is worker}
+            assert await _trackers_on(pool, worker) == expected
+        pool.forget("c")
+        for worker in workers:
+            assert await _trackers_on(pool, worker) == set()
+    finally:
+        await pool.close()
+
+
 async def test_a_crashed_worker_loses_only_the_trackers_it_held(jpeg_sequence):
     """Two targets of one session on two workers; the worker holding t1 crashes (serving
     another request). t0's tracker, on the other worker, stays held: the next frame steps it
