@@ -250,7 +250,8 @@ class Tracker:
 
     def _deep_weight(self, detector: np.ndarray, x_centre: np.ndarray, deep_r_hat: np.ndarray) -> float:
         """1 - β of §3.7: the configured weight, tilted per frame towards the block whose own
-        response is sharper (PSR ** deep_fusion_power; power 0 keeps the weight fixed)."""
+        response is sharper (PSR ** deep_fusion_power; power 0 keeps the weight fixed), or with
+        deep_fusion_rule "a3dcf" chosen per frame by A3DCF's margin rule (core/filters/fusion.py)."""
         cfg = self.config
         power = cfg.deep_fusion_power
         if power <= 0 and cfg.deep_fusion_rule == "psr":
