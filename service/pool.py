@@ -404,9 +404,6 @@ class WorkerPool:
                 states[target.tid] = payload[offset : offset + n]
                 offset += n
                 by_tid[target.tid] = out
-                before = held_targets.get(target.tid)
-                if sid is not None and before is not None and before[0] is not worker:
-                    before[0].stale.append([sid, target.tid, before[1]])  # it moved: free the old one
                 if target.tid in header.get("tags", {}):
                     pending[target.tid] = (worker, header["tags"][target.tid])
             frame = header["frame"]
@@ -417,6 +414,12 @@ class WorkerPool:
             latency["worker"] = max(latency["worker"], lat["worker"])  # the requests ran side by side
         if sid is not None:
             self._pending[sid] = ((ver or 0) + 1, pending)
+            # a held tracker that this frame did not carry on where it was (its target moved to
+            # another worker, or was removed) is freed with its worker's next request
+            for tid, (worker, tag) in held_targets.items():
+                now = pending.get(tid)
+                if now is None or now[0] is not worker:
+                    worker.stale.append([sid, tid, tag])
             measured = {tid: out["latency_ms"]["track"] for tid, out in by_tid.items()}
             self._costs[sid] = {**{tid: c for tid, c in costs.items() if tid in keep}, **measured}
             self._costs.move_to_end(sid)

@@ -333,10 +333,11 @@ async def _trackers_on(pool: WorkerPool, worker) -> set[tuple[str, str]]:
     return {(sid, tid) for sid, tid in header["held"]}
 
 
-async def test_a_moved_target_and_a_forgotten_session_free_their_trackers(jpeg_sequence):
+async def test_moved_removed_and_forgotten_targets_free_their_trackers(jpeg_sequence):
     """When the split moves a target to another worker, the worker it left frees its tracker with
     its next request (not at cache eviction): every tracker is held by exactly one worker, the
-    one the pool sends it to. Forgetting the session frees all of them."""
+    one the pool sends it to. A removed target's tracker and, once the session is forgotten,
+    all of them are freed the same way."""
     from service.pool import TargetStep
 
     seq, configs = jpeg_sequence, UNEVEN_CONFIGS
@@ -355,6 +356,18 @@ async def test_a_moved_target_and_a_forgotten_session_free_their_trackers(jpeg_s
             moved |= {t for t, (w, _) in pool.held("c", i + 1).items() if before[t] is not w}
         assert moved, "the split moved no target (the slow one should end up alone)"
         held = pool.held("c", 5)
+        for worker in workers:
+            expected = {("c", t) for t, (w, _) in held.items() if w is worker}
+            assert await _trackers_on(pool, worker) == expected
+        # t0 (the slow target, alone on its worker) and t1 are removed: the next frame steps t2
+        # alone, and t0's worker, which gets no request for this session, still frees its tracker
+        assert all(held[t][0] is not held["t0"][0] for t in ("t1", "t2"))
+        left = ["t2"]
+        steps = [TargetStep(t, {"op": "update"}, states[t]) for t in left]
+        await pool.step_frame(seq.frames[5], steps, {}, sid="c", ver=5)
+        pool.committed("c", 6)
+        held = pool.held("c", 6)
+        assert set(held) == set(left)
         for worker in workers:
             expected = {("c", t) for t, (w, _) in held.items() if w is worker}
             assert await _trackers_on(pool, worker) == expected
