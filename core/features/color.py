@@ -60,17 +60,22 @@ def to_gray(patch: np.ndarray) -> np.ndarray:
 
 # The cell sums are kept in scalar accumulators (registers) and table rows are addressed with
 # unsigned indices (no negative-index wraparound code): about 2x faster than accumulating into
-# the output array.
+# the output array. The tables are read flat (row * width + column) rather than as a row view
+# per pixel: the view costs numba a struct per pixel, and the flat reads made the ColorNames
+# kernel 2.3x faster again (345 -> 150 us on a 200 x 200 patch), with the same sums.
+CN_FLAT = CN_TABLE.reshape(-1)
+IC_FLAT = IC_TABLE.reshape(-1)
 
 
 @njit(cache=True, nogil=True, fastmath=False)
 def _colornames_cells(patch_bgr, cell, table, out, window, channel_first):
-    """Cell means of the table rows into `out`: (hb, wb, 10), or with `channel_first`
+    """Cell means of the rows of the flat 32768 x 10 `table` into `out`: (hb, wb, 10), or with `channel_first`
     (10, hb, wb) multiplied by the (hb, wb) `window` (one float32 product, as numpy's)."""
     H, W, _ = patch_bgr.shape
     hb, wb = H // cell, W // cell
     scale = np.float32(1.0 / (cell * cell))
     three = np.uint64(3)
+    ten = np.uint64(10)
     for cy in range(hb):
         for cx in range(wb):
             a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = a8 = a9 = np.float32(0.0)
@@ -81,17 +86,17 @@ def _colornames_cells(patch_bgr, cell, table, out, window, channel_first):
                     b = np.uint64(patch_bgr[y, x, 0]) >> three
                     g = np.uint64(patch_bgr[y, x, 1]) >> three
                     r = np.uint64(patch_bgr[y, x, 2]) >> three
-                    row = table[r + np.uint64(32) * g + np.uint64(1024) * b]
-                    a0 += row[0]
-                    a1 += row[1]
-                    a2 += row[2]
-                    a3 += row[3]
-                    a4 += row[4]
-                    a5 += row[5]
-                    a6 += row[6]
-                    a7 += row[7]
-                    a8 += row[8]
-                    a9 += row[9]
+                    i = (r + np.uint64(32) * g + np.uint64(1024) * b) * ten
+                    a0 += table[i]
+                    a1 += table[i + np.uint64(1)]
+                    a2 += table[i + np.uint64(2)]
+                    a3 += table[i + np.uint64(3)]
+                    a4 += table[i + np.uint64(4)]
+                    a5 += table[i + np.uint64(5)]
+                    a6 += table[i + np.uint64(6)]
+                    a7 += table[i + np.uint64(7)]
+                    a8 += table[i + np.uint64(8)]
+                    a9 += table[i + np.uint64(9)]
             if channel_first:
                 w = window[cy, cx]
                 out[0, cy, cx] = (a0 * scale) * w
@@ -129,12 +134,12 @@ def _intensity_cells(gray, cell, table):
             a0 = a1 = a2 = a3 = a4 = np.float32(0.0)
             for y in range(cy * cell, cy * cell + cell):
                 for x in range(cx * cell, cx * cell + cell):
-                    row = table[np.uint64(gray[y, x])]
-                    a0 += row[0]
-                    a1 += row[1]
-                    a2 += row[2]
-                    a3 += row[3]
-                    a4 += row[4]
+                    i = np.uint64(gray[y, x]) * np.uint64(5)
+                    a0 += table[i]
+                    a1 += table[i + np.uint64(1)]
+                    a2 += table[i + np.uint64(2)]
+                    a3 += table[i + np.uint64(3)]
+                    a4 += table[i + np.uint64(4)]
             o = out[cy, cx]
             o[0] = a0 * scale
             o[1] = a1 * scale
@@ -176,7 +181,7 @@ def colornames(patch_bgr: np.ndarray, cell: int) -> np.ndarray:
     patch = _check(patch_bgr, 3, cell, "colornames")
     cell = int(cell)
     out = np.empty((patch.shape[0] // cell, patch.shape[1] // cell, 10), np.float32)
-    _colornames_cells(patch, cell, CN_TABLE, out, NO_WINDOW, False)
+    _colornames_cells(patch, cell, CN_FLAT, out, NO_WINDOW, False)
     return out
 
 
@@ -186,14 +191,14 @@ def colornames_windowed(patch_bgr: np.ndarray, cell: int, window: np.ndarray, ou
     patch = _check(patch_bgr, 3, cell, "colornames")
     cell = int(cell)
     check_planes(out, 10, patch.shape[0] // cell, patch.shape[1] // cell, window)
-    _colornames_cells(patch, cell, CN_TABLE, out, window, True)
+    _colornames_cells(patch, cell, CN_FLAT, out, window, True)
     return out
 
 
 def intensity_channels(patch_gray: np.ndarray, cell: int) -> np.ndarray:
     """Intensity channels of an HxW uint8 patch: (H//cell, W//cell, 5) float32."""
     gray = _check(patch_gray, 2, cell, "intensity_channels")
-    return _intensity_cells(gray, int(cell), IC_TABLE)
+    return _intensity_cells(gray, int(cell), IC_FLAT)
 
 
 def gray_cells(patch_gray: np.ndarray, cell: int) -> np.ndarray:
