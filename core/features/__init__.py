@@ -13,7 +13,15 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from .color import colornames, colornames_windowed, gray_cells, intensity_channels, is_grey_frame, to_gray
+from .color import (
+    colornames,
+    colornames_windowed,
+    gray_cells,
+    gray_cells_windowed,
+    intensity_channels,
+    is_grey_frame,
+    to_gray,
+)
 from .hog import fhog, fhog_windowed
 from .patch import sample_patch, sample_patches
 
@@ -79,7 +87,8 @@ def extract_hc_windowed(
     `out`: C-contiguous float32 (hc_channel_count(kinds), H//cell, W//cell); `window` is float32
     (H//cell, W//cell). What a correlation filter wants per scale (channel-first, windowed),
     without the interleaved (H, W, K) intermediate and its transposed read: 'hog' and 'cn' write
-    their planes directly; 'gray' and 'ic' (1 and 5 channels) go through extract_hc."""
+    their planes directly, and so does 'gray'; 'ic' (5 channels, grey video) goes through
+    extract_hc."""
     if not kinds:
         raise ValueError("kinds must name at least one feature")
     K = hc_channel_count(kinds)
@@ -102,6 +111,8 @@ def extract_hc_windowed(
             if patch.ndim != 3:
                 raise ValueError("'cn' needs a colour (HxWx3) patch; grey sequences use 'ic'")
             colornames_windowed(patch, cell, window, planes)
+        elif kind == "gray":
+            gray_cells_windowed(to_gray(patch), cell, window, planes)
         else:
             cells = extract_hc(patch, cell, (kind,))
             np.multiply(cells.transpose(2, 0, 1), window, out=planes)

@@ -150,19 +150,30 @@ def _intensity_cells(gray, cell, table):
 
 
 @njit(cache=True, nogil=True, fastmath=False)
-def _gray_mean_cells(gray, cell):
+def _gray_mean_cells(gray, cell, out, window, channel_first):
+    """gray / 255 - 0.5 averaged over cells into `out`: (hb, wb, 1), or with `channel_first`
+    (1, hb, wb) multiplied by the (hb, wb) `window` (one float32 product, as numpy's).
+    The cell totals are integers, exact in any order, so the rows of a band of cells are added
+    column-wise first (a loop LLVM vectorises) and the columns of each cell after."""
     H, W = gray.shape
     hb, wb = H // cell, W // cell
-    out = np.empty((hb, wb, 1), np.float32)
     scale = 1.0 / (cell * cell * 255.0)
+    columns = np.empty(wb * cell, np.int32)
     for cy in range(hb):
+        columns[:] = 0
+        for y in range(cy * cell, cy * cell + cell):
+            row = gray[y]
+            for x in range(wb * cell):
+                columns[x] += np.int32(row[x])
         for cx in range(wb):
             total = 0
-            for y in range(cy * cell, cy * cell + cell):
-                for x in range(cx * cell, cx * cell + cell):
-                    total += np.int64(gray[y, x])
-            out[cy, cx, 0] = total * scale - 0.5
-    return out
+            for x in range(cx * cell, cx * cell + cell):
+                total += np.int64(columns[x])
+            value = np.float32(total * scale - 0.5)
+            if channel_first:
+                out[0, cy, cx] = value * window[cy, cx]
+            else:
+                out[cy, cx, 0] = value
 
 
 def _check(patch: np.ndarray, ndim: int, cell: int, what: str) -> np.ndarray:
@@ -204,4 +215,17 @@ def intensity_channels(patch_gray: np.ndarray, cell: int) -> np.ndarray:
 def gray_cells(patch_gray: np.ndarray, cell: int) -> np.ndarray:
     """gray / 255 - 0.5 averaged over cells of an HxW uint8 patch: (H//cell, W//cell, 1) float32."""
     gray = _check(patch_gray, 2, cell, "gray_cells")
-    return _gray_mean_cells(gray, int(cell))
+    cell = int(cell)
+    out = np.empty((gray.shape[0] // cell, gray.shape[1] // cell, 1), np.float32)
+    _gray_mean_cells(gray, cell, out, NO_WINDOW, False)
+    return out
+
+
+def gray_cells_windowed(patch_gray: np.ndarray, cell: int, window: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """gray_cells(patch_gray, cell).transpose(2, 0, 1) * window written into `out` (1, hb, wb)
+    float32, the same bytes without the intermediate."""
+    gray = _check(patch_gray, 2, cell, "gray_cells")
+    cell = int(cell)
+    check_planes(out, 1, gray.shape[0] // cell, gray.shape[1] // cell, window)
+    _gray_mean_cells(gray, cell, out, window, True)
+    return out
