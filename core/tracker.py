@@ -525,24 +525,21 @@ class Tracker:
         if self.deep is not None:
             assert deep_sample is not None
             blocks.append((self.deep, deep_sample))
-        gray = None
         for block, block_sample in blocks:
             mask = None
             if self.config.background_suppression:
-                if gray is None:
-                    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-                mask = self._mask(s, gray, block)
+                mask = self._mask(s, image, block)
             block.learn(
                 self._arrays, block_sample, first=first, frame_no=frame_no, mask=mask, rate_scale=rate_scale
             )
             block.last_mask = mask
 
-    def _mask(self, s: TrackerScalars, gray: np.ndarray, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
+    def _mask(self, s: TrackerScalars, image: np.ndarray, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
         """The saliency mask (§3.1) on a block's crop, at the current position and scale."""
         target_px = (s.base_h * s.scale, s.base_w * s.scale)
         cells = block.mask_cells(target_px, s.scale)
         return saliency_mask(
-            gray, (s.pos_y, s.pos_x), target_px, cells, block.grid, self.config.saliency_threshold
+            image, (s.pos_y, s.pos_x), target_px, cells, block.grid, self.config.saliency_threshold
         )
 
 

@@ -26,7 +26,8 @@ from core.features import (
     sample_patch,
     sample_patches,
 )
-from core.features.color import CN_TABLE, IC_TABLE
+from core.features.color import CN_TABLE, IC_TABLE, to_gray
+from core.features.patch import read_region
 from core.features.hog import fhog_windowed
 from core.features.resize import resize_area, resize_area_window
 
@@ -548,6 +549,38 @@ def test_tiny_window_is_at_least_one_pixel(rng):
     out = sample_patch(frame, (5.0, 7.0), (0, 0), (3, 3))
     # a 1-pixel window starts at floor(c) - 0 + 1: get_pixels' odd windows sit one pixel past c
     np.testing.assert_array_equal(out, np.full((3, 3), frame[6, 8]))
+
+
+def test_grey_of_the_read_region_samples_like_the_grey_frame(rng):
+    """The saliency mask converts only the region its window reads: sampled with the centre moved
+    by the region's corner, that gives the patch of the whole converted frame, byte for byte,
+    for windows inside, across and wholly outside the frame."""
+    cases = 0
+    for _ in range(400):
+        H, W = (int(v) for v in rng.integers(5, 90, 2))
+        frame = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        center = (float(rng.uniform(-40, H + 40)), float(rng.uniform(-40, W + 40)))
+        window = tuple(int(v) for v in rng.integers(1, 160, 2))
+        out = tuple(int(v) for v in rng.integers(4, 40, 2))
+        r0, r1, c0, c1 = read_region((H, W), center, window)
+        assert 0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W
+        region = to_gray(frame[r0:r1, c0:c1])
+        np.testing.assert_array_equal(
+            sample_patch(region, (center[0] - r0, center[1] - c0), window, out),
+            sample_patch(to_gray(frame), center, window, out),
+        )
+        cases += (r1 - r0, c1 - c0) != (H, W)
+    assert cases > 300  # most cases really read a smaller region
+
+
+def test_gray_cells_are_the_exact_cell_sums(rng):
+    """Integer cell totals (exact in any summation order), then one rounding to float32."""
+    gray = rng.integers(0, 256, (41, 37), dtype=np.uint8)
+    for cell in (1, 2, 4, 5):
+        hb, wb = 41 // cell, 37 // cell
+        totals = gray[: hb * cell, : wb * cell].astype(np.int64).reshape(hb, cell, wb, cell).sum(axis=(1, 3))
+        expected = (totals * (1.0 / (cell * cell * 255.0)) - 0.5).astype(np.float32)
+        np.testing.assert_array_equal(gray_cells(gray, cell)[:, :, 0], expected)
 
 
 # --------------------------------------------------------------------------- extract_hc

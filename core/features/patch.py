@@ -28,6 +28,19 @@ def window_origin(center: float, size: int) -> int:
     return math.floor(center) - size // 2 + 1
 
 
+def read_region(frame_hw, center_yx: tuple[float, float], window_hw) -> tuple[int, int, int, int]:
+    """Rows [r_start, r_stop) and columns [c_start, c_stop) of the frame that the window of
+    `window_hw` pixels centred at `center_yx` reads, border clamping included. A pointwise
+    conversion (BGR to grey) of just this region, sampled with the centre moved by
+    (-r_start, -c_start), gives the same patch as converting the whole frame."""
+    H, W = frame_hw
+    wh, ww = max(1, int(window_hw[0])), max(1, int(window_hw[1]))
+    r0, c0 = window_origin(center_yx[0], wh), window_origin(center_yx[1], ww)
+    r_start, c_start = max(min(r0, H - 1), 0), max(min(c0, W - 1), 0)
+    r_stop, c_stop = min(max(r0 + wh - 1, 0), H - 1) + 1, min(max(c0 + ww - 1, 0), W - 1) + 1
+    return r_start, r_stop, c_start, c_stop
+
+
 def _crop_clamped(frame: np.ndarray, r0: int, c0: int, wh: int, ww: int) -> np.ndarray:
     """frame[clip(r0 + i), clip(c0 + j)] for i < wh, j < ww: a view when the window is inside."""
     H, W = frame.shape[:2]

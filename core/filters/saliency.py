@@ -10,7 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from core.features.patch import sample_patch
+from core.features.color import to_gray
+from core.features.patch import read_region, sample_patch
 from core.filters.bacf import Grid
 
 SALIENCY_SIZE = 32
@@ -45,19 +46,23 @@ def _paste_centred(values: np.ndarray, grid: Grid) -> np.ndarray:
 
 
 def saliency_mask(
-    gray: np.ndarray,
+    image: np.ndarray,
     center_yx: tuple[float, float],
     target_px: tuple[float, float],
     target_cells: tuple[float, float],
     grid: Grid,
     threshold: float,
 ) -> np.ndarray:
-    """Binary mask (D_h, D_w) float32 of the salient cells of the target box."""
+    """Binary mask (D_h, D_w) float32 of the salient cells of the target box. `image` is the
+    frame, grey (HxW) or BGR; only the region the saliency window reads is converted to grey."""
     box = np.ones((grid.crop_h, grid.crop_w), dtype=np.float32)
     if min(target_px) <= MIN_TARGET_PX:
         return box
     window = (max(int(round(2 * target_px[0])), 1), max(int(round(2 * target_px[1])), 1))
-    patch = sample_patch(gray, center_yx, window, (SALIENCY_SIZE, SALIENCY_SIZE))
+    r_start, r_stop, c_start, c_stop = read_region(image.shape[:2], center_yx, window)
+    gray = to_gray(image[r_start:r_stop, c_start:c_stop])
+    center = (center_yx[0] - r_start, center_yx[1] - c_start)
+    patch = sample_patch(gray, center, window, (SALIENCY_SIZE, SALIENCY_SIZE))
     saliency = spectral_residual(patch.astype(np.float32) / 255.0)
     cells = (max(int(round(2 * target_cells[0])), 1), max(int(round(2 * target_cells[1])), 1))
     on_cells = cv2.resize(saliency, (cells[1], cells[0]), interpolation=cv2.INTER_LINEAR)
