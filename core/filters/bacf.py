@@ -141,9 +141,11 @@ def train_filter(
         h_crop = h_tilde
         if attention is not None:
             h_crop = h_crop * attention.masks(h_tilde, it)
+        if it == schedule.iterations - 1:
+            break  # h's spectrum and the multiplier step only feed a next iteration
         h_hat = crop_forward(h_crop, grid)
         update = np.float32(mu) * (g_hat - h_hat)
         l_hat = update if l_hat is None else l_hat + update
         mu = min(schedule.mu_beta * mu, schedule.mu_max)
     assert h_crop is not None, "an ADMM schedule has at least one iteration"
-    return g_hat.astype(np.complex64), h_crop
+    return g_hat.astype(np.complex64, copy=False), h_crop
