@@ -45,6 +45,7 @@ from core.filters.fusion import a3dcf_deep_weight
 from core.filters.newton import refine_peaks
 from core.filters.saliency import saliency_mask
 from core.filters.scale_dsst import ScaleFilter
+from core.filters.solver import inner, inner_stack
 from core.result import Box, TrackResult, TrackState
 from core.scalars import TrackerScalars, initial_scalars
 
@@ -241,7 +242,7 @@ class Tracker:
 
     def _respond(self, filt: np.ndarray, x: np.ndarray, deep_r_hat: np.ndarray | None = None, weight=0.0):
         assert self.hc is not None
-        r_hat = np.einsum("kmn,skmn->smn", filt.conj(), x)
+        r_hat = inner_stack(filt, x)
         if deep_r_hat is not None:
             # §3.7: r = beta r_HC + (1 - beta) r_DEEP, the deep spectrum already on the HC grid
             w = np.float32(weight)
@@ -258,7 +259,7 @@ class Tracker:
             return cfg.deep_weight
         assert self.hc is not None
         grid = self.hc.grid
-        hc_r = irfft2(np.einsum("kmn,kmn->mn", detector.conj(), x_centre), grid)
+        hc_r = irfft2(inner(detector, x_centre), grid)
         deep_r = irfft2(deep_r_hat, grid)
         if cfg.deep_fusion_rule == "a3dcf":
             return a3dcf_deep_weight(hc_r, deep_r)
@@ -273,7 +274,7 @@ class Tracker:
         to answer). Derived from the state, so it follows the models as they learn."""
         assert self.hc is not None
         arrays, grid = self._arrays, self.hc.grid
-        hc_peak = irfft2(np.einsum("kmn,kmn->mn", detector.conj(), arrays[self.hc.name("model")]), grid).max()
+        hc_peak = irfft2(inner(detector, arrays[self.hc.name("model")]), grid).max()
         deep_peak = irfft2(deep.response_on_hc_grid(arrays, arrays[deep.name("model")]), grid).max()
         if not (hc_peak > 0 and deep_peak > 0):
             return np.float32(1.0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core.filters.bacf import AdmmSchedule, Grid, embed, irfft2, rfft2, train_filter
-from core.filters.solver import energy, inner, solve
+from core.filters.solver import energy, inner, inner_stack, solve
 
 
 def _random_complex(rng, shape):
@@ -46,6 +46,39 @@ def test_energy_and_inner():
     v = _random_complex(rng, (3, 4))
     np.testing.assert_allclose(energy(x), np.sum(np.abs(x) ** 2, axis=0), rtol=1e-5)
     np.testing.assert_allclose(inner(x, v), np.sum(np.conj(x) * v, axis=0), rtol=1e-5)
+
+
+@pytest.mark.parametrize("shape", [(42, 50, 26), (37, 35, 18), (96, 25, 13), (1, 3, 2), (5, 7)])
+def test_channel_sums_are_einsums_bytes(shape):
+    """The numba kernels add the channels in einsum's order: the same bytes, not just close."""
+    rng = np.random.default_rng(sum(shape))
+    x = _random_complex(rng, shape)
+    v = _random_complex(rng, shape) * np.float32(3.0)
+    expected_energy = np.einsum("k...,k...->...", x.real, x.real) + np.einsum("k...,k...->...", x.imag, x.imag)
+    np.testing.assert_array_equal(energy(x), expected_energy)
+    got = inner(x, v)
+    assert got.dtype == np.complex64 and got.shape == shape[1:]
+    np.testing.assert_array_equal(got.view(np.float32), np.einsum("k...,k...->...", x.conj(), v).view(np.float32))
+    # a stack of samples (a filter against every scale), and a non-contiguous view
+    stack = _random_complex(rng, (5,) + shape)
+    np.testing.assert_array_equal(
+        inner_stack(x, stack).view(np.float32), np.einsum("k...,sk...->s...", x.conj(), stack).view(np.float32)
+    )
+    view = stack[:, ::-1][0]
+    np.testing.assert_array_equal(
+        inner(x, view).view(np.float32), np.einsum("k...,k...->...", x.conj(), view).view(np.float32)
+    )
+    # x^H v and v^T conj(x) are the same sums (products commute bit for bit)
+    np.testing.assert_array_equal(
+        inner(x, v).view(np.float32), np.einsum("k...,k...->...", v, x.conj()).view(np.float32)
+    )
+
+
+def test_channel_sums_keep_einsum_for_other_dtypes():
+    rng = np.random.default_rng(5)
+    x = (rng.standard_normal((3, 4)) + 1j * rng.standard_normal((3, 4))).astype(np.complex128)
+    assert inner(x, x).dtype == np.complex128 and energy(x).dtype == np.float64
+    np.testing.assert_allclose(inner(x, x).real, energy(x))
 
 
 def test_crop_is_central_block():

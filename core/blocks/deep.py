@@ -22,6 +22,7 @@ from core.blocks.base import REAL, ArrayShapes, FeatureBlock
 from core.config import TrackerConfig
 from core.features.patch import sample_patch
 from core.filters.bacf import Grid, rfft2
+from core.filters.solver import inner
 from core.filters.spectrum import resize_dft2
 
 PREFIX = "deep_"
@@ -96,5 +97,5 @@ class DeepBlock(FeatureBlock):
 
     def response_on_hc_grid(self, arrays: dict, x_hat: np.ndarray) -> np.ndarray:
         """The deep response spectrum on the HC grid, (M, N//2+1) complex64."""
-        r_hat = np.einsum("kmn,kmn->mn", self.detection_filter(arrays).conj(), x_hat)
+        r_hat = inner(self.detection_filter(arrays), x_hat)
         return resize_dft2(r_hat, self.grid, self.hc_grid)

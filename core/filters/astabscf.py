@@ -11,7 +11,7 @@ import numpy as np
 
 from core.filters.attention import ChannelAttention
 from core.filters.bacf import AdmmSchedule, Grid, crop_forward, crop_inverse, train_filter
-from core.filters.solver import energy
+from core.filters.solver import energy, inner
 from core.filters.spatial_weight import reference_bowl, update_weight
 
 
@@ -52,7 +52,7 @@ def train_block(
     if cfg.background_suppression and mask is not None:
         x_mask = crop_forward(crop_inverse(model, grid) * mask, grid)
         g_mask, h_mask = train_filter(x_mask, label, grid, plain, lam)
-        coupled = np.einsum("kmn,kmn->mn", g_mask, x_mask.conj())  # conj(s_hat) = x_m^H g_m
+        coupled = inner(x_mask, g_mask)  # x_m^H g_m = conj(s_hat), s_hat = g_m^H x_m
         blended = ((label + np.float32(cfg.gamma) * coupled) / np.float32(1 + cfg.gamma)).astype(np.complex64)
         label_weight = 1.0 / (1.0 + cfg.gamma)
 
