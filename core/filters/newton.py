@@ -13,6 +13,8 @@ the convention of the BACF code.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 
@@ -26,6 +28,25 @@ def signed_index(idx: np.ndarray, n: int) -> np.ndarray:
     """Grid index -> signed displacement in [-floor((n-1)/2), ceil((n-1)/2)]."""
     half = (n - 1) // 2
     return (idx + half) % n - half
+
+
+@lru_cache(maxsize=64)
+def _frequency_tables(M: int, N: int, Nh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per grid (built once, read-only): the row and column frequencies and their derivative
+    factors, d^0, d^1, d^2 of exp(i ky py) per row frequency, and of exp(i kx px) per column
+    frequency times the half-spectrum weight of the column."""
+    ky = signed_freqs(M)
+    kx = np.arange(Nh, dtype=np.float64)
+    wx = np.full(kx.shape, 2.0)
+    wx[0] = 1.0
+    if N % 2 == 0:
+        wx[-1] = 1.0
+    ky_powers = np.stack([np.ones_like(ky), 1j * ky, -(ky**2)])
+    kx_powers = np.stack([np.ones_like(kx), 1j * kx, -(kx**2)], axis=1) * wx[:, None]
+    tables = (ky, kx, ky_powers, kx_powers)
+    for table in tables:
+        table.flags.writeable = False
+    return tables
 
 
 def refine_peaks(
@@ -47,18 +68,10 @@ def refine_peaks(
         return dy0, dx0, grid_val
 
     R = r_hat.astype(np.complex128)
-    ky = signed_freqs(M)
-    kx = np.arange(r_hat.shape[2], dtype=np.float64)
-    wx = np.full(kx.shape, 2.0)
-    wx[0] = 1.0
-    if N % 2 == 0:
-        wx[-1] = 1.0
+    ky, kx, ky_powers, kx_powers = _frequency_tables(M, N, r_hat.shape[2])
     T = float(M * N)
     py = 2 * np.pi * dy0 / M
     px = 2 * np.pi * dx0 / N
-
-    ky_powers = np.stack([np.ones_like(ky), 1j * ky, -(ky**2)])  # d^0, d^1, d^2 of exp(i ky py)
-    kx_powers = np.stack([np.ones_like(kx), 1j * kx, -(kx**2)], axis=1) * wx[:, None]
 
     def evaluate(py, px):
         """(S, 3, 3) table F[a, b] = d^a/dpy^a d^b/dpx^b f, from two batched matrix products."""
