@@ -27,8 +27,8 @@ from core.features import (
     sample_patches,
 )
 from core.features.color import CN_TABLE, IC_TABLE, to_gray
-from core.features.patch import read_region
 from core.features.hog import fhog_windowed
+from core.features.patch import read_region
 from core.features.resize import resize_area, resize_area_window
 
 from helpers.data import DATA_DIR

@@ -54,15 +54,20 @@ def test_channel_sums_are_einsums_bytes(shape):
     rng = np.random.default_rng(sum(shape))
     x = _random_complex(rng, shape)
     v = _random_complex(rng, shape) * np.float32(3.0)
-    expected_energy = np.einsum("k...,k...->...", x.real, x.real) + np.einsum("k...,k...->...", x.imag, x.imag)
+    expected_energy = np.einsum("k...,k...->...", x.real, x.real) + np.einsum(
+        "k...,k...->...", x.imag, x.imag
+    )
     np.testing.assert_array_equal(energy(x), expected_energy)
     got = inner(x, v)
     assert got.dtype == np.complex64 and got.shape == shape[1:]
-    np.testing.assert_array_equal(got.view(np.float32), np.einsum("k...,k...->...", x.conj(), v).view(np.float32))
+    np.testing.assert_array_equal(
+        got.view(np.float32), np.einsum("k...,k...->...", x.conj(), v).view(np.float32)
+    )
     # a stack of samples (a filter against every scale), and a non-contiguous view
     stack = _random_complex(rng, (5,) + shape)
     np.testing.assert_array_equal(
-        inner_stack(x, stack).view(np.float32), np.einsum("k...,sk...->s...", x.conj(), stack).view(np.float32)
+        inner_stack(x, stack).view(np.float32),
+        np.einsum("k...,sk...->s...", x.conj(), stack).view(np.float32),
     )
     view = stack[:, ::-1][0]
     np.testing.assert_array_equal(
