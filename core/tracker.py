@@ -28,7 +28,7 @@ while the target is lost; it keeps searching around the last confident position.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -69,6 +69,8 @@ class Detection:
     deep_x: np.ndarray | None  # the deep block's spectrum at the centre scale
     response: np.ndarray  # the (fused) response the translation was read from, (M, N)
     deep_weight: float  # the deep block's share of that response (0 without one)
+    # its half spectrum, kept only while the peak is not located yet (see Tracker._located)
+    response_hat: np.ndarray | None = None
 
 
 def _check_frame(frame) -> np.ndarray:
@@ -281,10 +283,19 @@ class Tracker:
         return np.float32(hc_peak / deep_peak)
 
     def _detect(
-        self, s: TrackerScalars, image: np.ndarray, center: tuple[float, float], factors, with_deep=True
+        self,
+        s: TrackerScalars,
+        image: np.ndarray,
+        center: tuple[float, float],
+        factors,
+        with_deep=True,
+        locate=True,
     ) -> Detection:
         """Search the windows centred at `center` at the scales s.scale * factors (HC) and at
-        s.scale (deep, unless with_deep is False)."""
+        s.scale (deep, unless with_deep is False). With `locate` False (one scale only) the
+        response is computed but its peak is not refined and its PSR not measured: dy, dx and
+        psr stay 0 until `_located` fills them in, for the re-detection candidates that need
+        them."""
         cfg, hc, deep, arrays = self.config, self.hc, self.deep, self._arrays
         assert hc is not None
         scales = s.scale * factors
@@ -311,6 +322,23 @@ class Tracker:
             measured = centre
         else:
             r_hat, r = self._respond(detector, x, deep_r_hat, weight)
+            if not locate:
+                assert len(scales) == 1, "an unlocated detection has one scale"
+                return Detection(
+                    center=center,
+                    scale=s.scale,
+                    dy=0.0,
+                    dx=0.0,
+                    scale_factor=float(factors[0]),
+                    measured=0,
+                    translation_scale=float(scales[0]),
+                    psr=0.0,
+                    x=x,
+                    deep_x=deep_x,
+                    response=r[0],
+                    deep_weight=weight,
+                    response_hat=r_hat[0],
+                )
             dys, dxs, values = refine_peaks(r_hat, r, cfg.newton_iterations)
             best = int(np.argmax(values))
             dy, dx, response = float(dys[best]), float(dxs[best]), r[best]
@@ -348,10 +376,10 @@ class Tracker:
         for oy in (-1, 0, 1):
             for ox in (-1, 0, 1):
                 center = self._clamped(s, s.anchor_y + oy * step, s.anchor_x + ox * step)
-                coarse.append(self._detect(s, image, center, _NO_SCALE_CHANGE, with_deep=False))
+                coarse.append(self._detect(s, image, center, _NO_SCALE_CHANGE, with_deep=False, locate=False))
         coarse.sort(key=lambda d: float(d.response.max()), reverse=True)
         best: Detection | None = None
-        for candidate in coarse[: cfg.redetect_refine]:
+        for candidate in map(self._located, coarse[: cfg.redetect_refine]):
             cell_px = self._cell_px(candidate)
             peak = self._clamped(
                 s, candidate.center[0] + candidate.dy * cell_px, candidate.center[1] + candidate.dx * cell_px
@@ -365,6 +393,14 @@ class Tracker:
         if best.psr > current.psr and best.psr >= max(cfg.redetect_min_quality * s.psr_ref, floor_psr):
             return best
         return None
+
+    def _located(self, det: Detection) -> Detection:
+        """An unlocated one-scale detection with its peak refined and its PSR measured, the
+        values _detect gives it when it locates at once."""
+        if det.response_hat is None:
+            return det
+        dys, dxs, _ = refine_peaks(det.response_hat[None], det.response[None], self.config.newton_iterations)
+        return replace(det, dy=float(dys[0]), dx=float(dxs[0]), psr=_psr(det.response), response_hat=None)
 
     def _cell_px(self, det: Detection) -> float:
         assert self.hc is not None

@@ -108,6 +108,26 @@ def test_redetection_finds_a_target_that_reappears_far_away():
     assert iou(stuck[-1].box, boxes[-1]) < 0.1, "without re-detection the target is out of reach"
 
 
+def test_a_candidate_located_later_is_the_candidate_located_at_once():
+    """Re-detection locates the peak (Newton, PSR) only of the coarse candidates it refines; done
+    later, that gives exactly the values a detection that locates at once has."""
+    frames, boxes = _jump_clip()
+    tracker = Tracker(TrackerConfig(**{**PAPER, **GATED, "redetect": True}))
+    tracker.init(frames[0], boxes[0])
+    for frame in frames[1:6]:
+        tracker.update(frame)
+    s = tracker._require_scalars("test")
+    ones = np.ones(1)
+    for center in [(s.pos_y, s.pos_x), (s.pos_y + 30.0, s.pos_x - 25.0)]:
+        at_once = tracker._detect(s, frames[6], center, ones, with_deep=False)
+        unlocated = tracker._detect(s, frames[6], center, ones, with_deep=False, locate=False)
+        assert unlocated.response_hat is not None and unlocated.psr == 0.0
+        later = tracker._located(unlocated)
+        assert (later.dy, later.dx, later.psr) == (at_once.dy, at_once.dx, at_once.psr)
+        assert later.response_hat is None and at_once.psr > 0
+        np.testing.assert_array_equal(later.response, at_once.response)
+
+
 def test_a_vanished_target_is_reported_lost_and_no_candidate_is_accepted():
     scene = Scene(seed=3)
     frames, boxes = [], []
