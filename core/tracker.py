@@ -43,7 +43,7 @@ from core.features.color import is_grey_frame
 from core.filters.bacf import Grid, irfft2
 from core.filters.fusion import a3dcf_deep_weight
 from core.filters.newton import refine_peaks
-from core.filters.saliency import saliency_mask
+from core.filters.saliency import mask_on_cells, target_saliency
 from core.filters.scale_dsst import ScaleFilter
 from core.filters.solver import inner, inner_stack
 from core.result import Box, TrackResult, TrackState
@@ -562,22 +562,27 @@ class Tracker:
         if self.deep is not None:
             assert deep_sample is not None
             blocks.append((self.deep, deep_sample))
+        saliency = None
+        if self.config.background_suppression:  # one saliency map, each block's cells of it
+            saliency = target_saliency(image, (s.pos_y, s.pos_x), self._target_px(s))
         for block, block_sample in blocks:
             mask = None
             if self.config.background_suppression:
-                mask = self._mask(s, image, block)
+                mask = self._mask(s, saliency, block)
             block.learn(
                 self._arrays, block_sample, first=first, frame_no=frame_no, mask=mask, rate_scale=rate_scale
             )
             block.last_mask = mask
 
-    def _mask(self, s: TrackerScalars, image: np.ndarray, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
-        """The saliency mask (§3.1) on a block's crop, at the current position and scale."""
-        target_px = (s.base_h * s.scale, s.base_w * s.scale)
-        cells = block.mask_cells(target_px, s.scale)
-        return saliency_mask(
-            image, (s.pos_y, s.pos_x), target_px, cells, block.grid, self.config.saliency_threshold
-        )
+    @staticmethod
+    def _target_px(s: TrackerScalars) -> tuple[float, float]:
+        return (s.base_h * s.scale, s.base_w * s.scale)
+
+    def _mask(self, s: TrackerScalars, saliency, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
+        """The saliency mask (§3.1) on a block's crop, at the current position and scale, from
+        the frame's target_saliency."""
+        cells = block.mask_cells(self._target_px(s), s.scale)
+        return mask_on_cells(saliency, cells, block.grid, self.config.saliency_threshold)
 
 
 def _open_backbone(config: TrackerConfig):

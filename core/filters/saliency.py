@@ -45,25 +45,31 @@ def _paste_centred(values: np.ndarray, grid: Grid) -> np.ndarray:
     return out
 
 
-def saliency_mask(
-    image: np.ndarray,
-    center_yx: tuple[float, float],
-    target_px: tuple[float, float],
-    target_cells: tuple[float, float],
-    grid: Grid,
-    threshold: float,
-) -> np.ndarray:
-    """Binary mask (D_h, D_w) float32 of the salient cells of the target box. `image` is the
-    frame, grey (HxW) or BGR; only the region the saliency window reads is converted to grey."""
-    box = np.ones((grid.crop_h, grid.crop_w), dtype=np.float32)
+def target_saliency(
+    image: np.ndarray, center_yx: tuple[float, float], target_px: tuple[float, float]
+) -> np.ndarray | None:
+    """Spectral-residual saliency (SALIENCY_SIZE x SALIENCY_SIZE, in [0, 1]) of the window twice
+    the target's size around it, or None for a target too small to mask (the box is used).
+    `image` is the frame, grey (HxW) or BGR; only the region the window reads is converted to
+    grey. It does not depend on a block's grid, so the blocks of a tracker share it."""
     if min(target_px) <= MIN_TARGET_PX:
-        return box
+        return None
     window = (max(int(round(2 * target_px[0])), 1), max(int(round(2 * target_px[1])), 1))
     r_start, r_stop, c_start, c_stop = read_region(image.shape[:2], center_yx, window)
     gray = to_gray(image[r_start:r_stop, c_start:c_stop])
     center = (center_yx[0] - r_start, center_yx[1] - c_start)
     patch = sample_patch(gray, center, window, (SALIENCY_SIZE, SALIENCY_SIZE))
-    saliency = spectral_residual(patch.astype(np.float32) / 255.0)
+    return spectral_residual(patch.astype(np.float32) / 255.0)
+
+
+def mask_on_cells(
+    saliency: np.ndarray | None, target_cells: tuple[float, float], grid: Grid, threshold: float
+) -> np.ndarray:
+    """Binary mask (D_h, D_w) float32 of the salient cells of the target box, from
+    `target_saliency` (None, or a mask too sparse to trust: the whole box)."""
+    box = np.ones((grid.crop_h, grid.crop_w), dtype=np.float32)
+    if saliency is None:
+        return box
     cells = (max(int(round(2 * target_cells[0])), 1), max(int(round(2 * target_cells[1])), 1))
     on_cells = cv2.resize(saliency, (cells[1], cells[0]), interpolation=cv2.INTER_LINEAR)
     on_cells = on_cells * np.outer(np.hanning(cells[0]), np.hanning(cells[1])).astype(np.float32)
@@ -74,3 +80,16 @@ def saliency_mask(
     if mask.sum() < MIN_MASK_FRACTION * mask.size:
         return box
     return mask
+
+
+def saliency_mask(
+    image: np.ndarray,
+    center_yx: tuple[float, float],
+    target_px: tuple[float, float],
+    target_cells: tuple[float, float],
+    grid: Grid,
+    threshold: float,
+) -> np.ndarray:
+    """Binary mask (D_h, D_w) float32 of the salient cells of the target box: mask_on_cells of
+    target_saliency."""
+    return mask_on_cells(target_saliency(image, center_yx, target_px), target_cells, grid, threshold)
