@@ -530,7 +530,7 @@ class Tracker:
 
     @staticmethod
     def _box(s: TrackerScalars) -> Box:
-        h, w = s.base_h * s.scale, s.base_w * s.scale
+        h, w = Tracker._target_px(s)
         return (s.pos_x - w / 2, s.pos_y - h / 2, w, h)
 
     def _next_state(self, s: TrackerScalars, confidence: float, quality: float) -> TrackState:
@@ -562,13 +562,11 @@ class Tracker:
         if self.deep is not None:
             assert deep_sample is not None
             blocks.append((self.deep, deep_sample))
-        saliency = None
-        if self.config.background_suppression:  # one saliency map, each block's cells of it
-            saliency = target_saliency(image, (s.pos_y, s.pos_x), self._target_px(s))
+        suppress = self.config.background_suppression
+        # one saliency map per frame, each block takes its own cells of it
+        saliency = target_saliency(image, (s.pos_y, s.pos_x), self._target_px(s)) if suppress else None
         for block, block_sample in blocks:
-            mask = None
-            if self.config.background_suppression:
-                mask = self._mask(s, saliency, block)
+            mask = self._mask(s, saliency, block) if suppress else None
             block.learn(
                 self._arrays, block_sample, first=first, frame_no=frame_no, mask=mask, rate_scale=rate_scale
             )
@@ -576,6 +574,7 @@ class Tracker:
 
     @staticmethod
     def _target_px(s: TrackerScalars) -> tuple[float, float]:
+        """The target's (height, width) in pixels at the current scale."""
         return (s.base_h * s.scale, s.base_w * s.scale)
 
     def _mask(self, s: TrackerScalars, saliency, block: HandCraftedBlock | DeepBlock) -> np.ndarray:
