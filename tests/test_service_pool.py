@@ -16,10 +16,12 @@ from helpers.warmup import first_frames_after
 QUEUE = {"queue_max": 64, "queue_wait_s": 2.0}  # the admission queue of the tests that wait
 
 
-# Three targets of very different cost: one `full` with ten ADMM iterations and 15 scales (22-30
-# ms an update here, where each `baseline` one takes 5-10 ms), and two `baseline`.
+# Three targets of very different cost: one `full` with ten ADMM iterations and 31 scales (23-27
+# ms an update here, where each `baseline` one takes 4-6 ms), and two `baseline`. With 15 scales
+# the tracker speed-ups of 2026-12-17 brought the slow one down to 15-20 ms, close enough to two
+# baseline updates plus a move that a hiccup on one frame could undo the placement.
 UNEVEN_CONFIGS = [
-    {"preset": "full", "admm_iterations": 10, "num_scales": 15},
+    {"preset": "full", "admm_iterations": 10, "num_scales": 31},
     {"preset": "baseline"},
     {"preset": "baseline"},
 ]
