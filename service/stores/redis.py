@@ -274,18 +274,18 @@ class RedisStore:
             raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
 
     async def _set_then_script(
-        self, blobs: dict[str, bytes], ttl_ms: int, script, keys: list, args: list, then=None
+        self, blobs: dict[str, bytes], ttl_ms: int, script, keys: list, args: list, extra: tuple = ()
     ):
-        """SET the blobs (key -> bytes) and run `script` in one round trip (`then(pipe)` may
-        queue more commands after it). EVALSHA directly: redis-py's pipelined scripts check
-        SCRIPT EXISTS first, which costs a second round trip."""
+        """SET the blobs (key -> bytes) and run `script` in one round trip (`extra`: more
+        commands, as argument tuples, to send after it). EVALSHA directly: redis-py's pipelined
+        scripts check SCRIPT EXISTS first, which costs a second round trip."""
         for attempt in (1, 2):
             async with self.redis.pipeline(transaction=False) as pipe:
                 for key, blob in blobs.items():
                     pipe.set(key, blob, px=ttl_ms)
                 pipe.evalsha(script.sha, len(keys), *keys, *args)
-                if then is not None:
-                    then(pipe)
+                for command in extra:
+                    pipe.execute_command(*command)
                 try:
                     replies = await self._call(pipe.execute())
                     return replies[len(blobs)]
@@ -438,11 +438,10 @@ class RedisStore:
         expires_ms = _now_ms() + ttl_ms
         owner = self._owners.get(sid)
 
-        def slide_indexes(pipe) -> None:
-            # the indexes are in another slot (cluster): their scores slide beside the script
-            pipe.zadd(self._index, {sid: expires_ms}, xx=True, gt=True)
-            if owner is not None:
-                pipe.zadd(self._owner_index(owner), {sid: expires_ms}, xx=True, gt=True)
+        # the indexes are in another slot (cluster): their scores slide beside the script
+        slide_indexes = [("ZADD", self._index, "XX", "GT", expires_ms, sid)]
+        if owner is not None:
+            slide_indexes.append(("ZADD", self._owner_index(owner), "XX", "GT", expires_ms, sid))
 
         result = await self._set_then_script(
             blobs,
@@ -462,7 +461,7 @@ class RedisStore:
                 self._blob_prefix(sid),
                 int(processed),
             ],
-            then=slide_indexes,
+            extra=tuple(slide_indexes),
         )
         if result < 0 and blobs:
             await self._call(self.redis.delete(*blobs))  # the losing writer's blobs
