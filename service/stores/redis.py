@@ -32,8 +32,14 @@ deleted (and would expire anyway).
 
 Each replica keeps the last state blobs it saw per session, keyed by `ver`: a read then fetches
 the blobs only when another replica has committed since. `ver` names one immutable state, so the
-cache is exact, never stale (read 0.64 -> 0.14 ms, same section). Connection errors become 503 state_store_unavailable; the client retries with backoff,
-has timeouts and health checks, so it reconnects by itself after a Redis restart.
+cache is exact, never stale (read 0.64 -> 0.14 ms, same section). Connection errors become 503
+state_store_unavailable; the client retries with backoff, has timeouts and health checks, so it
+reconnects by itself after a Redis restart.
+
+On a single Redis, the round trip of a commit or a create goes through `service.stores.resp`, a
+lean pipeline that writes the same commands and parses the replies with hiredis; redis-py's
+asyncio client spent 0.4 ms more of Python on each (0.57-0.63 against 0.84-1.07 ms for a
+commit, paced as frames are). Everything else, and everything on a Cluster, goes through redis-py.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
+from service.stores.resp import RespConnectionError, RespError, RespPipeline
 
 # KEYS: index, owner index   ARGV: sid, now_ms, ttl_ms, max_sessions, max_per_owner (0 = no
 # per-key limit: the owner index is left alone). Drops expired entries, then takes a place for
@@ -218,12 +225,19 @@ class RedisStore:
         scheme, sep, rest = url.partition("://")
         self.cluster = scheme in CLUSTER_SCHEMES
         self.redis: aioredis.Redis | aioredis.RedisCluster
+        self._lean: RespPipeline | None = None  # a Cluster's commands go to their slots' nodes
         if self.cluster:
             # Any node of the cluster will do: the client learns the slot map from it and follows
             # MOVED / ASK redirections when slots move.
             self.redis = aioredis.RedisCluster.from_url(CLUSTER_SCHEMES[scheme] + sep + rest, **options)
         else:
-            self.redis = aioredis.Redis.from_url(url, **options)
+            single = aioredis.Redis.from_url(url, **options)
+            self.redis = single
+            # the per-frame round trip (commit, create) on a single Redis: redis-py costs 0.4 ms
+            # more of cold Python per commit (service.stores.resp); None over TLS
+            self._lean = RespPipeline.for_redis_py(
+                single.connection_pool, timeout_s=socket_timeout_s, connect_timeout_s=connect_timeout_s
+            )
         self._reserve = self.redis.register_script(_RESERVE)
         self._create = self.redis.register_script(_CREATE)
         self._commit = self.redis.register_script(_COMMIT)
@@ -277,22 +291,46 @@ class RedisStore:
         self, blobs: dict[str, bytes], ttl_ms: int, script, keys: list, args: list, extra: tuple = ()
     ):
         """SET the blobs (key -> bytes) and run `script` in one round trip (`extra`: more
-        commands, as argument tuples, to send after it). EVALSHA directly: redis-py's pipelined
-        scripts check SCRIPT EXISTS first, which costs a second round trip."""
+        commands, as argument tuples, to send after it); the script's reply. EVALSHA directly:
+        redis-py's pipelined scripts check SCRIPT EXISTS first, which costs a second round trip.
+        On a single Redis the round trip goes through the lean pipeline (`service.stores.resp`),
+        on a Cluster through redis-py's, which routes each command to its slot's node."""
+        commands = [*(("SET", key, blob, "PX", ttl_ms) for key, blob in blobs.items())]
+        commands.append(("EVALSHA", script.sha, len(keys), *keys, *args))
+        commands.extend(extra)
         for attempt in (1, 2):
-            async with self.redis.pipeline(transaction=False) as pipe:
-                for key, blob in blobs.items():
-                    pipe.set(key, blob, px=ttl_ms)
-                pipe.evalsha(script.sha, len(keys), *keys, *args)
-                for command in extra:
-                    pipe.execute_command(*command)
-                try:
+            try:
+                if self._lean is not None:
+                    return await self._lean_script_reply(commands, len(blobs))
+                async with self.redis.pipeline(transaction=False) as pipe:
+                    for command in commands:
+                        pipe.execute_command(*command)
                     replies = await self._call(pipe.execute())
                     return replies[len(blobs)]
-                except NoScriptError:  # Redis restarted and lost its script cache
-                    if attempt == 2:
-                        raise
-                    await self._call(self.redis.script_load(script.script))
+            except NoScriptError:  # Redis restarted and lost its script cache
+                if attempt == 2:
+                    raise
+                await self._call(self.redis.script_load(script.script))
+
+    async def _lean_script_reply(self, commands: list[tuple], index: int):
+        """The reply to commands[index] (a script) over the lean pipeline; errors as redis-py's
+        path raises them (NoScriptError), 503 state_store_unavailable otherwise."""
+        assert self._lean is not None
+        try:
+            replies = await self._lean.execute(commands)
+        except RespConnectionError as exc:
+            raise ServiceError(
+                "state_store_unavailable", f"Redis unreachable: {exc}", retry_after_s=1
+            ) from None
+        except RespError as exc:  # refused at connect (AUTH, SELECT)
+            raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
+        reply = replies[index]
+        if isinstance(reply, RespError) and str(reply).startswith("NOSCRIPT"):
+            raise NoScriptError(str(reply))
+        failed = next((r for r in replies if isinstance(r, RespError)), None)
+        if failed is not None:
+            raise ServiceError("state_store_unavailable", f"Redis error: {failed}", retry_after_s=1)
+        return reply
 
     def _remember(self, sid: str, ver: int, states: dict[str, bytes]) -> None:
         if self._cache_entries <= 0:
@@ -518,4 +556,6 @@ class RedisStore:
             return False
 
     async def close(self):
+        if self._lean is not None:
+            await self._lean.close()
         await self.redis.aclose()
