@@ -30,6 +30,7 @@ class ServiceMetrics:
             buckets=_MS_BUCKETS,
             registry=r,
         )
+        self._stage_children: dict[str, Histogram] = {}
         self.state_bytes = Histogram(
             "tracker_state_bytes",
             "Tracker state blob size",
@@ -74,8 +75,12 @@ class ServiceMetrics:
 
     def observe_result(self, result: dict, transport: str, state_bytes: int | None = None):
         self.frames_processed.labels(transport).inc()
+        stages = self._stage_children
         for stage, ms in result.get("latency_ms", {}).items():
-            self.stage_ms.labels(stage).observe(ms)
+            child = stages.get(stage)
+            if child is None:  # `labels()` locks and builds its key: once per stage, not per frame
+                child = stages[stage] = self.stage_ms.labels(stage)
+            child.observe(ms)
         if state_bytes:
             self.state_bytes.observe(state_bytes)
 

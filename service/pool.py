@@ -87,12 +87,22 @@ class _Worker:
         except (asyncio.IncompleteReadError, ConnectionError) as exc:
             raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
 
-    async def call(self, header: dict, payload: bytes = b"") -> tuple[dict, bytes]:
+    def send(self, header: dict, payload: bytes = b"") -> None:
+        """Write a request (the transport sends what it can at once); `drain` waits for the rest."""
         try:
             self.writer.write(pack(header, payload))
+        except ConnectionError as exc:
+            raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
+
+    async def drain(self) -> None:
+        try:
             await self.writer.drain()
         except ConnectionError as exc:
             raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
+
+    async def call(self, header: dict, payload: bytes = b"") -> tuple[dict, bytes]:
+        self.send(header, payload)
+        await self.drain()
         return await self.receive()
 
     def kill(self) -> None:
@@ -278,13 +288,13 @@ class WorkerPool:
                 header, payload = fallback()
             if worker.stale:
                 header, worker.stale = {**header, "drop": worker.stale}, []
-            # The exchange runs in its own task: a caller that goes away (a WebSocket
-            # closed mid-frame) must not leave a reply unread on the worker's socket.
-            exchange = asyncio.get_running_loop().create_task(
-                self._exchange(worker, header, payload, fallback)
-            )
-            exchange.add_done_callback(_retrieve)
             try:
+                # The request goes out now; the reply is read in a task of its own: a caller
+                # that goes away (a WebSocket closed mid-frame) must not leave a reply unread
+                # on the worker's socket.
+                worker.send(header, payload)
+                exchange = asyncio.get_running_loop().create_task(self._exchange(worker, fallback))
+                exchange.add_done_callback(_retrieve)
                 reply = await asyncio.wait_for(asyncio.shield(exchange), self.step_timeout_s)
             except WorkerDied:
                 self._replace(worker, "died during a frame")
@@ -306,8 +316,10 @@ class WorkerPool:
             self.admission.leave()
 
     @staticmethod
-    async def _exchange(worker: _Worker, header: dict, payload: bytes, fallback):
-        reply = await worker.call(header, payload)
+    async def _exchange(worker: _Worker, fallback):
+        """The rest of a request `call` has sent: its reply (the fallback's on a cache miss)."""
+        await worker.drain()
+        reply = await worker.receive()
         if reply[0].get("error") == "cache_miss" and fallback is not None:
             reply = await worker.call(*fallback())
         return reply
@@ -376,13 +388,18 @@ class WorkerPool:
         chunks = self._split(targets, held_targets, costs)
         keep = keep or []
         live = [t.tid for t in targets] + keep
-        replies = await asyncio.gather(
-            *(
-                self._step_chunk(jpeg, worker, chunk, params, held_targets, live, wait=wait, sid=sid)
-                for worker, chunk in chunks
-            ),
-            return_exceptions=True,
-        )
+        requests = [
+            self._step_chunk(jpeg, worker, chunk, params, held_targets, live, wait=wait, sid=sid)
+            for worker, chunk in chunks
+        ]
+        replies: list = []
+        if len(requests) == 1:  # the usual frame: awaited here, without a task for gather to run
+            try:
+                replies.append(await requests[0])
+            except Exception as exc:
+                replies.append(exc)
+        else:
+            replies = await asyncio.gather(*requests, return_exceptions=True)
         if sid is not None:
             self._holders.pop(sid, None)  # whatever was held is superseded by this frame
         done: list[tuple[dict, bytes, _Worker]] = []
