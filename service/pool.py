@@ -27,9 +27,8 @@ from dataclasses import dataclass, replace
 
 from service.admission import Admission, Observer
 from service.errors import ServiceError
-from service.framing import decode_message
 from service.placement import place
-from service.worker import pack, worker_main
+from service.worker import pack, unpack, worker_main
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +82,7 @@ class _Worker:
     async def receive(self) -> tuple[dict, bytes]:
         try:
             (n,) = _LEN.unpack(await self.reader.readexactly(_LEN.size))
-            return decode_message(await self.reader.readexactly(n))
+            return unpack(await self.reader.readexactly(n))
         except (asyncio.IncompleteReadError, ConnectionError) as exc:
             raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
 

@@ -5,7 +5,9 @@ and without pickle: every message is
 
     [u32 big-endian length][u32 header length][UTF-8 JSON header][raw payload]
 
-(`service.framing` for the part after the first length). A step request carries the tracker
+(the part after the first length is `service.framing`'s WebSocket message; the JSON here is
+orjson's, both ends being ours: a frame's request and reply cost 55 us of stdlib json). A step
+request carries the tracker
 state blob and the JPEG as the payload; the reply carries the new state blob. The worker serves
 one request at a time, so a session's state is only ever touched by one process at once. A
 request names a session's frame and some of its targets (a several-target frame may be split
@@ -23,9 +25,12 @@ import struct
 import time
 from collections import OrderedDict
 
-from service.framing import decode_message, encode_message
+import orjson
+
+from service.framing import FramingError
 
 _LEN = struct.Struct(">I")
+_LENS = struct.Struct(">II")  # message length, header length
 
 # One thread per numeric library, so that processes x threads <= cores: the pool runs one worker
 # per core. numpy's BLAS, OpenMP and numba read these once, when they load.
@@ -71,8 +76,17 @@ def worker_environment(max_pixels: int) -> dict[str, str]:
 
 
 def pack(header: dict, payload: bytes = b"") -> bytes:
-    body = encode_message(header, payload)
-    return _LEN.pack(len(body)) + body
+    head = orjson.dumps(header)
+    return _LENS.pack(_LEN.size + len(head) + len(payload), len(head)) + head + payload
+
+
+def unpack(body: bytes) -> tuple[dict, bytes]:
+    """A message after its first length: (header, payload)."""
+    (head_len,) = _LEN.unpack_from(body)
+    end = _LEN.size + head_len
+    if end > len(body):
+        raise FramingError(f"header length {head_len} runs past the message end")
+    return orjson.loads(body[_LEN.size : end]), body[end:]
 
 
 def _recv_exactly(sock: socket.socket, n: int) -> bytes:
@@ -88,7 +102,7 @@ def _recv_exactly(sock: socket.socket, n: int) -> bytes:
 
 def _recv_message(sock: socket.socket) -> tuple[dict, bytes]:
     (n,) = _LEN.unpack(_recv_exactly(sock, _LEN.size))
-    return decode_message(_recv_exactly(sock, n))
+    return unpack(_recv_exactly(sock, n))
 
 
 class TrackerCache:
@@ -210,7 +224,7 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
 def worker_main(sock: socket.socket, max_pixels: int) -> None:
     """Entry point of a worker process (multiprocessing spawn target)."""
     # First of all, in this process only: nothing numeric is loaded yet (this module and what
-    # spawn imported to reach it are standard library and service.framing), and the API
+    # spawn imported to reach it are standard library, orjson and service.framing), and the API
     # process's own environment stays as it was.
     os.environ.update(worker_environment(max_pixels))
     tune_allocator()

@@ -233,6 +233,26 @@ async def test_workers_set_their_own_environment_and_leave_ours_alone(monkeypatc
         await pool.close()
 
 
+def test_worker_messages_carry_header_and_raw_payload_exactly():
+    """The worker channel's codec: the first length counts the rest, the header is JSON (with
+    floats to the last digit), the payload comes back byte for byte; a header length that runs
+    past the message is refused."""
+    import struct
+
+    from service.framing import FramingError
+    from service.worker import pack, unpack
+
+    header = {"op": "frame", "box": [0.1, 1e-05, 123.456789012345], "tags": {"t0": "ab"}, "n": 2**40}
+    payload = os.urandom(5000) + b"\x00\xff"
+    message = pack(header, payload)
+    (n,) = struct.unpack(">I", message[:4])
+    assert n == len(message) - 4
+    assert unpack(message[4:]) == (header, payload)
+    assert unpack(pack({"op": "ping"})[4:]) == ({"op": "ping"}, b"")
+    with pytest.raises(FramingError):
+        unpack(struct.pack(">I", 10_000) + b"{}")
+
+
 def test_worker_warm_up_leaves_the_first_frames_nothing_to_do():
     """A worker's warm-up (what it runs before it reports ready) ran the tracker's init and
     update and opened the most accurate preset's backbone: the first frames of every preset then

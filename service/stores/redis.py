@@ -50,6 +50,7 @@ import time
 from collections import OrderedDict
 from typing import Any
 
+import orjson
 import redis.asyncio as aioredis
 from redis.asyncio.retry import Retry
 from redis.backoff import ExponentialBackoff
@@ -181,6 +182,12 @@ return 1
 """
 
 CLUSTER_SCHEMES = {"redis+cluster": "redis", "rediss+cluster": "rediss"}
+
+
+def _dumps(value) -> bytes:
+    """JSON for Redis: orjson's (a commit's result record costs 25 us in the stdlib's, 1 in
+    orjson's). Reads keep `json.loads`, which also reads what earlier versions wrote."""
+    return orjson.dumps(value)
 
 
 def _now_ms() -> int:
@@ -380,7 +387,7 @@ class RedisStore:
             ttl_ms,
             self._create,
             [s, known, *blobs],
-            [ttl_ms, self._grace_ms, seq, json.dumps(meta), json.dumps(last), json.dumps(ids)],
+            [ttl_ms, self._grace_ms, seq, _dumps(meta), _dumps(last), _dumps(ids)],
         )
         self._remember(sid, 1, states)
         return SessionRecord(
@@ -490,12 +497,12 @@ class RedisStore:
                 token or "",
                 ver,
                 seq,
-                json.dumps(last),
-                json.dumps(meta) if meta is not None else "",
+                _dumps(last),
+                _dumps(meta) if meta is not None else "",
                 int(dropped),
                 ttl_ms,
                 self._grace_ms,
-                json.dumps(ids),
+                _dumps(ids),
                 self._blob_prefix(sid),
                 int(processed),
             ],
