@@ -72,18 +72,19 @@ def load_frames(name: str, n: int, size=(640, 480), quality=90):
 
 
 class Service:
-    def __init__(self, env: dict):
+    def __init__(self, env: dict, cwd: Path = REPO):
+        """`python -m api` of the checkout at `cwd` (this one by default) on a free port."""
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         full = {**os.environ, "OMP_NUM_THREADS": "1", **env}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "api", "--port", str(self.port), "--log-level", "warning"],
-            cwd=REPO,
+            cwd=cwd,
             env=full,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 180  # a tree without a numba cache compiles first
         while time.monotonic() < deadline:
             try:
                 if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
