@@ -262,8 +262,13 @@ def summarise(rows, library_ms=None):
     if library_ms is not None:  # per frame: the round trip less the library's update and the decode
         over_lib = [r["rtt"] - library_ms[r["frame"]] - r["decode"] for r in rows]
         stats["overhead_lib"] = (pct(over_lib, 50), pct(over_lib, 95))
+        # the worker's update against the library's on the same frame: the part of overhead_lib
+        # that is the tracker running slower (or faster) inside the service
+        track_vs_lib = [r["track"] - library_ms[r["frame"]] for r in rows]
+        stats["track_vs_lib"] = (pct(track_vs_lib, 50), pct(track_vs_lib, 95))
     else:
         stats["overhead_lib"] = (float("nan"), float("nan"))
+        stats["track_vs_lib"] = (float("nan"), float("nan"))
     stats["frames"] = len(rows)
     return stats
 
@@ -396,12 +401,14 @@ def main(argv=None):
         "overhead",
         "overhead_rtt",
         "overhead_lib",
+        "track_vs_lib",
     )
     print(
         f"\nper-frame latency, ms, p50 / p95 over {args.repeat} rounds (server-reported stages;"
         " rtt = client round trip;"
         " overhead = total - track; overhead_rtt = rtt - track;"
-        " overhead_lib = rtt - the library's own update time - decode)"
+        " overhead_lib = rtt - the library's own update time - decode;"
+        " track_vs_lib = the worker's update - the library's, same frame)"
     )
     print(f"library update time, p50 over frames: {report['library_update_ms_p50']:.1f} ms")
     print("| path | " + " | ".join(cols) + " |")
