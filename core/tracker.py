@@ -28,6 +28,7 @@ while the target is lost; it keeps searching around the last confident position.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import cv2
@@ -102,6 +103,8 @@ class Tracker:
         # (`diagnostics`: scalars and maps; core.eval's inspect command renders them)
         self.record_diagnostics = False
         self.diagnostics: dict | None = None
+        # the learning of the last `locate`, until `finish_update` (or anything that needs the model) runs it
+        self._pending_learn: Callable[[], None] | None = None
 
     # ------------------------------------------------------------------ public interface
 
@@ -112,13 +115,31 @@ class Tracker:
         return self._start(frame, box, TrackState.REINITIALIZED)
 
     def update(self, frame) -> TrackResult:
+        result = self.locate(frame)
+        self.finish_update()
+        return result
+
+    def locate(self, frame) -> TrackResult:
+        """`update` in two steps: this one finds the target and returns the frame's result;
+        the model's learning from the frame is left pending, for `finish_update`. A service can
+        answer between the two (the learning is a third of `full`'s update in steady tracking).
+        Anything that reads or moves the model (`update`, `locate`, `state_bytes`, `recenter`)
+        finishes a pending update first, so the results and states are always `update`'s."""
         s = self._require_scalars("update()")
         frame = _check_frame(frame)
         if frame.shape[:2] != (s.frame_h, s.frame_w):
             raise FrameSizeMismatchError(
                 f"frame size changed from {s.frame_w}x{s.frame_h} to {frame.shape[1]}x{frame.shape[0]}"
             )
+        self.finish_update()
         return self._track(s, self._working_image(frame))
+
+    def finish_update(self) -> None:
+        """Run the learning the last `locate` left pending (nothing when there is none). If it
+        raises, the tracker's model is half-updated: do not use the tracker after that."""
+        learn, self._pending_learn = self._pending_learn, None
+        if learn is not None:
+            learn()
 
     def recenter(self, box) -> None:
         """Move the target to `box` without learning anything: the filters, the appearance
@@ -127,6 +148,7 @@ class Tracker:
         committed, so the next search starts where the stream really is. The size sets the
         scale (clamped to the tracker's range); the aspect ratio stays the init's."""
         s = self._require_scalars("recenter()")
+        self.finish_update()  # it learns at the position the frame found, not the new one
         x, y, w, h = check_box(box, (s.frame_h, s.frame_w))
         s.pos_y, s.pos_x = self._clamped(s, y + h / 2.0, x + w / 2.0)
         scale = float(np.sqrt((w * h) / (s.base_w * s.base_h)))
@@ -136,6 +158,7 @@ class Tracker:
 
     def state_bytes(self) -> bytes:
         s = self._require_scalars("state_bytes()")
+        self.finish_update()
         header = {"config": self.config.model_dump(mode="json"), "scalars": s.to_header()}
         return state_codec.encode(header, self._arrays)
 
@@ -171,6 +194,7 @@ class Tracker:
 
     def _start(self, frame, box, state: TrackState) -> TrackResult:
         frame = _check_frame(frame)
+        self._pending_learn = None  # a new target: the last frame's learning no longer matters
         x, y, w, h = check_box(box, frame.shape[:2])
         grey = frame.ndim == 2 or bool(is_grey_frame(frame))
         s = initial_scalars(frame.shape[:2], (x, y, w, h), self.config, grey, state)
@@ -465,28 +489,33 @@ class Tracker:
                 s.psr_ref = psr
             elif quality >= cfg.quality_ref_min:  # marginal frames must not drag the reference down
                 s.psr_ref = (1 - cfg.quality_rate) * s.psr_ref + cfg.quality_rate * psr
-            deep_sample = None
-            if cfg.fourier_shift_training:
-                sample = hc.training_sample(det.x[det.measured], move_y, move_x, det.translation_scale)
-                if deep is not None:
-                    assert det.deep_x is not None
-                    deep_sample = deep.training_sample(
-                        det.deep_x,
-                        s.pos_y - det.center[0],
-                        s.pos_x - det.center[1],
-                        det.scale,
+
+            def learn() -> None:  # nothing of the result below depends on it (`locate`)
+                deep_sample = None
+                if cfg.fourier_shift_training:
+                    sample = hc.training_sample(det.x[det.measured], move_y, move_x, det.translation_scale)
+                    if deep is not None:
+                        assert det.deep_x is not None
+                        deep_sample = deep.training_sample(
+                            det.deep_x,
+                            s.pos_y - det.center[0],
+                            s.pos_x - det.center[1],
+                            det.scale,
+                        )
+                else:
+                    sample = hc.features(image, (s.pos_y, s.pos_x), [s.scale])[0]
+                    if deep is not None:
+                        deep_sample = self._deep_features(s, deep, image)
+                self._learn(s, image, sample, deep_sample, first=False, rate_scale=rate_scale)
+                if self.scale_filter is not None and scale_sample is not None and scale_steps is not None:
+                    # the detection sample moved onto the scale just chosen (DSST samples again)
+                    self.scale_filter.learn(
+                        self._arrays, self.scale_filter.shifted(scale_sample, scale_steps), False
                     )
-            else:
-                sample = hc.features(image, (s.pos_y, s.pos_x), [s.scale])[0]
-                if deep is not None:
-                    deep_sample = self._deep_features(s, deep, image)
-            self._learn(s, image, sample, deep_sample, first=False, rate_scale=rate_scale)
-            if self.scale_filter is not None and scale_sample is not None and scale_steps is not None:
-                # the detection sample moved onto the scale just chosen (DSST samples again)
-                self.scale_filter.learn(
-                    self._arrays, self.scale_filter.shifted(scale_sample, scale_steps), False
-                )
-        if self.record_diagnostics:
+
+            self._pending_learn = learn
+        if self.record_diagnostics:  # they show the model after this frame's learning
+            self.finish_update()
             self.diagnostics = self._diagnose(det, quality, confidence, state, updated, redetected)
         return TrackResult(
             box=self._box(s),

@@ -258,3 +258,76 @@ def test_recenter_moves_a_stale_checkpoint_to_the_last_box_without_learning(clip
         resumed.recenter((0, 0, 0, 5))
     with pytest.raises(NotInitializedError):
         Tracker().recenter((1, 1, 5, 5))
+
+
+def _run_split(clip, config, between=None):
+    """Track the clip with locate + finish_update (calling `between(tracker)` in the gap):
+    (results, final state bytes)."""
+    frames, boxes = clip
+    tracker = Tracker(TrackerConfig(**config))
+    tracker.init(frames[0], boxes[0])
+    results = []
+    for frame in frames[1:]:
+        results.append(tracker.locate(frame))
+        if between is not None:
+            between(tracker)
+        tracker.finish_update()
+    return results, tracker.state_bytes()
+
+
+@pytest.mark.parametrize("config", [{"preset": "full"}, {"preset": "baseline", "scale_estimator": "dsst"}])
+def test_locate_then_finish_update_is_update_exactly(clip, config):
+    """The two steps a service answers between give update()'s results and state, byte for
+    byte; and the learning really is deferred: the state after `locate` alone is the one
+    before, and the first learning frame's state differs from it."""
+    frames, boxes = clip
+    reference = Tracker(TrackerConfig(**config))
+    reference.init(frames[0], boxes[0])
+    expected = [reference.update(frame) for frame in frames[1:]]
+    results, state = _run_split(clip, config)
+    assert results == expected
+    assert state == reference.state_bytes()
+
+    tracker = Tracker(TrackerConfig(**config))
+    tracker.init(frames[0], boxes[0])
+    before = dict(tracker._arrays)
+    result = tracker.locate(frames[1])
+    assert result.model_updated
+    assert all(tracker._arrays[k] is v for k, v in before.items())  # nothing learned yet
+    tracker.finish_update()
+    assert any(not np.array_equal(tracker._arrays[k], v) for k, v in before.items())
+    tracker.finish_update()  # nothing pending: a no-op
+
+
+def test_a_pending_update_is_finished_before_anything_reads_the_model(clip):
+    """state_bytes() and recenter() between the two steps see (and keep) the learned model, and a
+    next locate() finishes the last one first: the results stay update()'s."""
+    frames, boxes = clip
+    reference = Tracker(TrackerConfig(preset="full"))
+    reference.init(frames[0], boxes[0])
+    expected = [reference.update(frame) for frame in frames[1:]]
+
+    blobs = []
+    results, state = _run_split(clip, {"preset": "full"}, between=lambda t: blobs.append(t.state_bytes()))
+    assert results == expected and state == reference.state_bytes()
+    assert blobs[-1] == state  # the blob taken in the gap already holds the frame's learning
+
+    tracker = Tracker(TrackerConfig(preset="full"))
+    tracker.init(frames[0], boxes[0])
+    got = [tracker.locate(frame) for frame in frames[1:]]  # never finished explicitly
+    assert got == expected and tracker.state_bytes() == reference.state_bytes()
+
+    # recenter after locate learns at the located position, then moves
+    a, b = Tracker(TrackerConfig(preset="full")), Tracker(TrackerConfig(preset="full"))
+    for t in (a, b):
+        t.init(frames[0], boxes[0])
+    a.update(frames[1])
+    a.recenter(boxes[3])
+    b.locate(frames[1])
+    b.recenter(boxes[3])
+    assert a.state_bytes() == b.state_bytes()
+    # a re-init drops what the old target had pending
+    b.locate(frames[2])
+    b.reinit(frames[2], boxes[2])
+    a.reinit(frames[2], boxes[2])
+    assert a.state_bytes() == b.state_bytes()
