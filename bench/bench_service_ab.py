@@ -8,6 +8,7 @@ separate bench_service.py runs cannot promise: on this VM the same code's overhe
 0.5 ms between two quarter-hours.
 
 Per round and pooled over rounds it prints, p50 in ms:
+- `round trip` (pooled only): what the client waits for a frame's result;
 - `rtt - track - decode`: the client's round trip less the worker's update and its JPEG decode;
 - `server`: the service's `total` less the same two (what the replica adds);
 - `state_io`: the store's share.
@@ -63,7 +64,12 @@ async def stream(url: str, frames, box, config, pause_s: float) -> list[dict]:
             lat = msg["latency_ms"]
             worker = lat["track"] + lat["decode"]
             rows.append(
-                {"rtt": rtt - worker, "server": lat["total"] - worker, "state_io": lat.get("state_io", 0.0)}
+                {
+                    "rtt": rtt - worker,
+                    "server": lat["total"] - worker,
+                    "state_io": lat.get("state_io", 0.0),
+                    "round_trip": rtt,
+                }
             )
     return rows[WARMUP_FRAMES:]
 
@@ -131,12 +137,12 @@ def main(argv=None) -> None:
             keys = list(client.scan_iter(match=f"{prefix}:*"))
             if keys:
                 client.delete(*keys)
-    print("\n| tree | rtt - track - decode p50 | p90 | server p50 | state_io p50 | frames |")
-    print("|---|---|---|---|---|---|")
+    print("\n| tree | round trip p50 | rtt - track - decode p50 | p90 | server p50 | state_io p50 | frames |")
+    print("|---|---|---|---|---|---|---|")
     for name, rows in pooled.items():
         xs = sorted(r["rtt"] for r in rows)
         print(
-            f"| {name} | {p50(rows, 'rtt'):.2f} | {xs[int(0.9 * len(xs))]:.2f} | "
+            f"| {name} | {p50(rows, 'round_trip'):.2f} | {p50(rows, 'rtt'):.2f} | {xs[int(0.9 * len(xs))]:.2f} | "
             f"{p50(rows, 'server'):.2f} | {p50(rows, 'state_io'):.2f} | {len(rows)} |"
         )
     print(f"\n(this checkout: {REPO})")

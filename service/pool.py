@@ -53,10 +53,10 @@ class TargetStep:
     current: bool = True
 
 
-def _retrieve(task: asyncio.Task) -> None:
-    """Mark a finished exchange's exception as seen (its caller may have left already)."""
-    if not task.cancelled():
-        task.exception()
+def _retrieve(done: asyncio.Future) -> None:
+    """Mark a finished exchange's (or its answer's) exception as seen: its caller may have left."""
+    if not done.cancelled():
+        done.exception()
 
 
 class _Worker:
@@ -164,6 +164,7 @@ class WorkerPool:
         self.inflight = 0
         self.restarts = 0
         self.affinity_hits = 0  # frames sent without their state blob
+        self.early_answers = 0  # replies that came back before the worker learned from the frame
 
     @property
     def alive(self) -> bool:
@@ -288,13 +289,17 @@ class WorkerPool:
             if worker.stale:
                 header, worker.stale = {**header, "drop": worker.stale}, []
             try:
-                # The request goes out now; the reply is read in a task of its own: a caller
-                # that goes away (a WebSocket closed mid-frame) must not leave a reply unread
-                # on the worker's socket.
+                # The request goes out now; the rest of the exchange runs in a task of its own
+                # (`_exchange`), which hands the reply to `answer` and gives the worker back when
+                # the worker is done: a caller that goes away (a WebSocket closed mid-frame) must
+                # not leave a reply unread on the worker's socket.
                 worker.send(header, payload)
-                exchange = asyncio.get_running_loop().create_task(self._exchange(worker, fallback))
+                loop = asyncio.get_running_loop()
+                answer: asyncio.Future = loop.create_future()
+                answer.add_done_callback(_retrieve)
+                exchange = loop.create_task(self._exchange(worker, fallback, answer))
                 exchange.add_done_callback(_retrieve)
-                reply = await asyncio.wait_for(asyncio.shield(exchange), self.step_timeout_s)
+                reply = await asyncio.wait_for(asyncio.shield(answer), self.step_timeout_s)
             except WorkerDied:
                 self._replace(worker, "died during a frame")
                 raise ServiceError(
@@ -305,27 +310,40 @@ class WorkerPool:
                 raise ServiceError(
                     "overloaded", f"frame took longer than {self.step_timeout_s} s", retry_after_s=1
                 ) from None
-            except asyncio.CancelledError:
-                exchange.add_done_callback(lambda task: self._finished(worker, task))
-                raise
-            self._finished(worker, exchange)
             return (*reply, worker)
         finally:
             self.inflight -= 1
             self.admission.leave()
 
-    @staticmethod
-    async def _exchange(worker: _Worker, fallback):
-        """The rest of a request `call` has sent: its reply (the fallback's on a cache miss)."""
-        await worker.drain()
-        reply = await worker.receive()
-        if reply[0].get("error") == "cache_miss" and fallback is not None:
-            reply = await worker.call(*fallback())
-        return reply
+    async def _exchange(self, worker: _Worker, fallback, answer: asyncio.Future) -> None:
+        """The rest of a request `call` has sent: its reply (the fallback's on a cache miss) goes
+        to `answer`. A reply marked `early` came before the worker learned from the frame: the
+        worker stays taken until its `learned` message (a failed learning has freed those
+        trackers; the session's next frame starts from the store). Then the worker goes back."""
+        try:
+            await worker.drain()
+            reply = await worker.receive()
+            if reply[0].get("error") == "cache_miss" and fallback is not None:
+                reply = await worker.call(*fallback())
+            answer.set_result(reply)
+            if reply[0].get("early"):
+                self.early_answers += 1
+                learned, _ = await asyncio.wait_for(worker.receive(), self.step_timeout_s)
+                if not learned.get("ok"):
+                    log.warning("worker %s failed to learn from a frame it answered: %s", worker.pid, learned)
+        except BaseException as exc:
+            if not answer.done():
+                if isinstance(exc, asyncio.CancelledError):
+                    answer.cancel()
+                else:
+                    answer.set_exception(exc)
+            self._finished(worker, ok=False)
+            raise
+        self._finished(worker, ok=True)
 
-    def _finished(self, worker: _Worker, exchange: asyncio.Task) -> None:
+    def _finished(self, worker: _Worker, *, ok: bool) -> None:
         """Back to the idle queue after an exchange, unless it failed or the worker is due."""
-        if exchange.cancelled() or exchange.exception() is not None:
+        if not ok:
             self._replace(worker, "exchange failed")
             return
         worker.tasks_done += 1

@@ -68,12 +68,16 @@ def advance(state, jpeg: bytes, params: dict):
     return new_state, out, tracker
 
 
-def advance_frame(jpeg: bytes, targets: list[tuple[object, dict]], params: dict):
+def advance_frame(jpeg: bytes, targets: list[tuple[object, dict]], params: dict, *, early: bool = False):
     """Several targets of one session on one frame, the JPEG decoded once: `targets` is a list
     of (state blob | live Tracker | None, target params {op, box, config}); `params` the frame's
     (submitted, delay_ms). Returns ([(state blob, result, tracker)] in order, frame dict with
     `frame_size` and `latency_ms` {queue, decode, worker}); on failure of the frame or of any
-    target (None, {"error": ...}): nothing of a frame is applied unless all of it is."""
+    target (None, {"error": ...}): nothing of a frame is applied unless all of it is.
+
+    `early` (every target a live tracker, op update, emit_state false): each target is only
+    located (`Tracker.locate`), its learning left pending for the caller to finish after it
+    has answered (`Tracker.finish_update`); `latency_ms.track` then times the locating."""
     started = time.perf_counter()
     queue_ms = (started - params["submitted"]) * 1000.0 if "submitted" in params else 0.0
     if params.get("delay_ms"):
@@ -88,7 +92,7 @@ def advance_frame(jpeg: bytes, targets: list[tuple[object, dict]], params: dict)
     decode_ms = (time.perf_counter() - t0) * 1000.0
     outs = []
     for state, target_params in targets:
-        new_state, out, tracker = _advance_target(frame, state, target_params)
+        new_state, out, tracker = _advance_target(frame, state, target_params, early=early)
         if new_state is None:
             return None, out
         outs.append((new_state, out, tracker))
@@ -103,7 +107,19 @@ def advance_frame(jpeg: bytes, targets: list[tuple[object, dict]], params: dict)
     return outs, info
 
 
-def _advance_target(frame, state, params: dict):
+def answers_early(states: list, params: list[dict]) -> bool:
+    """Whether a request's result can go back before its learning (`advance_frame(early=True)`):
+    every target is a live tracker updated without emitting its state (durability `checkpoint`
+    between checkpoints), so nothing of the answer waits for the model."""
+    from core import Tracker
+
+    return bool(states) and all(
+        isinstance(st, Tracker) and p.get("op") == "update" and p.get("emit_state", True) is False
+        for st, p in zip(states, params)
+    )
+
+
+def _advance_target(frame, state, params: dict, *, early: bool = False):
     """One target's init / update / reinit on a decoded frame: (state blob, result, tracker),
     or (None, {"error": ...}, None)."""
     from pydantic import ValidationError
@@ -141,7 +157,7 @@ def _advance_target(frame, state, params: dict):
             track_t0 = time.perf_counter()
             codec_ms += (track_t0 - t1) * 1000.0
             if op == "update":
-                result = tracker.update(frame)
+                result = tracker.locate(frame) if early else tracker.update(frame)
             elif op == "reinit":
                 try:
                     result = tracker.reinit(frame, tuple(params["box"]))

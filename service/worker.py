@@ -149,10 +149,12 @@ class TrackerCache:
             del self._trackers[key]
 
 
-def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
+def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes, list | None]:
     """One frame of one session for some of its targets: `targets` is a list of {tid, params,
-    state_len, cached}; the payload is their state blobs (those not cached) and then the JPEG."""
-    from service.step import advance_frame
+    state_len, cached}; the payload is their state blobs (those not cached) and then the JPEG.
+    The third value: when the answer goes back before the learning (`early` in the reply), the
+    [(sid, tid, tracker)] whose learning `_finish_learning` runs after it; else None."""
+    from service.step import advance_frame, answers_early
 
     sid, targets = header.get("sid"), header["targets"]
     if sid and "live" in header:
@@ -163,7 +165,7 @@ def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict
         if tag and sid:
             tracker = cache.take(sid, target["tid"], tag)
             if tracker is None:
-                return {"ok": False, "error": "cache_miss"}, b""
+                return {"ok": False, "error": "cache_miss"}, b"", None
             states.append(tracker)
             hit = True
         else:
@@ -173,15 +175,19 @@ def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict
             if sid:
                 cache.take(sid, target["tid"], "")  # whatever this worker held is superseded
     jpeg = payload[offset:]
-    outs, frame = advance_frame(jpeg, [(st, t["params"]) for st, t in zip(states, targets)], header["params"])
+    early = bool(sid) and answers_early(states, [t["params"] for t in targets])
+    outs, frame = advance_frame(
+        jpeg, [(st, t["params"]) for st, t in zip(states, targets)], header["params"], early=early
+    )
     if outs is None:
-        return {"ok": True, "error": frame["error"], "cached_hit": hit}, b""
-    results, tags, blobs = [], {}, []
+        return {"ok": True, "error": frame["error"], "cached_hit": hit}, b"", None
+    results, tags, blobs, pending = [], {}, [], []
     for target, (new_state, out, tracker) in zip(targets, outs):
         results.append(out)
         blobs.append(new_state)
         if sid:
             tags[target["tid"]] = cache.put(sid, target["tid"], tracker)
+            pending.append((sid, target["tid"], tracker))
     reply = {
         "ok": True,
         "frame": frame,
@@ -190,22 +196,36 @@ def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict
         "tags": tags,
         "cached_hit": hit,
     }
-    return reply, b"".join(blobs)
+    if early:
+        reply["early"] = True  # a `learned` message follows
+    return reply, b"".join(blobs), pending if early else None
 
 
-def _export(header: dict, cache: TrackerCache) -> tuple[dict, bytes]:
+def _finish_learning(pending: list) -> dict:
+    """Run the learning an early answer left pending; the `learned` message. A failure frees
+    those trackers, so the session's next frame is a cache miss and starts from the store."""
+    t0 = time.perf_counter()
+    try:
+        for _sid, _tid, tracker in pending:
+            tracker.finish_update()
+    except Exception as exc:  # the model is half-updated: nothing may step it again
+        return {"op": "learned", "ok": False, "error": f"{type(exc).__name__}: {exc}", "drop": pending}
+    return {"op": "learned", "ok": True, "learn_ms": (time.perf_counter() - t0) * 1000.0}
+
+
+def _export(header: dict, cache: TrackerCache) -> tuple[dict, bytes, None]:
     """The state blobs of trackers this worker holds, named by (sid, tid, tag), left in place: a
     `checkpoint` session's state committed at drain, or when it has been idle (no step)."""
     blobs = []
     for target in header["targets"]:
         tracker = cache.peek(header["sid"], target["tid"], target["cached"])
         if tracker is None:
-            return {"ok": False, "error": "cache_miss"}, b""
+            return {"ok": False, "error": "cache_miss"}, b"", None
         blobs.append(tracker.state_bytes())
-    return {"ok": True, "lens": [len(b) for b in blobs]}, b"".join(blobs)
+    return {"ok": True, "lens": [len(b) for b in blobs]}, b"".join(blobs), None
 
 
-def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes]:
+def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, bytes, list | None]:
     for sid, tid, tag in header.get("drop", ()):  # trackers the pool moved elsewhere
         cache.drop(sid, tid, tag)
     op = header.get("op")
@@ -215,10 +235,10 @@ def _handle(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict, by
         return _export(header, cache)
     if op == "ping":  # also says what the worker set for itself (tests, debugging)
         env = {name: os.environ.get(name) for name in (*THREAD_ENV, PIXEL_CAP_ENV)}
-        return {"ok": True, "pid": os.getpid(), "env": env, "held": cache.keys()}, b""
+        return {"ok": True, "pid": os.getpid(), "env": env, "held": cache.keys()}, b"", None
     if op == "crash":  # test-only: die the way a native crash would
         os._exit(70)
-    return {"ok": False, "error": f"unknown op {op!r}"}, b""
+    return {"ok": False, "error": f"unknown op {op!r}"}, b"", None
 
 
 def worker_main(sock: socket.socket, max_pixels: int) -> None:
@@ -244,6 +264,11 @@ def worker_main(sock: socket.socket, max_pixels: int) -> None:
         except EOFError:
             return
         started = time.perf_counter()
-        reply, out = _handle(header, payload, cache)
+        reply, out, pending = _handle(header, payload, cache)
         reply["busy_ms"] = (time.perf_counter() - started) * 1000.0
         sock.sendall(pack(reply, out))
+        if pending is not None:  # answered early: learn now, before the next request
+            learned = _finish_learning(pending)
+            for sid, tid, _tracker in learned.pop("drop", ()):
+                cache.take(sid, tid, "")  # frees it whatever its tag
+            sock.sendall(pack(learned))

@@ -172,6 +172,38 @@ async def test_affinity_cache_gives_the_pure_results(pool, jpeg_sequence):
     assert s1 == ref_states[2] and s2 == ref_states[3]
 
 
+async def test_frames_that_keep_their_state_are_answered_before_the_worker_learns(pool, jpeg_sequence):
+    """Under `checkpoint` between checkpoints (a live tracker, emit_state false) the worker
+    answers once the target is located and learns after: the boxes are still the library's,
+    and the worker is not handed another request before it has learned (the exported state
+    equals the library's after the same updates). A frame that must emit its state waits for
+    the learning as before."""
+    from core import Tracker, TrackerConfig
+    from service.step import decode_jpeg
+
+    seq = jpeg_sequence
+    init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "full"}}
+    library = Tracker(TrackerConfig(preset="full"))
+    library.init(decode_jpeg(seq.frames[0]), seq.first_box)
+    expected = [library.update(decode_jpeg(frame)).to_dict()["box"] for frame in seq.frames[1:6]]
+
+    state, _ = await pool.step(None, seq.frames[0], init, session=("e", 0))
+    pool.committed("e", 1)
+    boxes = []
+    for i, frame in enumerate(seq.frames[1:6], start=1):
+        emit = i == 5  # a checkpoint: the blob comes back, after the learning
+        params = {"op": "update", "emit_state": emit}
+        blob, out = await pool.step(state, frame, params, session=("e", i))
+        pool.committed("e", i + 1)
+        boxes.append(out["box"])
+        if emit:
+            assert blob == library.state_bytes()
+    assert boxes == expected
+    assert pool.early_answers == 4  # frames 1-4; frame 5 emitted its state
+    held = pool.held("e", 6)
+    assert await pool.export("e", held) == {"t0": library.state_bytes()}
+
+
 async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_sequence):
     """Sessions hop between workers (whichever is idle); cached or not, every result equals the
     pure step() on the committed states."""
