@@ -312,10 +312,7 @@ class StreamConnection:
         timeout = self.ctx.settings.ws_send_timeout_s
         while True:
             text = await self.outbox.get()
-            # asyncio.timeout, not wait_for: on Python 3.11 wait_for runs the send in a task of
-            # its own, one more event-loop turn on every result
-            async with asyncio.timeout(timeout):
-                await self.ws.send_text(text)
+            await asyncio.wait_for(self.ws.send_text(text), timeout)
             self.outbox.task_done()
 
     async def _drain_outbox(self, timeout_s: float) -> None:
