@@ -16,13 +16,20 @@ class FramingError(ValueError):
     """The message does not follow the binary framing."""
 
 
-def encode_message(header: dict, payload: bytes = b"") -> bytes:
-    head = json.dumps(header, separators=(",", ":")).encode("utf-8")
+def _stdlib_dumps(header: dict) -> bytes:
+    return json.dumps(header, separators=(",", ":")).encode("utf-8")
+
+
+def encode_message(header: dict, payload: bytes = b"", *, dumps=_stdlib_dumps) -> bytes:
+    """`dumps(header) -> UTF-8 JSON bytes`: the stdlib's by default; the worker channel, whose two
+    ends are ours, passes orjson's."""
+    head = dumps(header)
     return _LEN.pack(len(head)) + head + payload
 
 
-def decode_message(message: bytes) -> tuple[dict, bytes]:
-    """Split a binary message into (header dict, payload); raise FramingError when malformed."""
+def decode_message(message: bytes, *, loads=json.loads) -> tuple[dict, bytes]:
+    """Split a binary message into (header dict, payload); raise FramingError when malformed.
+    `loads` parses the header (the stdlib's by default, for what clients send)."""
     if len(message) < _LEN.size:
         raise FramingError(f"message of {len(message)} bytes is shorter than the length prefix")
     (head_len,) = _LEN.unpack_from(message)
@@ -32,7 +39,7 @@ def decode_message(message: bytes) -> tuple[dict, bytes]:
     if end > len(message):
         raise FramingError(f"header length {head_len} runs past the message end")
     try:
-        header = json.loads(message[_LEN.size : end].decode("utf-8"))
+        header = loads(message[_LEN.size : end].decode("utf-8"))
     except (ValueError, RecursionError) as exc:  # bad UTF-8/JSON, 4300+ digit ints, deep nesting
         raise FramingError(f"header is not UTF-8 JSON: {str(exc)[:200]}") from None
     if not isinstance(header, dict):

@@ -27,10 +27,9 @@ from collections import OrderedDict
 
 import orjson
 
-from service.framing import FramingError
+from service.framing import decode_message, encode_message
 
 _LEN = struct.Struct(">I")
-_LENS = struct.Struct(">II")  # message length, header length
 
 # One thread per numeric library, so that processes x threads <= cores: the pool runs one worker
 # per core. numpy's BLAS, OpenMP and numba read these once, when they load.
@@ -76,17 +75,13 @@ def worker_environment(max_pixels: int) -> dict[str, str]:
 
 
 def pack(header: dict, payload: bytes = b"") -> bytes:
-    head = orjson.dumps(header)
-    return _LENS.pack(_LEN.size + len(head) + len(payload), len(head)) + head + payload
+    body = encode_message(header, payload, dumps=orjson.dumps)
+    return _LEN.pack(len(body)) + body
 
 
 def unpack(body: bytes) -> tuple[dict, bytes]:
     """A message after its first length: (header, payload)."""
-    (head_len,) = _LEN.unpack_from(body)
-    end = _LEN.size + head_len
-    if end > len(body):
-        raise FramingError(f"header length {head_len} runs past the message end")
-    return orjson.loads(body[_LEN.size : end]), body[end:]
+    return decode_message(body, loads=orjson.loads)
 
 
 def _recv_exactly(sock: socket.socket, n: int) -> bytes:
