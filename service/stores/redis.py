@@ -38,8 +38,9 @@ reconnects by itself after a Redis restart.
 
 On a single Redis, the round trip of a commit or a create goes through `service.stores.resp`, a
 lean pipeline that writes the same commands and parses the replies with hiredis; redis-py's
-asyncio client spent 0.4 ms more of Python on each (0.57-0.63 against 0.84-1.07 ms for a
-commit, paced as frames are). Everything else, and everything on a Cluster, goes through redis-py.
+asyncio client spent 0.4 ms more of Python on each (a commit paced as frames are: 661-667 against
+1,060-1,094 us p50, bench/bench_store_commit.py). Everything else, and everything on a Cluster,
+goes through redis-py.
 """
 
 from __future__ import annotations
@@ -287,11 +288,11 @@ class RedisStore:
             return await coro
         except NoScriptError:
             raise  # handled by the caller: load the script and retry
-        except (RedisConnectionError, RedisTimeoutError, OSError) as exc:
+        except (RedisConnectionError, RedisTimeoutError, RespConnectionError, OSError) as exc:
             raise ServiceError(
                 "state_store_unavailable", f"Redis unreachable: {exc}", retry_after_s=1
             ) from None
-        except RedisError as exc:
+        except (RedisError, RespError) as exc:  # RespError: the lean pipeline refused at AUTH / SELECT
             raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
 
     async def _set_then_script(
@@ -323,14 +324,7 @@ class RedisStore:
         """The reply to commands[index] (a script) over the lean pipeline; errors as redis-py's
         path raises them (NoScriptError), 503 state_store_unavailable otherwise."""
         assert self._lean is not None
-        try:
-            replies = await self._lean.execute(commands)
-        except RespConnectionError as exc:
-            raise ServiceError(
-                "state_store_unavailable", f"Redis unreachable: {exc}", retry_after_s=1
-            ) from None
-        except RespError as exc:  # refused at connect (AUTH, SELECT)
-            raise ServiceError("state_store_unavailable", f"Redis error: {exc}", retry_after_s=1) from None
+        replies = await self._call(self._lean.execute(commands))
         reply = replies[index]
         if isinstance(reply, RespError) and str(reply).startswith("NOSCRIPT"):
             raise NoScriptError(str(reply))
