@@ -136,7 +136,9 @@ async def stream_rest(url, frames, box, config, durability) -> list[dict]:
     return rows[WARMUP_FRAMES:]
 
 
-async def stream_ws(url, frames, box, config, durability) -> list[dict]:
+async def stream_ws(url, frames, box, config, durability, pause_s: float = 0.0) -> list[dict]:
+    """One session's frames over a lossless WebSocket, one in flight (`pause_s` before each):
+    per frame the service's latency_ms, the client's round trip `rtt` and the frame number."""
     from websockets.asyncio.client import connect
 
     sid = create(url, frames[0], box, config, durability)
@@ -145,6 +147,8 @@ async def stream_ws(url, frames, box, config, durability) -> list[dict]:
     async with connect(ws_url, compression=None, max_size=2**23) as ws:
         json.loads(await ws.recv())  # hello
         for i in range(1, len(frames)):
+            if pause_s:
+                await asyncio.sleep(pause_s)
             t0 = time.perf_counter()
             await ws.send(encode_message({"type": "frame", "seq": i}, frames[i]))
             msg = json.loads(await ws.recv())

@@ -27,51 +27,32 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import secrets
 import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_service import REPO, Service, create, load_frames
-
-from service.framing import encode_message
-
-WARMUP_FRAMES = 5
+from bench_service import REPO, Service, load_frames, stream_ws
 
 
 async def stream(url: str, frames, box, config, pause_s: float) -> list[dict]:
-    from websockets.asyncio.client import connect
-
-    sid = create(url, frames[0], box, config, "checkpoint")
-    ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream?mode=lossless"
+    """bench_service's WebSocket stream (durability `checkpoint`), each frame's row reduced to
+    what this bench compares."""
     rows = []
-    async with connect(ws_url, compression=None, max_size=2**23) as ws:
-        json.loads(await ws.recv())  # hello
-        for i in range(1, len(frames)):
-            if pause_s:
-                await asyncio.sleep(pause_s)
-            t0 = time.perf_counter()
-            await ws.send(encode_message({"type": "frame", "seq": i}, frames[i]))
-            msg = json.loads(await ws.recv())
-            rtt = (time.perf_counter() - t0) * 1000
-            if msg["type"] != "result":
-                raise RuntimeError(f"unexpected message {msg}")
-            lat = msg["latency_ms"]
-            worker = lat["track"] + lat["decode"]
-            rows.append(
-                {
-                    "rtt": rtt - worker,
-                    "server": lat["total"] - worker,
-                    "state_io": lat.get("state_io", 0.0),
-                    "round_trip": rtt,
-                }
-            )
-    return rows[WARMUP_FRAMES:]
+    for r in await stream_ws(url, frames, box, config, "checkpoint", pause_s):
+        worker = r["track"] + r["decode"]
+        rows.append(
+            {
+                "rtt": r["rtt"] - worker,
+                "server": r["total"] - worker,
+                "state_io": r.get("state_io", 0.0),
+                "round_trip": r["rtt"],
+            }
+        )
+    return rows
 
 
 def p50(rows: list[dict], key: str) -> float:
