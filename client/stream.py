@@ -306,7 +306,8 @@ class AsyncTrackerStream:
         if self._ws is None:
             raise TrackerClientError("stream is not open")
         try:
-            raw = await asyncio.wait_for(self._ws.recv(), timeout or self.receive_timeout)
+            async with asyncio.timeout(timeout or self.receive_timeout):
+                raw = await self._ws.recv()
         except ConnectionClosed as exc:
             raise _closed_error(exc) from exc
         except TimeoutError as exc:

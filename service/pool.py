@@ -179,7 +179,8 @@ class WorkerPool:
         reader, writer = await asyncio.open_unix_connection(sock=ours, limit=2**20)
         worker = _Worker(process, reader, writer)
         try:
-            header, _ = await asyncio.wait_for(worker.receive(), READY_TIMEOUT_S)
+            async with asyncio.timeout(READY_TIMEOUT_S):
+                header, _ = await worker.receive()
         except (TimeoutError, WorkerDied):
             worker.kill()
             raise
@@ -299,7 +300,8 @@ class WorkerPool:
                 answer.add_done_callback(_retrieve)
                 exchange = loop.create_task(self._exchange(worker, fallback, answer))
                 exchange.add_done_callback(_retrieve)
-                reply = await asyncio.wait_for(asyncio.shield(answer), self.step_timeout_s)
+                async with asyncio.timeout(self.step_timeout_s):
+                    reply = await asyncio.shield(answer)
             except WorkerDied:
                 self._replace(worker, "died during a frame")
                 raise ServiceError(
@@ -328,7 +330,8 @@ class WorkerPool:
             answer.set_result(reply)
             if reply[0].get("early"):
                 self.early_answers += 1
-                learned, _ = await asyncio.wait_for(worker.receive(), self.step_timeout_s)
+                async with asyncio.timeout(self.step_timeout_s):
+                    learned, _ = await worker.receive()
                 if not learned.get("ok"):
                     log.warning("worker %s failed to learn from a frame it answered: %s", worker.pid, learned)
         except BaseException as exc:

@@ -461,7 +461,8 @@ class SessionManager:
         deadline = time.monotonic() + self.limits.lease_wait_ms / 1000.0
         while (turn := self._turns.get(sid)) is not None:
             try:
-                await asyncio.wait_for(turn.wait(), max(0.0, deadline - time.monotonic()))
+                async with asyncio.timeout(max(0.0, deadline - time.monotonic())):
+                    await turn.wait()
             except TimeoutError:
                 raise ServiceError(
                     "session_busy", "another request holds this session", session_id=sid, retry_after_s=1

@@ -96,6 +96,26 @@ async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_
     assert info["version"] == 1 + len(results)
 
 
+async def test_lossless_close_right_behind_a_waiting_frame_tracks_it_then_closes(slow_url, jpeg_sequence):
+    """`close` sent while frame 1 is tracked and frame 2 waits in the one-slot inbox: frame 2
+    is still tracked, then the stream closes 1000. (The inbox used to be an asyncio.Queue of one
+    with no room left for its end marker: the stream then never closed.)"""
+    seq = jpeg_sequence
+    sid = create_sid(slow_url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    async with connect(ws_url(slow_url, f"/v1/sessions/{sid}/stream?mode=lossless"), compression=None) as ws:
+        assert (await recv_json(ws))["type"] == "hello"
+        await ws.send(frame_msg(1, seq.frames[1]))
+        await ws.send(frame_msg(2, seq.frames[2]))
+        await ws.send(json.dumps({"type": "close"}))  # long before frame 1's 250 ms are over
+        messages = []
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                messages.append(await recv_json(ws, 10))
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1000
+    assert [(m["type"], m["seq"]) for m in messages] == [("result", 1), ("result", 2)]
+    assert httpx.get(f"{slow_url}/v1/sessions/{sid}").json()["last_seq"] == 2
+
+
 async def test_inband_init_then_stream(service_url, jpeg_sequence):
     seq = jpeg_sequence
     expected = library_boxes(seq.frames[:6], seq.first_box, FAST_CONFIG)

@@ -72,7 +72,8 @@ async def _authenticate_by_message(ws: WebSocket, ctx: AppContext) -> tuple[bool
     await accept(ws)
     token = None
     try:
-        message = await asyncio.wait_for(ws.receive(), AUTH_MESSAGE_TIMEOUT_S)
+        async with asyncio.timeout(AUTH_MESSAGE_TIMEOUT_S):
+            message = await ws.receive()
         msg = orjson.loads(message["text"]) if message.get("text") is not None else None
         if isinstance(msg, dict) and msg.get("type") == "auth" and isinstance(msg.get("token"), str):
             token = msg["token"]

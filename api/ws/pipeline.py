@@ -44,6 +44,8 @@ from service.sessions import MAX_SEQ
 
 log = logging.getLogger(__name__)
 
+TASK_STOP_TIMEOUT_S = 5.0  # how long a stream's cancelled tasks get to end
+
 
 @dataclass
 class FrameItem:
@@ -101,20 +103,37 @@ class RealtimeInbox:
 
 
 class LosslessInbox:
-    """One frame deep; `put` waits while it is full, so the receiver stops reading."""
+    """One frame deep; `put` waits while it is full, so the receiver stops reading. After
+    `close`, `get` hands out the frame still waiting, if any, and then None (an end marker in a
+    full one-slot queue would have had nowhere to go)."""
 
     def __init__(self) -> None:
-        self._queue: asyncio.Queue[FrameItem | None] = asyncio.Queue(maxsize=1)
+        self._item: FrameItem | None = None
+        self._closed = False
+        self._ready = asyncio.Event()  # a frame is waiting, or the inbox is closed
+        self._room = asyncio.Event()  # the slot is free
+        self._room.set()
 
     async def put(self, item: FrameItem) -> None:
-        await self._queue.put(item)
+        while self._item is not None:
+            self._room.clear()
+            await self._room.wait()
+        self._item = item
+        self._ready.set()
 
     async def get(self) -> FrameItem | None:
-        return await self._queue.get()
+        while self._item is None:
+            if self._closed:
+                return None
+            self._ready.clear()
+            await self._ready.wait()
+        item, self._item = self._item, None
+        self._room.set()
+        return item
 
     def close(self) -> None:
-        with contextlib.suppress(asyncio.QueueFull):
-            self._queue.put_nowait(None)
+        self._closed = True
+        self._ready.set()
 
 
 class StreamConnection:
@@ -312,12 +331,14 @@ class StreamConnection:
         timeout = self.ctx.settings.ws_send_timeout_s
         while True:
             text = await self.outbox.get()
-            await asyncio.wait_for(self.ws.send_text(text), timeout)
+            async with asyncio.timeout(timeout):
+                await self.ws.send_text(text)
             self.outbox.task_done()
 
     async def _drain_outbox(self, timeout_s: float) -> None:
-        with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(self.outbox.join(), timeout_s)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout_s):
+                await self.outbox.join()
 
     async def run(self) -> None:
         tasks: dict[str, asyncio.Task[Any]] = {
@@ -355,9 +376,17 @@ class StreamConnection:
         finally:
             for task in tasks.values():
                 task.cancel()
-            for task in tasks.values():
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
+            # A task whose cancellation was lost (Python 3.11's asyncio.wait_for returns a
+            # result that lands together with the cancel) would wait on the inbox forever and
+            # keep the stream registered: a closed inbox ends it at its next `get`, and a task
+            # that still does not end is left behind, loudly, rather than wedging the stream.
+            self.inbox.close()
+            _, stuck = await asyncio.wait(tasks.values(), timeout=TASK_STOP_TIMEOUT_S)
+            for name, task in tasks.items():
+                if task in stuck:
+                    log.error("stream %s: its %s task ignored its cancellation; left behind", self.sid, name)
+                elif not task.cancelled():
+                    task.exception()  # seen: the outcome that mattered was read above
         if close is not None:
             await safe_close(self.ws, *close)
 

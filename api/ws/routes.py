@@ -54,7 +54,8 @@ async def inband_stream(ws: WebSocket):
         return
     ctx, owner, mode = opened
     try:
-        message = await asyncio.wait_for(ws.receive(), ctx.settings.ws_init_timeout_s)
+        async with asyncio.timeout(ctx.settings.ws_init_timeout_s):
+            message = await ws.receive()
     except TimeoutError:
         return await safe_close(ws, CLOSE_POLICY, "no init message")
     except WebSocketDisconnect:

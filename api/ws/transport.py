@@ -48,7 +48,8 @@ def abort_transport(ws: WebSocket) -> None:
 async def safe_close(ws: WebSocket, code: int, reason: str = "") -> None:
     """Close with `code`; if not even the close frame goes out in time, drop the connection."""
     try:
-        await asyncio.wait_for(ws.close(code=code, reason=reason[:120]), CLOSE_FRAME_TIMEOUT_S)
+        async with asyncio.timeout(CLOSE_FRAME_TIMEOUT_S):
+            await ws.close(code=code, reason=reason[:120])
     except TimeoutError:
         abort_transport(ws)  # not even the close frame goes out: the client stopped reading
     except Exception:
