@@ -71,6 +71,11 @@ class _Worker:
         # whose session is gone): sent with its next request, so that it frees them at once
         # instead of keeping them until its cache evicts them
         self.stale: list[list[str]] = []
+        # While the worker learns from a frame it has answered (`early`): done once its exchange
+        # has read the `learned` message. One request may be written behind that learning
+        # (`queued`); the worker reads it as soon as it has learned.
+        self.learning: asyncio.Future | None = None
+        self.queued = False
 
     @property
     def pid(self) -> int:
@@ -165,6 +170,7 @@ class WorkerPool:
         self.restarts = 0
         self.affinity_hits = 0  # frames sent without their state blob
         self.early_answers = 0  # replies that came back before the worker learned from the frame
+        self.queued_behind_learning = 0  # requests written to a worker while it was still learning
 
     @property
     def alive(self) -> bool:
@@ -247,10 +253,28 @@ class WorkerPool:
         self._idle.append(worker)
         self._idle_changed.set()
 
-    async def _idle_worker(self, prefer: _Worker | None = None, sticky: bool = False) -> _Worker:
+    async def _idle_worker(
+        self, prefer: _Worker | None = None, sticky: bool = False
+    ) -> tuple[_Worker, asyncio.Future | None]:
         """An idle worker, `prefer` if it is idle (it holds the session's tracker). `sticky`:
-        wait for `prefer` while it is alive, rather than take another."""
+        wait for `prefer` while it is alive, rather than take another. Returns (worker, the
+        learning to wait for before reading its reply, or None).
+
+        `prefer` still learning from its last answered frame is taken at once when it is the
+        one to wait for anyway (sticky, or no other worker is idle): the request is written
+        behind the learning, so the worker starts on it the moment it has learned instead of
+        after its `learned` message has woken this process and the request has woken it."""
         while True:
+            if (
+                prefer is not None
+                and prefer.learning is not None
+                and not prefer.queued
+                and prefer in self._workers
+                and (sticky or not self._idle)
+            ):
+                prefer.queued = True
+                self.queued_behind_learning += 1
+                return prefer, prefer.learning
             if prefer is not None and prefer in self._idle:
                 worker = prefer
             elif self._idle and not (sticky and prefer in self._workers):
@@ -261,7 +285,7 @@ class WorkerPool:
                 continue
             self._idle.remove(worker)
             if worker in self._workers and worker.is_alive():
-                return worker
+                return worker, None
             self._replace(worker, "found dead while idle")
 
     async def call(
@@ -284,7 +308,7 @@ class WorkerPool:
         await self.admission.enter(wait=wait)  # 503 overloaded when refused (or shut down)
         self.inflight += 1
         try:
-            worker = await self._idle_worker(prefer, sticky)
+            worker, learning = await self._idle_worker(prefer, sticky)
             if prefer is not None and worker is not prefer and fallback is not None:
                 header, payload = fallback()
             if worker.stale:
@@ -298,7 +322,7 @@ class WorkerPool:
                 loop = asyncio.get_running_loop()
                 answer: asyncio.Future = loop.create_future()
                 answer.add_done_callback(_retrieve)
-                exchange = loop.create_task(self._exchange(worker, fallback, answer))
+                exchange = loop.create_task(self._exchange(worker, fallback, answer, learning))
                 exchange.add_done_callback(_retrieve)
                 async with asyncio.timeout(self.step_timeout_s):
                     reply = await asyncio.shield(answer)
@@ -317,19 +341,31 @@ class WorkerPool:
             self.inflight -= 1
             self.admission.leave()
 
-    async def _exchange(self, worker: _Worker, fallback, answer: asyncio.Future) -> None:
+    async def _exchange(
+        self, worker: _Worker, fallback, answer: asyncio.Future, behind: asyncio.Future | None = None
+    ) -> None:
         """The rest of a request `call` has sent: its reply (the fallback's on a cache miss) goes
-        to `answer`. A reply marked `early` came before the worker learned from the frame: the
-        worker stays taken until its `learned` message (a failed learning has freed those
-        trackers; the session's next frame starts from the store). Then the worker goes back."""
+        to `answer`. `behind`: the learning this request was written behind; the replies before
+        it are the previous exchange's to read. A reply marked `early` came before the worker
+        learned from the frame: the worker stays taken until its `learned` message (a failed
+        learning has freed those trackers; the session's next frame starts from the store).
+        Then the worker goes back, or to the request queued behind the learning."""
+        learning: asyncio.Future | None = None
         try:
+            if behind is not None:
+                await behind
+                if worker not in self._workers:
+                    raise WorkerDied(f"worker {worker.pid} was replaced while it learned")
             await worker.drain()
             reply = await worker.receive()
             if reply[0].get("error") == "cache_miss" and fallback is not None:
                 reply = await worker.call(*fallback())
-            answer.set_result(reply)
             if reply[0].get("early"):
                 self.early_answers += 1
+                learning = worker.learning = asyncio.get_running_loop().create_future()
+                self._idle_changed.set()  # a frame waiting for this worker may queue behind it now
+            answer.set_result(reply)
+            if learning is not None:
                 async with asyncio.timeout(self.step_timeout_s):
                     learned, _ = await worker.receive()
                 if not learned.get("ok"):
@@ -340,16 +376,23 @@ class WorkerPool:
                     answer.cancel()
                 else:
                     answer.set_exception(exc)
-            self._finished(worker, ok=False)
+            self._finished(worker, ok=False, learning=learning)
             raise
-        self._finished(worker, ok=True)
+        self._finished(worker, ok=True, learning=learning)
 
-    def _finished(self, worker: _Worker, *, ok: bool) -> None:
-        """Back to the idle queue after an exchange, unless it failed or the worker is due."""
+    def _finished(self, worker: _Worker, *, ok: bool, learning: asyncio.Future | None = None) -> None:
+        """Back to the idle queue after an exchange, unless it failed, the worker is due, or a
+        request was written behind its learning (that request's exchange has the worker now)."""
+        if learning is not None:
+            worker.learning = None
+            learning.set_result(ok)  # the queued exchange, if any, reads from here on
         if not ok:
             self._replace(worker, "exchange failed")
             return
         worker.tasks_done += 1
+        if worker.queued:
+            worker.queued = False
+            return
         if self.max_tasks_per_child and worker.tasks_done >= self.max_tasks_per_child:
             self._replace(worker, "recycled after max_tasks_per_child")
         elif worker in self._workers:

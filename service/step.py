@@ -29,6 +29,8 @@ params:
     submitted perf_counter() in the parent when the task was queued (CLOCK_MONOTONIC is shared
               by all processes on Linux, so the difference is the pool's queueing time)
     delay_ms  test-only fault injection (api.faults): sleep this long inside the worker first
+    fail_learning  test-only: the learning after an early answer fails (`service.worker`); the
+              API process never sends it (tests/test_service_pool.py does)
 """
 
 from __future__ import annotations

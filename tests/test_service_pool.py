@@ -200,8 +200,49 @@ async def test_frames_that_keep_their_state_are_answered_before_the_worker_learn
             assert blob == library.state_bytes()
     assert boxes == expected
     assert pool.early_answers == 4  # frames 1-4; frame 5 emitted its state
+    # each frame after an early answer was written behind the learning (the worker learned,
+    # then read it), and still stepped the learned model: the exported state is the library's
+    assert pool.queued_behind_learning == 4
     held = pool.held("e", 6)
     assert await pool.export("e", held) == {"t0": library.state_bytes()}
+
+
+async def test_a_failed_learning_after_an_early_answer_restarts_from_the_stored_state(pool, jpeg_sequence):
+    """The learning after an early answer fails (the test-only frame param `fail_learning`):
+    that tracker is freed, so the next frame, already queued behind the learning with the
+    tracker's tag, is a cache miss and is stepped again from the stored blob (its fallback), as
+    after a failover. Its box is then the library's update of the stored state on that frame,
+    and the worker is neither replaced nor left taken."""
+    from service.pool import TargetStep
+    from service.step import step
+
+    seq = jpeg_sequence
+    init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "full"}}
+    stored, _ = step(None, seq.frames[0], init)
+    _, from_stored = step(stored, seq.frames[2], {"op": "update"})
+
+    state, _ = await pool.step(None, seq.frames[0], init, session=("f", 0))
+    assert state == stored
+    pool.committed("f", 1)
+    pid = await pool.ping()
+    params = {"op": "update", "emit_state": False}
+    # not current: the stored blob is older than the live tracker, so the frame waits for it
+    await pool.step_frame(
+        seq.frames[1],
+        [TargetStep("t0", params, stored, current=False)],
+        {"fail_learning": True},
+        sid="f",
+        ver=1,
+    )
+    pool.committed("f", 2)
+    _, results, _ = await pool.step_frame(
+        seq.frames[2], [TargetStep("t0", params, stored, current=False)], {}, sid="f", ver=2
+    )
+    assert pool.early_answers == 1  # frame 2's tracker came from the blob: it emits its state
+    assert pool.queued_behind_learning == 1
+    assert pool.affinity_hits == 1  # frame 1 only
+    assert results[0]["box"] == from_stored["box"]
+    assert pool.restarts == 0 and await pool.ping() == pid
 
 
 async def test_two_workers_two_sessions_interleaved_equal_the_pure_step(jpeg_sequence):
