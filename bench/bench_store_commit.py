@@ -1,7 +1,8 @@
 """The Redis store's per-frame commit, timed as the service makes it: one small-record commit
 (durability `checkpoint` between two checkpoints: no blob, the result record and the counters)
 every `--pause-ms`, through the lean RESP pipeline the store uses on a single Redis and through
-redis-py's asyncio pipeline, which it used before (and still uses on a Cluster).
+redis-py's asyncio pipeline, which it used before (and still uses on a Cluster). Redis' own CPU
+per commit comes from its INFO cpu counters (the whole server: run it on a quiet Redis).
 
 A pause of 28 ms is what the API process waits for a worker between two commits; with no pause
 the loop is tight and everything stays in the caches. Prints p50 / p90 per transport and pause.
@@ -45,7 +46,16 @@ LAST = {
 }
 
 
-async def run(url: str, transport: str, pause_s: float, commits: int) -> list[float]:
+def redis_cpu_s(url: str) -> float:
+    """Redis' own CPU time so far (INFO cpu: user + system of the server process)."""
+    import redis
+
+    info = redis.Redis.from_url(url).info("cpu")
+    return float(info["used_cpu_user"]) + float(info["used_cpu_sys"])
+
+
+async def run(url: str, transport: str, pause_s: float, commits: int) -> tuple[list[float], float]:
+    """(each commit's time in the API process, us; Redis' CPU per commit, us)."""
     store = RedisStore(
         url, prefix=f"bench-commit-{secrets.token_hex(3)}", socket_timeout_s=2.0, tombstone_grace_ms=1000
     )
@@ -57,6 +67,7 @@ async def run(url: str, transport: str, pause_s: float, commits: int) -> list[fl
         sid, meta=meta, states={"t0": b"\0" * 300_000}, last=LAST, seq=0, ttl_ms=60_000, max_sessions=1000
     )
     ver, times = rec.ver, []
+    cpu0 = redis_cpu_s(url)
     try:
         for seq in range(1, commits + 1):
             if pause_s:
@@ -66,10 +77,11 @@ async def run(url: str, transport: str, pause_s: float, commits: int) -> list[fl
                 sid, token=None, ver=ver, seq=seq, states={"t0": None}, last=LAST, ttl_ms=60_000
             )
             times.append((time.perf_counter() - t0) * 1e6)
+        redis_us = (redis_cpu_s(url) - cpu0) * 1e6 / commits
     finally:
         await store.delete(sid)
         await store.close()
-    return times
+    return times, redis_us
 
 
 def main(argv=None) -> None:
@@ -82,15 +94,16 @@ def main(argv=None) -> None:
     pauses = args.pause_ms or [0.0, 28.0]
     import uvloop  # the service's event loop (uvicorn picks it)
 
-    print("| transport | pause | round | commit p50 (us) | p90 |")
-    print("|---|---|---|---|---|")
+    print("| transport | pause | round | commit p50 (us) | p90 | Redis CPU per commit (us) |")
+    print("|---|---|---|---|---|---|")
     for r in range(args.rounds):
         for transport in ("lean", "redis-py"):
             for pause in pauses:
-                times = uvloop.run(run(args.redis_url, transport, pause / 1000, args.commits))
+                times, redis_us = uvloop.run(run(args.redis_url, transport, pause / 1000, args.commits))
                 p90 = sorted(times)[int(0.9 * len(times))]
                 print(
-                    f"| {transport} | {pause:g} ms | {r} | {statistics.median(times):.0f} | {p90:.0f} |",
+                    f"| {transport} | {pause:g} ms | {r} | {statistics.median(times):.0f} | {p90:.0f} "
+                    f"| {redis_us:.1f} |",
                     flush=True,
                 )
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import secrets
+import time
 
 import pytest
 
@@ -313,6 +314,37 @@ async def test_redis_keeps_one_blob_per_target(redis_target):
         assert await raw.pttl(blobs[0]) > 0
         await store.delete("s1")
         assert [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")] == []
+
+
+async def test_redis_commits_slide_the_session_indexes_only_when_they_would_lag(redis_target):
+    """The indexes' scores (the expiry that counts a session, overall and per key) move with a
+    commit only once they would lag the keys' expiry by a tenth of the TTL (at most 1 s): back
+    to back commits leave them, a commit 250 ms later (TTL 2 s: 200 ms) slides both."""
+    redis_url, prefix = redis_target
+    async with _store_and_raw_client(redis_url, prefix) as (store, raw):
+        await _create_for(store, "x1", "key-x", ttl_ms=2000, max_per_owner=5)
+        index, owner_index = store._index, store._owner_index("key-x")
+
+        async def scores():
+            return await raw.zscore(index, "x1"), await raw.zscore(owner_index, "x1")
+
+        async def commit(seq):
+            token, rec = await store.acquire_read("x1", 2000)
+            await store.commit(
+                "x1", token=token, ver=rec.ver, seq=seq, states={"t0": None}, last={}, ttl_ms=2000
+            )
+
+        created = await scores()
+        assert created[0] == created[1]
+        for seq in (1, 2, 3):
+            await commit(seq)
+        assert await scores() == created
+        await asyncio.sleep(0.25)
+        before = time.time() * 1000
+        await commit(4)
+        slid = await scores()
+        assert slid[0] == slid[1] and slid[0] >= before + 2000 > created[0] + 200
+        assert await store.count() == 1
 
 
 async def test_redis_store_reloads_scripts_after_a_script_cache_flush(redis_target):

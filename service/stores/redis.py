@@ -16,7 +16,8 @@ each target's blob included, lands in the slot of its `{sid}` tag, so each Lua s
 on one node. The indexes are the only cross-session keys: they share the slot of the `{p}` tag,
 so no script touches them together with a session's keys. Create reserves a place in them first
 (`_RESERVE`: the max_sessions and per-key checks, atomically), a commit slides their scores in
-the same pipelined round trip (ZADD XX GT: never re-adds a deleted session), and a delete removes
+the same pipelined round trip (ZADD XX GT: never re-adds a deleted session; at most once a
+second, so an index may drop a session up to 1 s before its keys expire), and a delete removes
 the session from them after its keys. A create that fails after its reservation leaves entries
 that expire with the TTL. The owner of a session is remembered from its last create / read on
 this replica (a commit always follows a read). Single Redis runs the same code.
@@ -62,6 +63,10 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
 from service.stores.resp import RespConnectionError, RespError, RespPipeline
+
+# A commit slides the indexes' scores (the session's expiry) only once they would lag its keys'
+# expiry by this much, or by a tenth of the TTL when that is shorter.
+INDEX_SLIDE_MAX_LAG_MS = 1000
 
 # KEYS: index, owner index   ARGV: sid, now_ms, ttl_ms, max_sessions, max_per_owner (0 = no
 # per-key limit: the owner index is left alone). Drops expired entries, then takes a place for
@@ -221,6 +226,9 @@ class RedisStore:
         # sid -> owner fingerprint, from this replica's last create / read of the session: which
         # per-key index a commit slides and a delete leaves
         self._owners: OrderedDict[str, str] = OrderedDict()
+        # sid -> the expiry (ms) this replica last gave the session in the indexes: a commit
+        # slides them only when that moves by INDEX_SLIDE_MAX_LAG_MS or a tenth of the TTL
+        self._slid: OrderedDict[str, int] = OrderedDict()
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
         options: dict[str, Any] = dict(
@@ -272,6 +280,12 @@ class RedisStore:
 
     def _owner_index(self, owner: str | None) -> str:
         return f"{self.prefix}:{{{self.prefix}}}:owner:{owner or '-'}"
+
+    def _note_slid(self, sid: str, expires_ms: int) -> None:
+        self._slid[sid] = expires_ms
+        self._slid.move_to_end(sid)
+        while len(self._slid) > max(self._cache_entries, 1024):
+            self._slid.popitem(last=False)
 
     def _note_owner(self, sid: str, meta: dict) -> None:
         owner = meta.get("owner")
@@ -376,6 +390,7 @@ class RedisStore:
         if reserved == -1:
             raise quota_error(max_per_owner, ttl_ms)
         self._note_owner(sid, meta)
+        self._note_slid(sid, now + ttl_ms)
         await self._set_then_script(
             blobs,
             ttl_ms,
@@ -477,10 +492,16 @@ class RedisStore:
         expires_ms = _now_ms() + ttl_ms
         owner = self._owners.get(sid)
 
-        # the indexes are in another slot (cluster): their scores slide beside the script
-        slide_indexes = [("ZADD", self._index, "XX", "GT", expires_ms, sid)]
-        if owner is not None:
-            slide_indexes.append(("ZADD", self._owner_index(owner), "XX", "GT", expires_ms, sid))
+        # The indexes are in another slot (cluster): their scores slide beside the script, and
+        # only when they would lag by more than INDEX_SLIDE_MAX_LAG_MS (or a tenth of the TTL):
+        # two ZADDs on every frame cost 30-50 us of the API process and most of Redis' work on
+        # a small-record commit. An index may then count a session as gone that much early.
+        slide_indexes: list[tuple] = []
+        if expires_ms - self._slid.get(sid, 0) >= min(INDEX_SLIDE_MAX_LAG_MS, ttl_ms // 10):
+            self._note_slid(sid, expires_ms)
+            slide_indexes.append(("ZADD", self._index, "XX", "GT", expires_ms, sid))
+            if owner is not None:
+                slide_indexes.append(("ZADD", self._owner_index(owner), "XX", "GT", expires_ms, sid))
 
         result = await self._set_then_script(
             blobs,
@@ -539,6 +560,7 @@ class RedisStore:
 
     async def _drop_from_indexes(self, sid: str) -> None:
         """Remove sid from the session index, and from its owner's when known."""
+        self._slid.pop(sid, None)
         async with self.redis.pipeline(transaction=False) as pipe:
             pipe.zrem(self._index, sid)
             owner = self._owners.pop(sid, None)
