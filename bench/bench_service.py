@@ -10,7 +10,7 @@ of 1, 2 and 4 concurrent sessions (WebSocket, lossless, one frame in flight per 
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/bench_service.py [--frames 120] [--sequence bag]
         [--preset full] [--pool-size 2] [--redis-url redis://127.0.0.1:6379/0] [--json out.json]
-        [--durability every_frame --durability checkpoint] [--no-throughput]
+        [--durability every_frame --durability checkpoint] [--no-throughput] [--path ws/redis]
 
 It starts its own `python -m api` processes on free ports and stops them afterwards.
 """
@@ -319,8 +319,17 @@ def main(argv=None):
         help="session durability to measure (repeatable; default both)",
     )
     ap.add_argument("--no-throughput", action="store_true", help="latency rows only")
+    ap.add_argument(
+        "--path",
+        action="append",
+        metavar="TRANSPORT/STORE",
+        choices=("ws/memory", "ws/redis", "rest/memory", "rest/redis"),
+        help="latency paths to measure (repeatable; default all): fewer paths keep each round's "
+        "library pass closer to the service's",
+    )
     args = ap.parse_args(argv)
     durabilities = args.durability or ["every_frame", "checkpoint"]
+    wanted = set(args.path or ("ws/memory", "ws/redis", "rest/memory", "rest/redis"))
     config = {"preset": args.preset}
     frames, box = load_frames(args.sequence, args.frames)
     print(f"# load average at start: {os.getloadavg()[0]:.1f}")
@@ -345,11 +354,14 @@ def main(argv=None):
             services[store] = Service({**base_env, **env})
         library: list[list[float]] = []
         redis_bytes: dict[str, list[float]] = {}
+        by_round: dict[str, list[list[dict]]] = {}
         for _ in range(args.repeat):
             library.append(library_update_ms(frames, box, config))
             for store, service in services.items():
                 for durability in durabilities:
                     for transport, fn in (("ws", stream_ws), ("rest", stream_rest)):
+                        if f"{transport}/{store}" not in wanted:
+                            continue
                         path = f"{transport}/{store}/{durability}"
                         before = redis_input_bytes(args.redis_url) if store == "redis" else 0
                         rows = asyncio.run(fn(service.url, frames, box, config, durability))
@@ -357,6 +369,25 @@ def main(argv=None):
                             sent = redis_input_bytes(args.redis_url) - before
                             redis_bytes.setdefault(path, []).append(sent / len(frames))
                         report["latency"].setdefault(path, []).extend(rows)
+                        by_round.setdefault(path, []).append(rows)
+        library.append(library_update_ms(frames, box, config))  # closes the last round
+        # Per round, overhead_lib against the library passes just before and after it (their
+        # mean per frame): this VM's speed can move by half within a minute, which pooling the
+        # rounds against one library time per frame would count as overhead.
+        report["overhead_lib_rounds"] = {
+            path: [
+                pct(
+                    [
+                        r["rtt"] - (library[k][r["frame"]] + library[k + 1][r["frame"]]) / 2 - r["decode"]
+                        for r in rows
+                    ],
+                    50,
+                )
+                for k, rows in enumerate(rounds)
+            ]
+            for path, rounds in by_round.items()
+        }
+        library = library[:-1]
         # per frame, the median over rounds of the library's update time
         library_ms = [statistics.median(times) for times in zip(*library)]
         report["library_update_ms_p50"] = statistics.median(library_ms[1:])
@@ -420,6 +451,17 @@ def main(argv=None):
     for path, st in report["latency"].items():
         cells = [f"{st[c][0]:.1f} / {st[c][1]:.1f}" for c in cols]
         print(f"| {path} | " + " | ".join(cells) + " |")
+    print(
+        "\noverhead_lib per round (rtt - the mean of the library passes just before and after that"
+        " round - decode), p50 of each round"
+    )
+    print("| path | rounds | median of rounds | min / max | rounds <= 2 ms |")
+    print("|---|---|---|---|---|")
+    for path, values in report["overhead_lib_rounds"].items():
+        print(
+            f"| {path} | {' '.join(f'{v:.1f}' for v in values)} | {statistics.median(values):.1f} | "
+            f"{min(values):.1f} / {max(values):.1f} | {sum(v <= 2.0 for v in values)} of {len(values)} |"
+        )
     if report["redis_bytes_per_frame"]:
         print(
             "\nbytes Redis received per frame (INFO total_net_input_bytes, create included; median of rounds)"
