@@ -65,6 +65,16 @@ class ServiceMetrics:
             "Frames sent to the worker that already held their session's tracker (no state blob transfer)",
             registry=r,
         )
+        self.pool_early_answers = Gauge(
+            "tracker_pool_early_answers",
+            "Frames answered once located, before the worker learned from them (checkpoint durability)",
+            registry=r,
+        )
+        self.pool_queued_behind_learning = Gauge(
+            "tracker_pool_queued_behind_learning",
+            "Requests written to a worker while it was still learning from the frame before",
+            registry=r,
+        )
 
     def observe_admission(self, outcome: str, waited_s: float) -> None:
         """The worker pool's admission decisions (service.admission.Observer)."""

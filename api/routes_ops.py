@@ -45,6 +45,8 @@ async def metrics(ctx: AppContext = Depends(get_ctx)):
     m.pool_size.set(ctx.pool.size)
     m.pool_restarts.set(ctx.pool.restarts)
     m.pool_affinity_hits.set(ctx.pool.affinity_hits)
+    m.pool_early_answers.set(ctx.pool.early_answers)
+    m.pool_queued_behind_learning.set(ctx.pool.queued_behind_learning)
     m.ws_connections.set(len(ctx.streams))
     return PrometheusText(m.render())
 

@@ -107,6 +107,7 @@ def test_checkpoint_tracks_as_the_library_and_writes_the_state_every_k_frames(cl
     expected = _library_boxes(seq, 31)
     sid = _create(url, seq)
     assert info(url, sid).json()["durability"] == "checkpoint"
+    early_before = replicas["survivor"].metrics().get("tracker_pool_early_answers", 0)
 
     results = _push(url, sid, seq, 1, 20)  # checkpoints on frames 10 and 20
     assert info(url, sid).json()["checkpoint_seq"] == 20
@@ -121,6 +122,9 @@ def test_checkpoint_tracks_as_the_library_and_writes_the_state_every_k_frames(cl
     # the live tracker on the replica's worker: exactly the library's boxes, no resume
     assert [_box(r) for r in results] == [pytest.approx(b, abs=1e-6) for b in expected]
     assert not any("resumed_from_seq" in r for r in results)
+    # every frame but the three checkpoints was answered before the worker learned from it
+    early = replicas["survivor"].metrics()["tracker_pool_early_answers"] - early_before
+    assert early == 27, early
     # each frame between checkpoints sent the record, not the ~0.5 MB state (the lease, the
     # commit script's arguments and the last result: a few KB at most)
     print(f"Redis input per frame between checkpoints: {small:.0f} bytes")
