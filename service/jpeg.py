@@ -7,6 +7,7 @@ decompression bomb (a small file that decodes to gigabytes) is refused before it
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import simplejpeg
 
@@ -45,6 +46,73 @@ def check_jpeg(data: bytes, *, max_bytes: int, max_pixels: int) -> JpegInfo:
     if info.pixels > max_pixels:
         raise ServiceError("image_too_large", f"{width}x{height} = {info.pixels} pixels, limit {max_pixels}")
     return info
+
+
+def exif_orientation(data: bytes) -> int | None:
+    """The EXIF orientation tag of a JPEG (1-8; 1 = stored upright, also when there is no EXIF
+    block or no such tag), read from its first APP1 `Exif` segment before the scan; None when
+    that segment is there but malformed. OpenCV's imdecode applies this orientation (5-8 swap
+    width and height), so the service must know it to reason about frame sizes."""
+    return read_headers(data)[0]
+
+
+def read_headers(data: bytes) -> tuple[int | None, int, int]:
+    """(EXIF orientation as `exif_orientation` gives it, width, height as the first frame header
+    (SOFn) stores them, 0 x 0 when there is none), from one walk over the segments before the
+    scan: a few microseconds, no decoder involved."""
+    orientation: int | None = 1
+    found_exif = False
+    width = height = 0
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            break  # not a marker where one should be: no header to read further
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        if marker in (0xDA, 0xD9):  # start of scan / end of image: the headers are over
+            break
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if length < 2:
+            break
+        if marker == 0xE1 and not found_exif and data[i + 4 : i + 10] == b"Exif\x00\x00":
+            found_exif = True
+            orientation = _tiff_orientation(data[i + 10 : i + 2 + length])
+        elif 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and not width and i + 9 <= n:
+            height = int.from_bytes(data[i + 5 : i + 7], "big")
+            width = int.from_bytes(data[i + 7 : i + 9], "big")
+        i += 2 + length
+    return orientation, width, height
+
+
+def _tiff_orientation(tiff: bytes) -> int | None:
+    """Tag 0x0112 of IFD0 in an EXIF TIFF block: its value, 1 when absent, None when malformed."""
+    order: Literal["little", "big"]
+    if tiff[:2] == b"II":
+        order = "little"
+    elif tiff[:2] == b"MM":
+        order = "big"
+    else:
+        return None
+    if len(tiff) < 8 or int.from_bytes(tiff[2:4], order) != 42:
+        return None
+    ifd = int.from_bytes(tiff[4:8], order)
+    if ifd + 2 > len(tiff):
+        return None
+    count = int.from_bytes(tiff[ifd : ifd + 2], order)
+    for k in range(count):
+        entry = tiff[ifd + 2 + 12 * k : ifd + 14 + 12 * k]
+        if len(entry) < 12:
+            return None
+        if int.from_bytes(entry[0:2], order) == 0x0112:
+            if int.from_bytes(entry[2:4], order) != 3:  # not a SHORT
+                return None
+            return int.from_bytes(entry[8:10], order)
+    return 1
 
 
 def check_frame_size(info: JpegInfo, expected: dict | None) -> None:

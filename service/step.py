@@ -35,10 +35,14 @@ params:
 
 from __future__ import annotations
 
+import os
 import time
 
 import cv2
 import numpy as np
+import simplejpeg
+
+from service.jpeg import read_headers
 
 
 def _error(code: str, detail: str) -> tuple[None, dict, None]:
@@ -46,7 +50,20 @@ def _error(code: str, detail: str) -> tuple[None, dict, None]:
 
 
 def decode_jpeg(jpeg: bytes) -> np.ndarray | None:
-    """BGR uint8 frame exactly as a library user gets it from cv2.imdecode (None if corrupt)."""
+    """BGR uint8 frame exactly as a library user gets it from cv2.imdecode (None if corrupt).
+
+    An upright JPEG (EXIF orientation 1 or none) is decoded by simplejpeg: the same
+    libjpeg-turbo with the same defaults (accurate DCT, fancy upsampling), the same bytes
+    (tests/test_jpeg_decode.py; 1,029 dev-set frames of 26 sequences), about 15 % faster. It is
+    strict, so anything it objects to, a corrupt or truncated file, a CMYK one, one past the
+    pixel cap, goes to OpenCV as before, and so does any other orientation, which OpenCV
+    applies and simplejpeg does not."""
+    orientation, width, height = read_headers(jpeg)
+    if orientation == 1 and 0 < width * height <= int(os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", 1 << 30)):
+        try:
+            return simplejpeg.decode_jpeg(jpeg, colorspace="BGR")
+        except ValueError:
+            pass  # OpenCV decides: its error, None, or what it makes of the file
     return cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
 
 
