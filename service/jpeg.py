@@ -27,7 +27,8 @@ class JpegInfo:
 
 
 def check_jpeg(data: bytes, *, max_bytes: int, max_pixels: int) -> JpegInfo:
-    """Validate size, SOI marker and header dimensions; return the frame size from the header.
+    """Validate size, SOI marker and header dimensions; return the size of the frame the worker
+    will decode: the header's, turned by the EXIF orientation as OpenCV turns the pixels.
 
     Raises ServiceError: payload_too_large, unsupported_media_type (not a JPEG at all),
     invalid_image (starts like a JPEG but the header is unreadable), image_too_large.
@@ -42,6 +43,8 @@ def check_jpeg(data: bytes, *, max_bytes: int, max_pixels: int) -> JpegInfo:
         raise ServiceError("invalid_image", f"unreadable JPEG header: {exc}") from None
     if width <= 0 or height <= 0:
         raise ServiceError("invalid_image", f"JPEG header gives {width}x{height}")
+    if exif_orientation(data) in (5, 6, 7, 8):  # OpenCV will turn it a quarter: the frame's size
+        width, height = height, width
     info = JpegInfo(int(width), int(height))
     if info.pixels > max_pixels:
         raise ServiceError("image_too_large", f"{width}x{height} = {info.pixels} pixels, limit {max_pixels}")

@@ -11,6 +11,7 @@ import pytest
 
 from core import TrackState
 
+from helpers.fuzz import with_exif
 from helpers.reference import library_results
 from helpers.rest import FAST_CONFIG, create, frame
 
@@ -160,6 +161,29 @@ def test_reinit_may_change_resolution(service_url, jpeg_sequence):
     assert resp.json()["frame_size"] == {"w": seq.width * 2, "h": seq.height * 2}
     assert frame(service_url, sid, 2, big).status_code == 200
     assert frame(service_url, sid, 3, seq.frames[3]).json()["code"] == "frame_size_mismatch"
+
+
+def test_phone_photos_turned_by_exif_are_tracked_in_the_frame_opencv_shows(service_url, jpeg_sequence):
+    """A JPEG stored landscape with EXIF orientation 6 (a phone held upright) decodes turned a
+    quarter, as cv2.imread shows it: the session's frame size is the turned one, and the next
+    frames of the same kind are tracked (they used to be 409 frame_size_mismatch: the check read
+    the stored width and height), with the library's boxes on the turned frames."""
+    seq = jpeg_sequence
+    stored = [
+        cv2.imencode(
+            ".jpg", cv2.rotate(cv2.imdecode(np.frombuffer(j, np.uint8), 1), cv2.ROTATE_90_COUNTERCLOCKWISE)
+        )[1].tobytes()
+        for j in seq.frames[:4]
+    ]
+    photos = [with_exif(j, 6) for j in stored]  # 6: turn 90 degrees clockwise to show
+    created = create(service_url, photos[0], seq.first_box, FAST_CONFIG)
+    assert created.status_code == 201, created.text
+    body = created.json()
+    assert body["result"]["frame_size"] == {"w": seq.width, "h": seq.height}
+    replies = [frame(service_url, body["session_id"], i, photos[i]) for i in (1, 2, 3)]
+    assert [r.status_code for r in replies] == [200, 200, 200], replies[0].text
+    turned = library_results(photos, seq.first_box, FAST_CONFIG)  # cv2.imdecode turns them too
+    assert [r.json()["box"] for r in replies] == [t["box"] for t in turned[1:]]
 
 
 def test_metrics_count_frames_without_session_labels(service_url, jpeg_sequence):

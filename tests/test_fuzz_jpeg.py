@@ -22,9 +22,9 @@ from hypothesis import strategies as st
 
 from service.errors import ServiceError
 from service.jpeg import check_jpeg
-from service.step import step
+from service.step import decode_jpeg, step
 
-from helpers.fuzz import BASE, BASE_BOX, SOF, base_session, mutated_jpegs
+from helpers.fuzz import BASE, BASE_BOX, SOF, base_session, mutated_jpegs, with_exif
 from helpers.rest import FAST_CONFIG, frame, info
 
 CHECK_CODES = {"payload_too_large", "unsupported_media_type", "invalid_image", "image_too_large"}
@@ -69,7 +69,26 @@ def test_claimed_size_is_reported_or_refused(width, height):
     assert width * height <= MAX_PIXELS
 
 
-@settings(max_examples=60, deadline=None)
+# Both tests below keep only the inputs that pass the header check, as a worker only ever gets
+# those; most mutations do not, so Hypothesis' filter health check would fail them at random.
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(data=mutated_jpegs(), orientation=st.sampled_from([None, 1, 2, 3, 4, 5, 6, 7, 8]))
+def test_the_checked_size_is_the_decoded_frames(data, orientation):
+    """What the API process's size checks (frame_size_mismatch, the pixel cap) rest on: a frame
+    that passes the header check and decodes has the size the check reported, EXIF orientation
+    included (OpenCV turns orientations 5-8 a quarter; phones write them)."""
+    if orientation is not None:
+        data = with_exif(data, orientation)
+    try:
+        checked = check_jpeg(data, max_bytes=1 << 20, max_pixels=MAX_PIXELS)
+    except ServiceError:
+        assume(False)
+    frame = decode_jpeg(data)
+    if frame is not None:
+        assert (frame.shape[1], frame.shape[0]) == (checked.width, checked.height)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(data=mutated_jpegs())
 def test_worker_step_never_raises(data):
     """What a worker process does with a frame that passed the header check."""

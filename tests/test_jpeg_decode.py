@@ -4,8 +4,6 @@ EXIF orientation reader both the decode and the API process's frame-size checks 
 
 from __future__ import annotations
 
-import struct
-
 import cv2
 import numpy as np
 import pytest
@@ -14,6 +12,7 @@ from service.jpeg import exif_orientation, read_headers
 from service.step import decode_jpeg
 
 from helpers.data import require_data
+from helpers.fuzz import with_exif
 
 
 def _opencv(jpeg: bytes):
@@ -33,17 +32,6 @@ def _encode(image: np.ndarray, *params) -> bytes:
     ok, buf = cv2.imencode(".jpg", image, list(params))
     assert ok
     return buf.tobytes()
-
-
-def _with_exif(jpeg: bytes, orientation: int | None, order: str = "MM") -> bytes:
-    """`jpeg` with an APP1 Exif segment right after SOI: IFD0 holds one orientation tag (or an
-    unrelated tag, 0x010F, when `orientation` is None)."""
-    e = ">" if order == "MM" else "<"
-    tag, value = (0x0112, orientation) if orientation is not None else (0x010F, 0)
-    tiff = order.encode() + struct.pack(e + "HI", 42, 8) + struct.pack(e + "H", 1)
-    tiff += struct.pack(e + "HHIHH", tag, 3, 1, value, 0) + struct.pack(e + "I", 0)
-    app1 = b"Exif\x00\x00" + tiff
-    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpeg[2:]
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +90,7 @@ def test_encodings_decode_as_opencv_decodes_them(texture, variant):
 def test_exif_orientations_decode_as_opencv_decodes_them(texture, orientation, order):
     """OpenCV turns the frame by its EXIF orientation (5-8 swap width and height); simplejpeg
     would not, so those go to OpenCV."""
-    jpeg = _with_exif(_encode(texture), orientation, order)
+    jpeg = with_exif(_encode(texture), orientation, order)
     assert exif_orientation(jpeg) == (orientation or 1)
     _same_as_opencv(jpeg)
     if orientation in (5, 6, 7, 8):
@@ -122,7 +110,7 @@ def test_broken_files_are_none_or_as_opencv_makes_them(texture):
 def test_exif_orientation_reader_on_odd_headers(texture):
     jpeg = _encode(texture)
     assert exif_orientation(jpeg) == 1  # JFIF APP0 only
-    exif = _with_exif(jpeg, 6)
+    exif = with_exif(jpeg, 6)
     app0_first = exif[:2] + jpeg[2 : 4 + int.from_bytes(jpeg[4:6], "big")] + exif[2:]
     assert exif_orientation(app0_first) == 6  # found after another segment
     broken = exif.replace(b"MM\x00\x2a", b"MM\x00\x2b", 1)  # not a TIFF header
@@ -135,7 +123,7 @@ def test_exif_orientation_reader_on_odd_headers(texture):
 def test_read_headers_gives_the_frame_size_the_decoder_reads(jpeg_sequence, texture):
     import simplejpeg
 
-    jpegs = [*jpeg_sequence.frames[:3], _encode(texture[:97, :133]), _with_exif(_encode(texture), 6, "II")]
+    jpegs = [*jpeg_sequence.frames[:3], _encode(texture[:97, :133]), with_exif(_encode(texture), 6, "II")]
     for jpeg in jpegs:
         height, width, _, _ = simplejpeg.decode_jpeg_header(jpeg)
         assert read_headers(jpeg)[1:] == (width, height)

@@ -28,6 +28,17 @@ def base_session(url: str) -> str:
     return create_sid(url, BASE, BASE_BOX, FAST_CONFIG)
 
 
+def with_exif(jpeg: bytes, orientation: int | None, order: str = "MM") -> bytes:
+    """`jpeg` with an APP1 Exif segment right after SOI whose IFD0 holds one orientation tag (or
+    an unrelated tag, 0x010F, when `orientation` is None), in either TIFF byte order."""
+    e = ">" if order == "MM" else "<"
+    tag, value = (0x0112, orientation) if orientation is not None else (0x010F, 0)
+    tiff = order.encode() + struct.pack(e + "HI", 42, 8) + struct.pack(e + "H", 1)
+    tiff += struct.pack(e + "HHIHH", tag, 3, 1, value, 0) + struct.pack(e + "I", 0)
+    app1 = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpeg[2:]
+
+
 def _sof_offset(data: bytes) -> int:
     i = 2
     while i < len(data):
