@@ -220,6 +220,7 @@ class WorkerPool:
         if worker not in self._workers:
             return
         self._workers.discard(worker)
+        self._idle_changed.set()  # a frame waiting for this worker (sticky) may take another now
         # Only the trackers this worker held are lost: a session's targets on the other workers
         # keep theirs (under `checkpoint` those are the only current copies).
         for table in (self._holders, self._pending):
@@ -324,6 +325,8 @@ class WorkerPool:
                 answer.add_done_callback(_retrieve)
                 exchange = loop.create_task(self._exchange(worker, fallback, answer, learning))
                 exchange.add_done_callback(_retrieve)
+                if learning is not None:  # the step's time starts when the worker is free, as it
+                    await asyncio.shield(learning)  # did when this wait was in _idle_worker
                 async with asyncio.timeout(self.step_timeout_s):
                     reply = await asyncio.shield(answer)
             except WorkerDied:
@@ -353,7 +356,7 @@ class WorkerPool:
         learning: asyncio.Future | None = None
         try:
             if behind is not None:
-                await behind
+                await asyncio.shield(behind)  # cancelling this exchange must not cancel it
                 if worker not in self._workers:
                     raise WorkerDied(f"worker {worker.pid} was replaced while it learned")
             await worker.drain()
@@ -385,7 +388,8 @@ class WorkerPool:
         request was written behind its learning (that request's exchange has the worker now)."""
         if learning is not None:
             worker.learning = None
-            learning.set_result(ok)  # the queued exchange, if any, reads from here on
+            if not learning.done():
+                learning.set_result(ok)  # the queued exchange, if any, reads from here on
         if not ok:
             self._replace(worker, "exchange failed")
             return
