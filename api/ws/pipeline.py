@@ -45,6 +45,7 @@ from service.sessions import MAX_SEQ
 log = logging.getLogger(__name__)
 
 TASK_STOP_TIMEOUT_S = 5.0  # how long a stream's cancelled tasks get to end
+_ABANDONED: set[asyncio.Task] = set()  # tasks that did not end by then, kept referenced
 
 
 @dataclass
@@ -97,8 +98,11 @@ class RealtimeInbox:
             self._ready.clear()
         return item
 
-    def close(self) -> None:
+    def close(self, *, discard: bool = False) -> None:
+        """No more frames: `get` hands out what is waiting (nothing with `discard`), then None."""
         self._closed = True
+        if discard:
+            self._item, self._changes = None, []
         self._ready.set()
 
 
@@ -131,8 +135,12 @@ class LosslessInbox:
         self._room.set()
         return item
 
-    def close(self) -> None:
+    def close(self, *, discard: bool = False) -> None:
+        """No more frames: `get` hands out the waiting one (not with `discard`), then None."""
         self._closed = True
+        if discard:
+            self._item = None
+            self._room.set()
         self._ready.set()
 
 
@@ -376,15 +384,17 @@ class StreamConnection:
         finally:
             for task in tasks.values():
                 task.cancel()
-            # A task whose cancellation was lost (Python 3.11's asyncio.wait_for returns a
-            # result that lands together with the cancel) would wait on the inbox forever and
-            # keep the stream registered: a closed inbox ends it at its next `get`, and a task
-            # that still does not end is left behind, loudly, rather than wedging the stream.
-            self.inbox.close()
+            # A task that lost its cancellation would wait on the inbox forever and keep the
+            # stream registered (it happened through Python 3.11's asyncio.wait_for, which the
+            # code no longer uses): a closed, emptied inbox ends it at its next `get`, and a
+            # task that still does not end is left behind, loudly, rather than wedging the stream.
+            self.inbox.close(discard=True)
             _, stuck = await asyncio.wait(tasks.values(), timeout=TASK_STOP_TIMEOUT_S)
             for name, task in tasks.items():
                 if task in stuck:
                     log.error("stream %s: its %s task ignored its cancellation; left behind", self.sid, name)
+                    _ABANDONED.add(task)  # a task only the loop references can be collected mid-run
+                    task.add_done_callback(_ABANDONED.discard)
                 elif not task.cancelled():
                     task.exception()  # seen: the outcome that mattered was read above
         if close is not None:
