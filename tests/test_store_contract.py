@@ -316,14 +316,16 @@ async def test_redis_keeps_one_blob_per_target(redis_target):
         assert [k async for k in raw.scan_iter(match=f"{redis_prefix}:*:b:*")] == []
 
 
-async def test_redis_commits_slide_the_session_indexes_only_when_they_would_lag(redis_target):
-    """The indexes' scores (the expiry that counts a session, overall and per key) move with a
-    commit only once they would lag the keys' expiry by a tenth of the TTL (at most 1 s): back
-    to back commits leave them, a commit 250 ms later (TTL 2 s: 200 ms) slides both."""
+async def test_redis_commits_slide_the_session_indexes_only_when_the_keys_would_outlive_them(redis_target):
+    """The indexes' scores (what counts a session, overall and per key) move with a commit only
+    once the session's keys would outlive them, and then lead the keys' expiry by a tenth of
+    the TTL (at most 1 s): back-to-back commits leave them, one 250 ms later (TTL 2 s: a 200 ms
+    lead) slides both again. The scores never fall behind the keys' expiry."""
     redis_url, prefix = redis_target
     async with _store_and_raw_client(redis_url, prefix) as (store, raw):
         await _create_for(store, "x1", "key-x", ttl_ms=2000, max_per_owner=5)
         index, owner_index = store._index, store._owner_index("key-x")
+        s_key = store._keys("x1")[0]
 
         async def scores():
             return await raw.zscore(index, "x1"), await raw.zscore(owner_index, "x1")
@@ -333,17 +335,16 @@ async def test_redis_commits_slide_the_session_indexes_only_when_they_would_lag(
             await store.commit(
                 "x1", token=token, ver=rec.ver, seq=seq, states={"t0": None}, last={}, ttl_ms=2000
             )
+            keys_expire = time.time() * 1000 + await raw.pttl(s_key)
+            got = await scores()
+            assert got[0] == got[1] and got[0] >= keys_expire - 5, (got, keys_expire)  # never behind
+            return got
 
-        created = await scores()
-        assert created[0] == created[1]
-        for seq in (1, 2, 3):
-            await commit(seq)
-        assert await scores() == created
+        first = await commit(1)  # the create's score was the keys' expiry: led from here on
+        assert await commit(2) == first and await commit(3) == first
         await asyncio.sleep(0.25)
-        before = time.time() * 1000
-        await commit(4)
-        slid = await scores()
-        assert slid[0] == slid[1] and slid[0] >= before + 2000 > created[0] + 200
+        later = await commit(4)
+        assert later[0] > first[0] + 200
         assert await store.count() == 1
 
 

@@ -16,8 +16,9 @@ each target's blob included, lands in the slot of its `{sid}` tag, so each Lua s
 on one node. The indexes are the only cross-session keys: they share the slot of the `{p}` tag,
 so no script touches them together with a session's keys. Create reserves a place in them first
 (`_RESERVE`: the max_sessions and per-key checks, atomically), a commit slides their scores in
-the same pipelined round trip (ZADD XX GT: never re-adds a deleted session; at most once a
-second, so an index may drop a session up to 1 s before its keys expire), and a delete removes
+the same pipelined round trip (ZADD XX GT: never re-adds a deleted session; only once the keys
+would outlive the score, which then leads their expiry by up to 1 s, so an ended session may be
+counted that much longer), and a delete removes
 the session from them after its keys. A create that fails after its reservation leaves entries
 that expire with the TTL. The owner of a session is remembered from its last create / read on
 this replica (a commit always follows a read). Single Redis runs the same code.
@@ -64,9 +65,9 @@ from service.errors import ServiceError
 from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
 from service.stores.resp import RespConnectionError, RespError, RespPipeline
 
-# A commit slides the indexes' scores (the session's expiry) only once they would lag its keys'
-# expiry by this much, or by a tenth of the TTL when that is shorter.
-INDEX_SLIDE_MAX_LAG_MS = 1000
+# A commit slides the indexes' scores only once the session's keys would outlive them, and then
+# puts them this far past the keys' expiry (a tenth of the TTL when that is shorter).
+INDEX_SLIDE_LEAD_MS = 1000
 
 # KEYS: index, owner index   ARGV: sid, now_ms, ttl_ms, max_sessions, max_per_owner (0 = no
 # per-key limit: the owner index is left alone). Drops expired entries, then takes a place for
@@ -226,8 +227,8 @@ class RedisStore:
         # sid -> owner fingerprint, from this replica's last create / read of the session: which
         # per-key index a commit slides and a delete leaves
         self._owners: OrderedDict[str, str] = OrderedDict()
-        # sid -> the expiry (ms) this replica last gave the session in the indexes: a commit
-        # slides them only when that moves by INDEX_SLIDE_MAX_LAG_MS or a tenth of the TTL
+        # sid -> the score (ms) this replica last gave the session in the indexes, a little
+        # past its keys' expiry: a commit slides them only once its keys would outlive it
         self._slid: OrderedDict[str, int] = OrderedDict()
         # Retry a couple of times with a short backoff so one dropped connection (Redis restart,
         # idle socket closed) is invisible; a Redis that stays down surfaces as 503 quickly.
@@ -492,16 +493,19 @@ class RedisStore:
         expires_ms = _now_ms() + ttl_ms
         owner = self._owners.get(sid)
 
-        # The indexes are in another slot (cluster): their scores slide beside the script, and
-        # only when they would lag by more than INDEX_SLIDE_MAX_LAG_MS (or a tenth of the TTL):
-        # two ZADDs on every frame cost 30-50 us of the API process and most of Redis' work on
-        # a small-record commit. An index may then count a session as gone that much early.
+        # The indexes are in another slot (cluster): their scores slide beside the script. Two
+        # ZADDs on every frame cost 30-50 us of the API process and a fifth of Redis' work on a
+        # small-record commit, so they go only once the keys would outlive the score, and then
+        # put it INDEX_SLIDE_LEAD_MS (or a tenth of the TTL) past the keys' expiry. The score
+        # never falls behind the keys: a live session is never dropped from an index (ZADD XX
+        # would not put it back); an ended one may be counted up to that lead longer.
         slide_indexes: list[tuple] = []
-        if expires_ms - self._slid.get(sid, 0) >= min(INDEX_SLIDE_MAX_LAG_MS, ttl_ms // 10):
-            self._note_slid(sid, expires_ms)
-            slide_indexes.append(("ZADD", self._index, "XX", "GT", expires_ms, sid))
+        score = 0
+        if expires_ms > self._slid.get(sid, 0):
+            score = expires_ms + min(INDEX_SLIDE_LEAD_MS, ttl_ms // 10)
+            slide_indexes.append(("ZADD", self._index, "XX", "GT", score, sid))
             if owner is not None:
-                slide_indexes.append(("ZADD", self._owner_index(owner), "XX", "GT", expires_ms, sid))
+                slide_indexes.append(("ZADD", self._owner_index(owner), "XX", "GT", score, sid))
 
         result = await self._set_then_script(
             blobs,
@@ -523,6 +527,8 @@ class RedisStore:
             ],
             extra=tuple(slide_indexes),
         )
+        if slide_indexes:  # noted once Redis has them (the ZADDs run whatever the script says)
+            self._note_slid(sid, score)
         if result < 0 and blobs:
             await self._call(self.redis.delete(*blobs))  # the losing writer's blobs
         if result == -1:
