@@ -7,7 +7,7 @@ decompression bomb (a small file that decodes to gigabytes) is refused before it
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import simplejpeg
 
@@ -51,20 +51,29 @@ def check_jpeg(data: bytes, *, max_bytes: int, max_pixels: int) -> JpegInfo:
     return info
 
 
+class JpegHeaders(NamedTuple):
+    orientation: int | None  # as `exif_orientation` gives it
+    width: int  # as the first frame header (SOFn) stores them; 0 x 0 when there is none
+    height: int
+    exif: bool  # an APP1 Exif segment is there (orientation tag or not)
+
+
 def exif_orientation(data: bytes) -> int | None:
-    """The EXIF orientation tag of a JPEG (1-8; 1 = stored upright, also when there is no EXIF
-    block or no such tag), read from its first APP1 `Exif` segment before the scan; None when
-    that segment is there but malformed. OpenCV's imdecode applies this orientation (5-8 swap
-    width and height), so the service must know it to reason about frame sizes."""
-    return read_headers(data)[0]
+    """The EXIF orientation of a JPEG (1-8; 1 = stored upright, also when there is no EXIF block
+    or no such tag) from the first APP1 `Exif` segment before the scan that has the tag, read as
+    OpenCV reads it (the entry's first 16 bits, whatever its type); None when a segment is
+    malformed before one gives the tag. OpenCV's imdecode turns the pixels by it (5-8 swap
+    width and height), so the frame-size checks must know it. OpenCV's own EXIF parser differs
+    on malformed blocks (it gives up on an IFD at any entry it cannot read): such files may
+    still decode to another size than the check says."""
+    return read_headers(data).orientation
 
 
-def read_headers(data: bytes) -> tuple[int | None, int, int]:
-    """(EXIF orientation as `exif_orientation` gives it, width, height as the first frame header
-    (SOFn) stores them, 0 x 0 when there is none), from one walk over the segments before the
-    scan: a few microseconds, no decoder involved."""
+def read_headers(data: bytes) -> JpegHeaders:
+    """The EXIF orientation and the stored frame size from one walk over the segments before
+    the scan: a few microseconds, no decoder involved."""
     orientation: int | None = 1
-    found_exif = False
+    settled = exif = False
     width = height = 0
     i, n = 2, len(data)
     while i + 4 <= n:
@@ -82,18 +91,22 @@ def read_headers(data: bytes) -> tuple[int | None, int, int]:
         length = int.from_bytes(data[i + 2 : i + 4], "big")
         if length < 2:
             break
-        if marker == 0xE1 and not found_exif and data[i + 4 : i + 10] == b"Exif\x00\x00":
-            found_exif = True
-            orientation = _tiff_orientation(data[i + 10 : i + 2 + length])
+        if marker == 0xE1 and data[i + 4 : i + 10] == b"Exif\x00\x00":
+            exif = True
+            if not settled:
+                found = _tiff_orientation(data[i + 10 : i + 2 + length])
+                if found != 0:  # 0: no orientation tag here, a later segment may have one
+                    orientation, settled = found, True
         elif 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and not width and i + 9 <= n:
             height = int.from_bytes(data[i + 5 : i + 7], "big")
             width = int.from_bytes(data[i + 7 : i + 9], "big")
         i += 2 + length
-    return orientation, width, height
+    return JpegHeaders(orientation, width, height, exif)
 
 
 def _tiff_orientation(tiff: bytes) -> int | None:
-    """Tag 0x0112 of IFD0 in an EXIF TIFF block: its value, 1 when absent, None when malformed."""
+    """Tag 0x0112 of IFD0 in an EXIF TIFF block: its first 16 bits (as OpenCV reads it), 0 when
+    the tag is absent, None when the block is malformed."""
     order: Literal["little", "big"]
     if tiff[:2] == b"II":
         order = "little"
@@ -112,10 +125,8 @@ def _tiff_orientation(tiff: bytes) -> int | None:
         if len(entry) < 12:
             return None
         if int.from_bytes(entry[0:2], order) == 0x0112:
-            if int.from_bytes(entry[2:4], order) != 3:  # not a SHORT
-                return None
             return int.from_bytes(entry[8:10], order)
-    return 1
+    return 0
 
 
 def check_frame_size(info: JpegInfo, expected: dict | None) -> None:

@@ -43,6 +43,7 @@ import numpy as np
 import simplejpeg
 
 from service.jpeg import read_headers
+from service.worker import PIXEL_CAP_ENV
 
 
 def _error(code: str, detail: str) -> tuple[None, dict, None]:
@@ -52,14 +53,14 @@ def _error(code: str, detail: str) -> tuple[None, dict, None]:
 def decode_jpeg(jpeg: bytes) -> np.ndarray | None:
     """BGR uint8 frame exactly as a library user gets it from cv2.imdecode (None if corrupt).
 
-    An upright JPEG (EXIF orientation 1 or none) is decoded by simplejpeg: the same
-    libjpeg-turbo with the same defaults (accurate DCT, fancy upsampling), the same bytes
-    (tests/test_jpeg_decode.py; 1,029 dev-set frames of 26 sequences), about 15 % faster. It is
-    strict, so anything it objects to, a corrupt or truncated file, a CMYK one, one past the
-    pixel cap, goes to OpenCV as before, and so does any other orientation, which OpenCV
-    applies and simplejpeg does not."""
-    orientation, width, height = read_headers(jpeg)
-    if orientation == 1 and 0 < width * height <= int(os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", 1 << 30)):
+    A JPEG without an EXIF block (a video frame, anything cv2.imencode wrote) is decoded by
+    simplejpeg: the same libjpeg-turbo with the same defaults (accurate DCT, fancy upsampling),
+    the same bytes (tests/test_jpeg_decode.py), about 12 % faster. It is strict, so anything it
+    objects to, a corrupt or truncated file, a CMYK one, goes to OpenCV as before, and so does
+    one past the pixel cap or with an EXIF block: OpenCV turns the pixels by its orientation,
+    by rules of its own on odd blocks, and simplejpeg does not turn them at all."""
+    headers = read_headers(jpeg)
+    if not headers.exif and 0 < headers.width * headers.height <= int(os.environ.get(PIXEL_CAP_ENV, 1 << 30)):
         try:
             return simplejpeg.decode_jpeg(jpeg, colorspace="BGR")
         except ValueError:

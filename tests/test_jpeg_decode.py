@@ -4,11 +4,13 @@ EXIF orientation reader both the decode and the API process's frame-size checks 
 
 from __future__ import annotations
 
+import struct
+
 import cv2
 import numpy as np
 import pytest
 
-from service.jpeg import exif_orientation, read_headers
+from service.jpeg import check_jpeg, exif_orientation, read_headers
 from service.step import decode_jpeg
 
 from helpers.data import require_data
@@ -45,7 +47,7 @@ def texture() -> np.ndarray:
 
 def test_real_frames_decode_as_opencv_decodes_them(jpeg_sequence):
     for jpeg in jpeg_sequence.frames:
-        assert exif_orientation(jpeg) == 1  # upright: the simplejpeg path
+        assert exif_orientation(jpeg) == 1 and not read_headers(jpeg).exif  # the simplejpeg path
         _same_as_opencv(jpeg)
 
 
@@ -126,5 +128,42 @@ def test_read_headers_gives_the_frame_size_the_decoder_reads(jpeg_sequence, text
     jpegs = [*jpeg_sequence.frames[:3], _encode(texture[:97, :133]), with_exif(_encode(texture), 6, "II")]
     for jpeg in jpegs:
         height, width, _, _ = simplejpeg.decode_jpeg_header(jpeg)
-        assert read_headers(jpeg)[1:] == (width, height)
-    assert read_headers(b"\xff\xd8\xff\xd9") == (1, 0, 0)
+        assert read_headers(jpeg)[1:3] == (width, height)
+    assert read_headers(b"\xff\xd8\xff\xd9") == (1, 0, 0, False)
+
+
+def _exif_segment(entries: list[tuple[int, int, bytes]], order: str = "MM") -> bytes:
+    """An APP1 Exif segment whose IFD0 has `entries` (tag, type, the 4-byte value field)."""
+    e = ">" if order == "MM" else "<"
+    tiff = order.encode() + struct.pack(e + "HI", 42, 8) + struct.pack(e + "H", len(entries))
+    for tag, kind, value in entries:
+        tiff += struct.pack(e + "HHI", tag, kind, 1) + value
+    tiff += struct.pack(e + "I", 0)
+    app1 = b"Exif\x00\x00" + tiff
+    return b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1
+
+
+@pytest.mark.parametrize(
+    "segments, expected",
+    [
+        # a LONG orientation: OpenCV reads the entry's first 16 bits, so little-endian 6 turns
+        ([_exif_segment([(0x0112, 4, struct.pack("<I", 6))], "II")], 6),
+        # the first Exif segment has no orientation, a later one does
+        (
+            [
+                _exif_segment([(0x010F, 2, b"abc\x00")]),
+                _exif_segment([(0x0112, 3, struct.pack(">HH", 8, 0))]),
+            ],
+            8,
+        ),
+    ],
+    ids=["long-orientation", "second-segment"],
+)
+def test_unusual_exif_blocks_are_read_as_opencv_reads_them(texture, segments, expected):
+    plain = _encode(texture)
+    jpeg = plain[:2] + b"".join(segments) + plain[2:]
+    assert exif_orientation(jpeg) == expected
+    _same_as_opencv(jpeg)
+    checked = check_jpeg(jpeg, max_bytes=1 << 20, max_pixels=1 << 24)
+    frame = decode_jpeg(jpeg)
+    assert (frame.shape[1], frame.shape[0]) == (checked.width, checked.height)
