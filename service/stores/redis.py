@@ -201,6 +201,14 @@ def _now_ms() -> int:
     return int(time.time() * 1000)
 
 
+def _put_recent(table: OrderedDict, key: str, value, limit: int) -> None:
+    """table[key] = value as the most recent entry, dropping the oldest beyond `limit`."""
+    table[key] = value
+    table.move_to_end(key)
+    while len(table) > limit:
+        table.popitem(last=False)
+
+
 class RedisStore:
     kind = "redis"
 
@@ -282,20 +290,14 @@ class RedisStore:
     def _owner_index(self, owner: str | None) -> str:
         return f"{self.prefix}:{{{self.prefix}}}:owner:{owner or '-'}"
 
-    def _note_slid(self, sid: str, expires_ms: int) -> None:
-        self._slid[sid] = expires_ms
-        self._slid.move_to_end(sid)
-        while len(self._slid) > max(self._cache_entries, 1024):
-            self._slid.popitem(last=False)
+    def _note_slid(self, sid: str, score: int) -> None:
+        _put_recent(self._slid, sid, score, max(self._cache_entries, 1024))
 
     def _note_owner(self, sid: str, meta: dict) -> None:
         owner = meta.get("owner")
         if owner is None:
             return
-        self._owners[sid] = owner
-        self._owners.move_to_end(sid)
-        while len(self._owners) > max(self._cache_entries, 1024):
-            self._owners.popitem(last=False)
+        _put_recent(self._owners, sid, owner, max(self._cache_entries, 1024))
 
     async def _call(self, coro):
         """Run one Redis operation; turn every transport failure into a 503."""
@@ -351,10 +353,7 @@ class RedisStore:
     def _remember(self, sid: str, ver: int, states: dict[str, bytes]) -> None:
         if self._cache_entries <= 0:
             return
-        self._cache[sid] = (ver, states)
-        self._cache.move_to_end(sid)
-        while len(self._cache) > self._cache_entries:
-            self._cache.popitem(last=False)
+        _put_recent(self._cache, sid, (ver, states), self._cache_entries)
 
     async def _missing(self, sid: str):
         """The 404 / 410 for a session whose hash is gone."""
