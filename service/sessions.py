@@ -33,7 +33,9 @@ LOCAL_RECORDS = 4096  # sessions whose last committed record a replica keeps
 
 
 class _LocalRecordStale(Exception):
-    """An unleased commit was refused: another writer applied or holds the session."""
+    """The replica's own record cannot serve this frame: an unleased commit was refused (another
+    writer applied or holds the session), or the frame is a replay or stale, which only the
+    store's record may answer."""
 
 
 @dataclass(frozen=True)
@@ -518,6 +520,11 @@ class SessionManager:
                         session_id=sid,
                         target=wanted,
                     )
+            if known is not None and seq <= rec.seq:
+                # A replay or a stale frame is answered from the store's record, not this
+                # replica's: the session may have moved on on another replica, or been deleted
+                # or expired since (410). Rare, so the extra read costs nothing that matters.
+                raise _LocalRecordStale()
             same_frame = False
             if seq == rec.seq and rec.last is not None:
                 op_at = meta.get("op_at")

@@ -301,3 +301,16 @@ def test_idle_session_expires_but_traffic_keeps_it(short_ttl_url, jpeg_sequence)
     body = assert_problem(httpx.get(f"{short_ttl_url}/v1/sessions/{idle_id}"), 410, "session_expired")
     assert body["reason"] == "expired"
     assert httpx.get(f"{short_ttl_url}/v1/sessions/{busy_id}").json()["last_seq"] == 5
+
+
+def test_an_expired_session_answers_a_resent_frame_with_410(short_ttl_url, jpeg_sequence):
+    """The replica's own copy of the last record must not answer for a session that is gone: a
+    resent last frame (the replay) and an older one (stale) both get 410, like a new frame."""
+    seq = jpeg_sequence
+    sid = create(short_ttl_url, seq.frames[0], seq.first_box, FAST_CONFIG).json()["session_id"]
+    assert frame(short_ttl_url, sid, 1, seq.frames[1]).status_code == 200
+    assert frame(short_ttl_url, sid, 1, seq.frames[1]).headers.get("x-replayed") == "true"
+    time.sleep(2.0)  # past the 1.5 s TTL
+    for resent in (1, 0, 2):
+        body = assert_problem(frame(short_ttl_url, sid, resent, seq.frames[resent]), 410, "session_expired")
+        assert body["reason"] == "expired"

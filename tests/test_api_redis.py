@@ -79,6 +79,30 @@ def test_replicas_on_a_redis_cluster_equal_the_library(service_factory, redis_cl
     raw.close()
 
 
+def test_a_replica_answers_replays_and_stale_frames_from_the_store(replicas, jpeg_sequence):
+    """After a session's frames moved to the other replica, the first one's own copy of the last
+    record is out of date: a resent old seq there is stale (409), the other replica's last frame
+    replays its result, and a session deleted on the other replica is gone (410) for a replay."""
+    a, b = replicas
+    seq = jpeg_sequence
+    sid = create_sid(a, seq.frames[0], seq.first_box, FAST_CONFIG)
+    assert frame(a, sid, 1, seq.frames[1]).status_code == 200
+    on_b = frame(b, sid, 2, seq.frames[2])
+    assert on_b.status_code == 200
+    stale = frame(a, sid, 1, seq.frames[1])
+    assert stale.status_code == 409 and stale.json()["code"] == "stale_frame", stale.text
+    assert stale.json()["last_seq"] == 2
+    replay = frame(a, sid, 2, seq.frames[2])
+    assert replay.status_code == 200 and replay.headers.get("x-replayed") == "true"
+    mine, theirs = replay.json(), on_b.json()
+    mine.pop("latency_ms"), theirs.pop("latency_ms")
+    assert mine == theirs
+    assert frame(a, sid, 3, seq.frames[3]).status_code == 200  # a holds the session again
+    assert httpx.delete(f"{b}/v1/sessions/{sid}").status_code == 204
+    gone = frame(a, sid, 3, seq.frames[3])
+    assert gone.status_code == 410 and gone.json()["reason"] == "deleted", gone.text
+
+
 def test_same_seq_to_both_replicas_is_applied_once(replicas, jpeg_sequence):
     seq = jpeg_sequence
     sid = create_sid(replicas[0], seq.frames[0], seq.first_box, FAST_CONFIG)
