@@ -3,7 +3,9 @@
     receiver --inbox--> processor --outbox (bounded)--> sender
 
 - realtime (default): the inbox is a one-slot mailbox; a frame arriving while one is being tracked
-  replaces the waiting one, which is reported as `dropped`. Memory per connection stays bounded.
+  replaces the waiting one, which is reported as `dropped`. Target changes are never dropped:
+  up to MAX_QUEUED_CHANGES wait in order, and a client that sends more waits for room like a
+  lossless one. Memory per connection stays bounded.
 - lossless: the inbox holds one frame and the receiver waits for room, so it stops reading the
   socket while busy and TCP backpressure reaches the client.
 - The sender gives up on a client that does not read for `ws_send_timeout_s`: close 1008.
@@ -62,20 +64,31 @@ class FrameItem:
 # Messages that change the session's targets: never superseded by a newer frame in realtime mode
 # (a dropped frame only costs a box; a dropped add or remove would change what the client tracks).
 TARGET_KINDS = ("add_target", "remove_target", "reinit")
+# Target changes a realtime inbox holds (each with its JPEG); beyond that the receiver stops
+# reading the socket until the processor takes one, so a flood of them cannot grow memory.
+MAX_QUEUED_CHANGES = 8
 
 
 class RealtimeInbox:
     """One slot for frames: the newest frame wins; `put` returns the frame it replaced (if any).
-    Target changes queue in order ahead of it instead (few, and each one matters)."""
+    Target changes queue in order ahead of it instead (each one matters), at most
+    MAX_QUEUED_CHANGES of them: `put` waits for room beyond that."""
 
     def __init__(self) -> None:
         self._item: FrameItem | None = None
         self._changes: list[FrameItem] = []
         self._ready = asyncio.Event()
+        self._room = asyncio.Event()  # the change queue has room (or the inbox is closed)
+        self._room.set()
         self._closed = False
 
     async def put(self, item: FrameItem) -> FrameItem | None:
         if item.kind in TARGET_KINDS:
+            while len(self._changes) >= MAX_QUEUED_CHANGES and not self._closed:
+                self._room.clear()
+                await self._room.wait()
+            if self._closed:
+                return None  # the stream is ending: nothing will take it
             # A change of an older frame than the waiting one goes first; a frame waiting from
             # before the change is superseded by it (it has the newer seq or none).
             self._changes.append(item)
@@ -92,6 +105,7 @@ class RealtimeInbox:
         await self._ready.wait()
         if self._changes:
             item: FrameItem | None = self._changes.pop(0)
+            self._room.set()
         else:
             item, self._item = self._item, None
         if not self._closed and not self._changes and self._item is None:
@@ -104,6 +118,7 @@ class RealtimeInbox:
         if discard:
             self._item, self._changes = None, []
         self._ready.set()
+        self._room.set()
 
 
 class LosslessInbox:
