@@ -103,7 +103,7 @@ PRESETS["full-deep"] = {**PRESETS["full"], **_DEEP, "redetect": False}
 class TrackerConfig(BaseModel):
     """Every knob of the tracker. Unknown keys are an error."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)  # JSON has no inf or NaN
 
     def __init__(self, **data: Any) -> None:
         # Fields not given come from the preset (``_fill_from_preset``), so none is required at
@@ -127,7 +127,7 @@ class TrackerConfig(BaseModel):
     learning_rate: float = Field(ge=0, le=1)
     admm_iterations: int = Field(ge=1, le=10)
     admm_iterations_early: int = Field(ge=1, le=10)
-    early_frames: int = Field(ge=0)
+    early_frames: int = Field(ge=0, le=1_000_000)
     admm_lambda: float = Field(ge=0)
     mu_init: float = Field(gt=0)
     mu_beta: float = Field(ge=1)
@@ -198,7 +198,7 @@ class TrackerConfig(BaseModel):
     psr_full: float = Field(default=12.0, gt=0)
     min_confidence: float = Field(default=0.15, ge=0, le=1)
     recover_confidence: float = Field(default=0.3, ge=0, le=1)
-    max_uncertain_frames: int = Field(default=10, ge=1)
+    max_uncertain_frames: int = Field(default=10, ge=1, le=1_000_000)
 
     # robustness: quality q = PSR / the target's running PSR reference (an average over the
     # frames it learned on); learning and the state need q, and while the target is not tracked the

@@ -53,6 +53,15 @@ class TargetStep:
     current: bool = True
 
 
+def _unsent(exc: BaseException) -> None:
+    """Mark an exception `call` raises before its request reached a worker (for `step_frame`)."""
+    exc._tracker_unsent = True  # type: ignore[attr-defined]
+
+
+def _was_unsent(reply) -> bool:
+    return isinstance(reply, BaseException) and getattr(reply, "_tracker_unsent", False)
+
+
 def _retrieve(done: asyncio.Future) -> None:
     """Mark a finished exchange's (or its answer's) exception as seen: its caller may have left."""
     if not done.cancelled():
@@ -93,8 +102,12 @@ class _Worker:
 
     def send(self, header: dict, payload: bytes = b"") -> None:
         """Write a request (the transport sends what it can at once); `drain` waits for the rest."""
+        self.write(pack(header, payload))
+
+    def write(self, message: bytes) -> None:
+        """Write a packed request (`pack`)."""
         try:
-            self.writer.write(pack(header, payload))
+            self.writer.write(message)
         except ConnectionError as exc:
             raise WorkerDied(f"worker {self.pid} went away: {exc}") from None
 
@@ -306,20 +319,31 @@ class WorkerPool:
         included) to send when another worker is taken instead, or when the preferred one
         answers `cache_miss`. `sticky`: wait for `prefer` (while it lives) instead of taking
         another worker."""
-        await self.admission.enter(wait=wait)  # 503 overloaded when refused (or shut down)
+        try:
+            await self.admission.enter(wait=wait)  # 503 overloaded when refused (or shut down)
+        except BaseException as exc:
+            _unsent(exc)
+            raise
         self.inflight += 1
         try:
             worker, learning = await self._idle_worker(prefer, sticky)
-            if prefer is not None and worker is not prefer and fallback is not None:
-                header, payload = fallback()
-            if worker.stale:
-                header, worker.stale = {**header, "drop": worker.stale}, []
+            try:  # nothing has reached the worker yet: on any failure here it goes back as it was
+                if prefer is not None and worker is not prefer and fallback is not None:
+                    header, payload = fallback()
+                if worker.stale:
+                    header = {**header, "drop": worker.stale}
+                message = pack(header, payload)
+            except BaseException as exc:
+                self._untake(worker, learning)
+                _unsent(exc)
+                raise
+            worker.stale = []
             try:
                 # The request goes out now; the rest of the exchange runs in a task of its own
                 # (`_exchange`), which hands the reply to `answer` and gives the worker back when
                 # the worker is done: a caller that goes away (a WebSocket closed mid-frame) must
                 # not leave a reply unread on the worker's socket.
-                worker.send(header, payload)
+                worker.write(message)
                 loop = asyncio.get_running_loop()
                 answer: asyncio.Future = loop.create_future()
                 answer.add_done_callback(_retrieve)
@@ -343,6 +367,16 @@ class WorkerPool:
         finally:
             self.inflight -= 1
             self.admission.leave()
+
+    def _untake(self, worker: _Worker, learning: asyncio.Future | None) -> None:
+        """Give back a worker `_idle_worker` handed out, before any request was written to it:
+        to the idle queue, or (taken behind its learning) to the exchange still learning, which
+        releases it when the learning is over."""
+        if learning is not None:
+            worker.queued = False
+            self.queued_behind_learning -= 1
+        elif worker in self._workers:
+            self._release(worker)
 
     async def _exchange(
         self, worker: _Worker, fallback, answer: asyncio.Future, behind: asyncio.Future | None = None
@@ -467,8 +501,10 @@ class WorkerPool:
                 replies.append(exc)
         else:
             replies = await asyncio.gather(*requests, return_exceptions=True)
-        if sid is not None:
-            self._holders.pop(sid, None)  # whatever was held is superseded by this frame
+        if sid is not None and not all(_was_unsent(reply) for reply in replies):
+            # whatever was held is superseded by this frame; a frame none of whose requests
+            # reached a worker (refused by admission) leaves the trackers where they are
+            self._holders.pop(sid, None)
         done: list[tuple[dict, bytes, _Worker]] = []
         for reply in replies:
             if isinstance(reply, BaseException):

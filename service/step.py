@@ -40,6 +40,7 @@ import time
 
 import cv2
 import numpy as np
+import orjson
 import simplejpeg
 
 from service.jpeg import read_headers
@@ -240,11 +241,16 @@ def validate_config(config: dict | None) -> dict:
     if config is not None and not isinstance(config, dict):
         raise ServiceError("invalid_config", "config must be a JSON object")
     try:
-        return TrackerConfig(**(config or {})).model_dump(mode="json")
+        effective = TrackerConfig(**(config or {})).model_dump(mode="json")
     except ValidationError as exc:
         raise ServiceError("invalid_config", _validation_detail(exc)) from None
     except TypeError as exc:
         raise ServiceError("invalid_config", str(exc)) from None
+    try:  # it travels to the workers and the store as JSON (an integer past 64 bits does not)
+        orjson.dumps(effective)
+    except TypeError as exc:
+        raise ServiceError("invalid_config", f"config cannot be encoded: {exc}") from None
+    return effective
 
 
 def warm_worker() -> None:

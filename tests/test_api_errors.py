@@ -158,7 +158,16 @@ def test_invalid_box(service_url, jpeg_frame, box):
 
 
 @pytest.mark.parametrize(
-    "config", [{"no_such_knob": 1}, {"preset": "nope"}, {"learning_rate": 7}, "not json", "[1, 2]"]
+    "config",
+    [
+        {"no_such_knob": 1},
+        {"preset": "nope"},
+        {"learning_rate": 7},
+        "not json",
+        "[1, 2]",
+        {"early_frames": 2**70},  # past 64 bits: the workers' JSON cannot carry it
+        {"admm_lambda": float("inf")},  # Python's json reads Infinity; JSON has none
+    ],
 )
 def test_invalid_config(service_url, jpeg_sequence, config):
     r = create(service_url, jpeg_sequence.frames[0], jpeg_sequence.first_box, config)

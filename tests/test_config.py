@@ -58,6 +58,9 @@ def test_model_dump_roundtrips(preset):
         {"detect_with": "x"},
         {"min_confidence": 0.5, "recover_confidence": 0.2},
         {"psr_floor": 10.0, "psr_full": 5.0},
+        {"early_frames": 2**70},
+        {"max_uncertain_frames": 2**64},
+        {"admm_lambda": float("inf")},
     ],
 )
 def test_invalid_values_raise_validation_error(kwargs):

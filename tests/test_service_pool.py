@@ -551,3 +551,72 @@ async def test_a_pinned_target_the_split_would_move_hands_its_state_back_then_mo
         assert [got[t] for t in tids] == refs
     finally:
         await pool.close()
+
+
+async def test_a_request_that_cannot_be_sent_leaves_the_worker_and_the_live_tracker(pool, jpeg_sequence):
+    """A frame whose request cannot be encoded (an integer past 64 bits) fails before it reaches
+    the worker, whether the worker was idle or still learning from the last early answer: the
+    worker stays in the pool, and the session's live tracker stays held, so the next frame is
+    stepped on it (boxes equal the library's, no blob travels)."""
+    from core import Tracker, TrackerConfig
+    from service.pool import TargetStep
+    from service.step import decode_jpeg
+
+    seq = jpeg_sequence
+    library = Tracker(TrackerConfig(preset="full"))
+    library.init(decode_jpeg(seq.frames[0]), seq.first_box)
+    expected = [library.update(decode_jpeg(frame)).to_dict()["box"] for frame in seq.frames[1:3]]
+
+    with pytest.raises(TypeError):  # idle worker
+        await pool.call({"op": "ping", "n": 2**70})
+    pid = await pool.ping(wait=False)
+
+    init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "full"}}
+    state, _ = await pool.step(None, seq.frames[0], init, session=("u", 0))
+    pool.committed("u", 1)
+    params = {"op": "update", "emit_state": False}
+    _, first, _ = await pool.step_frame(seq.frames[1], [TargetStep("t0", params, state)], {}, sid="u", ver=1)
+    pool.committed("u", 2)
+    # the worker is learning from frame 1 now: this request would be queued behind it
+    with pytest.raises(TypeError):
+        await pool.step_frame(
+            seq.frames[2], [TargetStep("t0", {**params, "n": 2**70}, state)], {}, sid="u", ver=2
+        )
+    async with asyncio.timeout(10):
+        _, second, _ = await pool.step_frame(
+            seq.frames[2], [TargetStep("t0", params, state)], {}, sid="u", ver=2
+        )
+    assert [first[0]["box"], second[0]["box"]] == expected
+    assert pool.affinity_hits == 2  # frames 1 and 2 both stepped the live tracker
+    assert pool.restarts == 0 and await pool.ping(wait=False) == pid
+
+
+async def test_a_frame_refused_by_admission_leaves_the_live_tracker_held(jpeg_sequence):
+    """`overloaded` from admission means the frame never reached a worker: the session's live
+    tracker must stay held, so the next frame carries on from it instead of the stored blob."""
+    from service.pool import TargetStep
+
+    seq = jpeg_sequence
+    pool = WorkerPool(
+        2, max_inflight=1, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
+        state, _ = await pool.step(None, seq.frames[0], init, session=("v", 0))
+        pool.committed("v", 1)
+        held = pool.held("v", 1)
+        slow = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}, "delay_ms": 500}
+        busy = asyncio.create_task(pool.step(None, seq.frames[0], slow))
+        await asyncio.sleep(0.2)  # the only admission slot is taken
+        with pytest.raises(ServiceError) as err:
+            await pool.step_frame(
+                seq.frames[1], [TargetStep("t0", {"op": "update"}, state)], {}, sid="v", ver=1
+            )
+        assert err.value.code == "overloaded"
+        assert pool.held("v", 1) == held
+        await busy
+        await pool.step_frame(seq.frames[1], [TargetStep("t0", {"op": "update"}, state)], {}, sid="v", ver=1)
+        assert pool.affinity_hits == 1
+    finally:
+        await pool.close()
