@@ -221,6 +221,7 @@ class WorkerPool:
 
     async def close(self) -> None:
         self._closed = True
+        self._idle_changed.set()  # the callers waiting for a worker learn that none will come
         self.admission.close()
         for task in list(self._replacing):
             task.cancel()
@@ -279,6 +280,8 @@ class WorkerPool:
         behind the learning, so the worker starts on it the moment it has learned instead of
         after its `learned` message has woken this process and the request has woken it."""
         while True:
+            if self._closed:
+                raise ServiceError("overloaded", "the worker pool is shut down", retry_after_s=1)
             if (
                 prefer is not None
                 and prefer.learning is not None
@@ -393,10 +396,13 @@ class WorkerPool:
                 await asyncio.shield(behind)  # cancelling this exchange must not cancel it
                 if worker not in self._workers:
                     raise WorkerDied(f"worker {worker.pid} was replaced while it learned")
-            await worker.drain()
-            reply = await worker.receive()
-            if reply[0].get("error") == "cache_miss" and fallback is not None:
-                reply = await worker.call(*fallback())
+            # the step's own limit, here too: a caller that went away (a closed WebSocket) no
+            # longer times it, and a hung worker must still be replaced
+            async with asyncio.timeout(self.step_timeout_s):
+                await worker.drain()
+                reply = await worker.receive()
+                if reply[0].get("error") == "cache_miss" and fallback is not None:
+                    reply = await worker.call(*fallback())
             if reply[0].get("early"):
                 self.early_answers += 1
                 learning = worker.learning = asyncio.get_running_loop().create_future()

@@ -131,6 +131,45 @@ async def test_hung_step_times_out_and_the_worker_is_replaced(jpeg_frame):
         await pool.close()
 
 
+async def test_a_hung_step_whose_caller_went_away_still_times_out(jpeg_frame):
+    """The client went away mid-frame (its caller cancelled): the exchange left reading the
+    reply still has the step's limit, so a hung worker is replaced, not waited for."""
+    pool = WorkerPool(
+        1, max_inflight=2, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=0.5, **QUEUE
+    )
+    await pool.start()
+    try:
+        before = await pool.ping()
+        hang = {"op": "init", "box": [200, 150, 17, 50], "delay_ms": 6000}
+        caller = asyncio.create_task(pool.step(None, jpeg_frame, hang))
+        await asyncio.sleep(0.1)
+        caller.cancel()
+        await asyncio.gather(caller, return_exceptions=True)
+        await asyncio.sleep(1.0)  # twice the step's limit, well before the 6 s step would end
+        assert pool.restarts == 1
+        assert await pool.ping(wait=True) != before
+    finally:
+        await pool.close()
+
+
+async def test_closing_the_pool_answers_the_callers_waiting_for_a_worker(jpeg_frame):
+    pool = WorkerPool(
+        1, max_inflight=2, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    slow = {"op": "init", "box": [200, 150, 17, 50], "config": {"preset": "baseline"}, "delay_ms": 2000}
+    busy = asyncio.create_task(pool.step(None, jpeg_frame, slow))
+    await asyncio.sleep(0.2)
+    waiting = asyncio.create_task(pool.ping())  # admitted, waiting for the only worker
+    await asyncio.sleep(0.2)
+    await pool.close()
+    async with asyncio.timeout(1):
+        with pytest.raises(ServiceError) as err:
+            await waiting
+    assert err.value.code == "overloaded"
+    await asyncio.gather(busy, return_exceptions=True)
+
+
 async def test_cancelled_caller_leaves_the_worker_usable(pool, jpeg_frame):
     slow = {"op": "init", "box": [200, 150, 17, 50], "config": {"preset": "baseline"}, "delay_ms": 400}
     task = asyncio.create_task(pool.step(None, jpeg_frame, slow))
