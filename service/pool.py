@@ -454,7 +454,7 @@ class WorkerPool:
         """step(state, jpeg, params) in a worker -> (new state, result dict): `step_frame` for a
         session of one target (target id "t0"), with that target's result as the frame's."""
         sid, ver = session if session is not None else (None, None)
-        frame_params = {k: v for k, v in params.items() if k in ("delay_ms",)}
+        frame_params = {k: v for k, v in params.items() if k in ("delay_ms", "learn_delay_ms")}
         states, results, frame = await self.step_frame(
             jpeg, [TargetStep("t0", params, state or None)], frame_params, wait=wait, sid=sid, ver=ver
         )

@@ -31,6 +31,7 @@ params:
     delay_ms  test-only fault injection (api.faults): sleep this long inside the worker first
     fail_learning  test-only: the learning after an early answer fails (`service.worker`); the
               API process never sends it (tests/test_service_pool.py does)
+    learn_delay_ms  test-only, the same way: the worker sleeps this long before that learning
 """
 
 from __future__ import annotations

@@ -199,13 +199,14 @@ def _step_frame(header: dict, payload: bytes, cache: TrackerCache) -> tuple[dict
 def _finish_learning(pending: list, *, fail: bool = False) -> dict:
     """Run the learning an early answer left pending; the `learned` message. A failure frees
     those trackers, so the session's next frame is a cache miss and starts from the store.
-    `fail`: test-only (the frame param `fail_learning`), the learning raises before it starts."""
+    `fail`: test-only (the frame param `fail_learning`), the learning raises at its end (after
+    the learning's real time, so a test's next frame is queued behind it as a real one is)."""
     t0 = time.perf_counter()
     try:
-        if fail:
-            raise RuntimeError("fail_learning was asked for (test-only)")
         for _sid, _tid, tracker in pending:
             tracker.finish_update()
+        if fail:
+            raise RuntimeError("fail_learning was asked for (test-only)")
     except Exception as exc:  # the model is half-updated: nothing may step it again
         return {"op": "learned", "ok": False, "error": f"{type(exc).__name__}: {exc}", "drop": pending}
     return {"op": "learned", "ok": True, "learn_ms": (time.perf_counter() - t0) * 1000.0}
@@ -266,7 +267,10 @@ def worker_main(sock: socket.socket, max_pixels: int) -> None:
         reply["busy_ms"] = (time.perf_counter() - started) * 1000.0
         sock.sendall(pack(reply, out))
         if pending is not None:  # answered early: learn now, before the next request
-            learned = _finish_learning(pending, fail=bool(header.get("params", {}).get("fail_learning")))
+            params = header.get("params", {})
+            if params.get("learn_delay_ms"):  # test-only: a learning long enough to queue behind
+                time.sleep(params["learn_delay_ms"] / 1000.0)
+            learned = _finish_learning(pending, fail=bool(params.get("fail_learning")))
             for sid, tid, _tracker in learned.pop("drop", ()):
                 cache.take(sid, tid, "")  # frees it whatever its tag
             sock.sendall(pack(learned))

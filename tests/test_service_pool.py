@@ -231,7 +231,9 @@ async def test_frames_that_keep_their_state_are_answered_before_the_worker_learn
     boxes = []
     for i, frame in enumerate(seq.frames[1:6], start=1):
         emit = i == 5  # a checkpoint: the blob comes back, after the learning
-        params = {"op": "update", "emit_state": emit}
+        # learn_delay_ms (test-only): the learning outlasts this process's turnaround even on a
+        # busy machine, so the next frame is written behind it every time
+        params = {"op": "update", "emit_state": emit, "learn_delay_ms": 100}
         blob, out = await pool.step(state, frame, params, session=("e", i))
         pool.committed("e", i + 1)
         boxes.append(out["box"])
@@ -269,7 +271,7 @@ async def test_a_failed_learning_after_an_early_answer_restarts_from_the_stored_
     await pool.step_frame(
         seq.frames[1],
         [TargetStep("t0", params, stored, current=False)],
-        {"fail_learning": True},
+        {"fail_learning": True, "learn_delay_ms": 100},
         sid="f",
         ver=1,
     )
