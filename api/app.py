@@ -103,6 +103,9 @@ def create_app(
             for conn in list(ctx.streams.values()):
                 await conn.stop(CLOSE_GOING_AWAY, "server shutting down")
             await asyncio.sleep(0)
+            # the frames the streams had started run to their commit: flushed after them, a
+            # session's live tracker is the one its last commit names
+            await manager.settle(settings.step_timeout_s + 2.0)
             # `checkpoint` sessions: what the workers hold beyond the last checkpoint is saved
             # before they go, so a clean restart or scale-down resumes every session exactly.
             flushed = await manager.flush_checkpoints(0)

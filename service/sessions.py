@@ -155,6 +155,7 @@ class SessionManager:
         # One frame per session at a time on this replica (what the lease does across replicas):
         # a frame that finds another in progress waits for it, then starts from its result.
         self._turns: dict[str, asyncio.Event] = {}
+        self._frames_running: set[asyncio.Task] = set()  # `_apply`'s, referenced until they end
 
     # ------------------------------------------------------------------ helpers
 
@@ -434,9 +435,48 @@ class SessionManager:
         )
 
     async def _apply(self, sid, seq, jpeg, *, owner, change: TargetChange | None, wait, dropped, t_start):
+        """One frame (or target change) of `sid`, in its turn. Once its turn has begun, the frame
+        runs to its commit in a task of its own, even when the caller goes away (a WebSocket
+        closed mid-frame, the stream stopped at shutdown): abandoned half-way, the worker would
+        have stepped the live tracker without the pool or the store learning of it, and a
+        `checkpoint` session would fall back to its checkpoint. A client that resends the seq
+        gets the committed result (a replay)."""
         t_start = t_start if t_start is not None else time.perf_counter()
         await self._wait_turn(sid)
         turn = self._turns[sid] = asyncio.Event()
+        work = asyncio.get_running_loop().create_task(
+            self._apply_in_turn(
+                sid, seq, jpeg, turn, owner=owner, change=change, wait=wait, dropped=dropped, t_start=t_start
+            )
+        )
+        self._frames_running.add(work)
+        work.add_done_callback(self._frame_done)
+        return await asyncio.shield(work)
+
+    def _frame_done(self, work: asyncio.Task) -> None:
+        self._frames_running.discard(work)
+        if not work.cancelled():
+            work.exception()  # seen: its caller, if still there, got it through the shield
+
+    async def settle(self, timeout_s: float) -> None:
+        """Wait (at most `timeout_s`) for the frames still running to commit (before a drain's
+        flush: a session busy with a frame is not flushed)."""
+        if self._frames_running:
+            await asyncio.wait(set(self._frames_running), timeout=timeout_s)
+
+    async def _apply_in_turn(
+        self,
+        sid,
+        seq,
+        jpeg,
+        turn: asyncio.Event,
+        *,
+        owner,
+        change: TargetChange | None,
+        wait,
+        dropped,
+        t_start,
+    ):
         try:
             attempt = functools.partial(
                 self._apply_once,
