@@ -174,7 +174,7 @@ class WorkerPool:
         # under `tag`, the trackers of the state committed as version `ver`; `_pending` has the
         # same for frames not yet committed (`committed()` promotes them).
         self._holders: OrderedDict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = OrderedDict()
-        self._pending: dict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = {}
+        self._pending: OrderedDict[str, tuple[int, dict[str, tuple[_Worker, str]]]] = OrderedDict()
         # sid -> {target id: its last update time (ms)}, what the next frame's split weighs
         self._costs: OrderedDict[str, dict[str, float]] = OrderedDict()
         self._replacing: set[asyncio.Task] = set()  # held so the tasks are not collected
@@ -540,6 +540,11 @@ class WorkerPool:
             latency["worker"] = max(latency["worker"], lat["worker"])  # the requests ran side by side
         if sid is not None:
             self._pending[sid] = ((ver or 0) + 1, pending)
+            # bounded like `_holders`: a session whose last frame never committed (refused by
+            # the store, deleted mid-frame) would otherwise stay here for the replica's life
+            self._pending.move_to_end(sid)
+            while len(self._pending) > HOLDERS_MAX:
+                self._pending.popitem(last=False)
             # a held tracker that this frame did not carry on where it was (its target moved to
             # another worker, or was removed) is freed with its worker's next request
             for tid, (worker, tag) in held_targets.items():

@@ -661,3 +661,22 @@ async def test_a_frame_refused_by_admission_leaves_the_live_tracker_held(jpeg_se
         assert pool.affinity_hits == 1
     finally:
         await pool.close()
+
+
+async def test_uncommitted_frames_are_remembered_for_a_bounded_number_of_sessions(
+    pool, jpeg_sequence, monkeypatch
+):
+    """A session whose last frame never commits (the store refused it, the session was deleted
+    mid-frame) must not stay in the pool's books for the replica's life: beyond HOLDERS_MAX the
+    oldest uncommitted frame is forgotten, and committing it later holds nothing."""
+    import service.pool
+
+    monkeypatch.setattr(service.pool, "HOLDERS_MAX", 2)
+    seq = jpeg_sequence
+    init = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}}
+    for sid in ("a", "b", "c"):
+        await pool.step(None, seq.frames[0], init, session=(sid, 0))
+    for sid in ("b", "c", "a"):  # "a", the oldest, was forgotten before its commit came
+        pool.committed(sid, 1)
+    assert pool.held("a", 1) == {}
+    assert set(pool.held("b", 1)) == {"t0"} and set(pool.held("c", 1)) == {"t0"}
