@@ -33,9 +33,7 @@ LOCAL_RECORDS = 4096  # sessions whose last committed record a replica keeps
 
 
 class _LocalRecordStale(Exception):
-    """The replica's own record cannot serve this frame: an unleased commit was refused (another
-    writer applied or holds the session), or the frame is a replay or stale, which only the
-    store's record may answer."""
+    """An unleased commit was refused: another writer applied or holds the session."""
 
 
 @dataclass(frozen=True)
@@ -539,6 +537,11 @@ class SessionManager:
             box = target_box(change.box, info, name)
             check_label(change.label, name)
         known = self._local_record(sid) if local and change is None else None
+        if known is not None and seq <= known.seq:
+            # A replay or a stale frame is answered from the store's record, not this
+            # replica's: the session may have moved on on another replica, or been deleted or
+            # expired since (410). Rare, so the extra read costs nothing that matters.
+            known = None
         token: str | None
         if known is not None:
             token, rec, lease_ms, io_ms = None, known, 0.0, 0.0
@@ -560,11 +563,6 @@ class SessionManager:
                         session_id=sid,
                         target=wanted,
                     )
-            if known is not None and seq <= rec.seq:
-                # A replay or a stale frame is answered from the store's record, not this
-                # replica's: the session may have moved on on another replica, or been deleted
-                # or expired since (410). Rare, so the extra read costs nothing that matters.
-                raise _LocalRecordStale()
             same_frame = False
             if seq == rec.seq and rec.last is not None:
                 op_at = meta.get("op_at")
