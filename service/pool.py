@@ -28,6 +28,7 @@ from dataclasses import dataclass, replace
 from service.admission import Admission, Observer
 from service.errors import ServiceError
 from service.placement import place
+from service.recent import put_recent
 from service.worker import pack, unpack, worker_main
 
 log = logging.getLogger(__name__)
@@ -539,12 +540,9 @@ class WorkerPool:
             latency["decode"] += lat["decode"]  # one decode per request
             latency["worker"] = max(latency["worker"], lat["worker"])  # the requests ran side by side
         if sid is not None:
-            self._pending[sid] = ((ver or 0) + 1, pending)
             # bounded like `_holders`: a session whose last frame never committed (refused by
             # the store, deleted mid-frame) would otherwise stay here for the replica's life
-            self._pending.move_to_end(sid)
-            while len(self._pending) > HOLDERS_MAX:
-                self._pending.popitem(last=False)
+            put_recent(self._pending, sid, ((ver or 0) + 1, pending), HOLDERS_MAX)
             # a held tracker that this frame did not carry on where it was (its target moved to
             # another worker, or was removed) is freed with its worker's next request
             for tid, (worker, tag) in held_targets.items():
@@ -552,10 +550,12 @@ class WorkerPool:
                 if now is None or now[0] is not worker:
                     worker.stale.append([sid, tid, tag])
             measured = {tid: out["latency_ms"]["track"] for tid, out in by_tid.items()}
-            self._costs[sid] = {**{tid: c for tid, c in costs.items() if tid in keep}, **measured}
-            self._costs.move_to_end(sid)
-            while len(self._costs) > HOLDERS_MAX:
-                self._costs.popitem(last=False)
+            put_recent(
+                self._costs,
+                sid,
+                {**{tid: c for tid, c in costs.items() if tid in keep}, **measured},
+                HOLDERS_MAX,
+            )
         # the way back from the workers: their reply on the socket, the event loop
         pool_ms = (time.perf_counter() - t0) * 1000.0
         latency["return"] = max(0.0, pool_ms - latency["queue"] - latency["worker"])
@@ -638,10 +638,7 @@ class WorkerPool:
         pending = self._pending.pop(sid, None)
         if pending is not None and pending[0] == ver:
             alive = {tid: held for tid, held in pending[1].items() if held[0] in self._workers}
-            self._holders[sid] = (ver, alive)
-            self._holders.move_to_end(sid)
-            while len(self._holders) > HOLDERS_MAX:
-                self._holders.popitem(last=False)
+            put_recent(self._holders, sid, (ver, alive), HOLDERS_MAX)
 
     def carried(self, sid: str, ver: int, new_ver: int) -> None:
         """The store committed `new_ver` for `sid` without stepping it (a target removed): the

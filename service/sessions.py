@@ -24,6 +24,7 @@ from service.durability import CHECKPOINT, EVERY_FRAME, CheckpointPolicy, choose
 from service.errors import ServiceError
 from service.jpeg import JpegInfo, check_frame_size, check_jpeg
 from service.pool import TargetStep, WorkerPool
+from service.recent import put_recent
 from service.step import validate_config
 from service.stores.base import SessionRecord, SessionStore
 
@@ -520,10 +521,7 @@ class SessionManager:
         return rec
 
     def _keep_local(self, rec: SessionRecord, sid: str) -> None:
-        self._local[sid] = rec
-        self._local.move_to_end(sid)
-        while len(self._local) > LOCAL_RECORDS:
-            self._local.popitem(last=False)
+        put_recent(self._local, sid, rec, LOCAL_RECORDS)
 
     async def _apply_once(
         self, sid, seq, jpeg, *, owner, change: TargetChange | None, wait, dropped, t_start, local=True

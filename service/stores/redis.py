@@ -62,6 +62,7 @@ from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from service.errors import ServiceError
+from service.recent import put_recent
 from service.stores.base import SessionRecord, expired_error, not_found_error, quota_error
 from service.stores.resp import RespConnectionError, RespError, RespPipeline
 
@@ -201,14 +202,6 @@ def _now_ms() -> int:
     return int(time.time() * 1000)
 
 
-def _put_recent(table: OrderedDict, key: str, value, limit: int) -> None:
-    """table[key] = value as the most recent entry, dropping the oldest beyond `limit`."""
-    table[key] = value
-    table.move_to_end(key)
-    while len(table) > limit:
-        table.popitem(last=False)
-
-
 class RedisStore:
     kind = "redis"
 
@@ -291,13 +284,13 @@ class RedisStore:
         return f"{self.prefix}:{{{self.prefix}}}:owner:{owner or '-'}"
 
     def _note_slid(self, sid: str, score: int) -> None:
-        _put_recent(self._slid, sid, score, max(self._cache_entries, 1024))
+        put_recent(self._slid, sid, score, max(self._cache_entries, 1024))
 
     def _note_owner(self, sid: str, meta: dict) -> None:
         owner = meta.get("owner")
         if owner is None:
             return
-        _put_recent(self._owners, sid, owner, max(self._cache_entries, 1024))
+        put_recent(self._owners, sid, owner, max(self._cache_entries, 1024))
 
     async def _call(self, coro):
         """Run one Redis operation; turn every transport failure into a 503."""
@@ -353,7 +346,7 @@ class RedisStore:
     def _remember(self, sid: str, ver: int, states: dict[str, bytes]) -> None:
         if self._cache_entries <= 0:
             return
-        _put_recent(self._cache, sid, (ver, states), self._cache_entries)
+        put_recent(self._cache, sid, (ver, states), self._cache_entries)
 
     async def _missing(self, sid: str):
         """The 404 / 410 for a session whose hash is gone."""
