@@ -75,6 +75,15 @@ async def pool():
     await p.close()
 
 
+@pytest.fixture
+async def hasty_pool():
+    """One worker, two slots and a 0.5 s step limit: for the hung-step tests."""
+    p = WorkerPool(1, max_inflight=2, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=0.5, **QUEUE)
+    await p.start()
+    yield p
+    await p.close()
+
+
 async def test_step_runs_the_tracker_in_the_worker(pool, jpeg_sequence):
     seq = jpeg_sequence
     state, out = await pool.step(
@@ -115,41 +124,29 @@ async def test_crashed_worker_answers_503_and_is_replaced(pool):
     assert pool.alive
 
 
-async def test_hung_step_times_out_and_the_worker_is_replaced(jpeg_frame):
-    pool = WorkerPool(
-        1, max_inflight=2, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=0.5, **QUEUE
-    )
-    await pool.start()
-    try:
-        before = await pool.ping()
-        hang = {"op": "init", "box": [200, 150, 17, 50], "delay_ms": 5000}
-        with pytest.raises(ServiceError) as err:
-            await pool.step(None, jpeg_frame, hang)
-        assert err.value.code == "overloaded" and "longer than" in err.value.detail
-        assert await pool.ping(wait=True) != before
-    finally:
-        await pool.close()
+async def test_hung_step_times_out_and_the_worker_is_replaced(hasty_pool, jpeg_frame):
+    pool = hasty_pool
+    before = await pool.ping()
+    hang = {"op": "init", "box": [200, 150, 17, 50], "delay_ms": 5000}
+    with pytest.raises(ServiceError) as err:
+        await pool.step(None, jpeg_frame, hang)
+    assert err.value.code == "overloaded" and "longer than" in err.value.detail
+    assert await pool.ping(wait=True) != before
 
 
-async def test_a_hung_step_whose_caller_went_away_still_times_out(jpeg_frame):
+async def test_a_hung_step_whose_caller_went_away_still_times_out(hasty_pool, jpeg_frame):
     """The client went away mid-frame (its caller cancelled): the exchange left reading the
     reply still has the step's limit, so a hung worker is replaced, not waited for."""
-    pool = WorkerPool(
-        1, max_inflight=2, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=0.5, **QUEUE
-    )
-    await pool.start()
-    try:
-        before = await pool.ping()
-        hang = {"op": "init", "box": [200, 150, 17, 50], "delay_ms": 6000}
-        caller = asyncio.create_task(pool.step(None, jpeg_frame, hang))
-        await asyncio.sleep(0.1)
-        caller.cancel()
-        await asyncio.gather(caller, return_exceptions=True)
-        await asyncio.sleep(1.0)  # twice the step's limit, well before the 6 s step would end
-        assert pool.restarts == 1
-        assert await pool.ping(wait=True) != before
-    finally:
-        await pool.close()
+    pool = hasty_pool
+    before = await pool.ping()
+    hang = {"op": "init", "box": [200, 150, 17, 50], "delay_ms": 6000}
+    caller = asyncio.create_task(pool.step(None, jpeg_frame, hang))
+    await asyncio.sleep(0.1)
+    caller.cancel()
+    await asyncio.gather(caller, return_exceptions=True)
+    await asyncio.sleep(1.0)  # twice the step's limit, well before the 6 s step would end
+    assert pool.restarts == 1
+    assert await pool.ping(wait=True) != before
 
 
 async def test_closing_the_pool_answers_the_callers_waiting_for_a_worker(jpeg_frame):
