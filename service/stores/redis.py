@@ -313,7 +313,7 @@ class RedisStore:
         redis-py's pipelined scripts check SCRIPT EXISTS first, which costs a second round trip.
         On a single Redis the round trip goes through the lean pipeline (`service.stores.resp`),
         on a Cluster through redis-py's, which routes each command to its slot's node."""
-        commands = [*(("SET", key, blob, "PX", ttl_ms) for key, blob in blobs.items())]
+        commands: list[tuple] = [("SET", key, blob, "PX", ttl_ms) for key, blob in blobs.items()]
         commands.append(("EVALSHA", script.sha, len(keys), *keys, *args))
         commands.extend(extra)
         for attempt in (1, 2):
