@@ -323,6 +323,13 @@ class WorkerPool:
         included) to send when another worker is taken instead, or when the preferred one
         answers `cache_miss`. `sticky`: wait for `prefer` (while it lives) instead of taking
         another worker."""
+        async with self._admitted(wait):
+            return await self._send(header, payload, prefer=prefer, fallback=fallback, sticky=sticky)
+
+    @contextlib.asynccontextmanager
+    async def _admitted(self, wait: bool):
+        """One admission slot, held for the block: a whole frame's, however many requests it
+        makes (`max_inflight` counts frames)."""
         try:
             await self.admission.enter(wait=wait)  # 503 overloaded when refused (or shut down)
         except BaseException as exc:
@@ -330,47 +337,51 @@ class WorkerPool:
             raise
         self.inflight += 1
         try:
-            worker, learning = await self._idle_worker(prefer, sticky)
-            try:  # nothing has reached the worker yet: on any failure here it goes back as it was
-                if prefer is not None and worker is not prefer and fallback is not None:
-                    header, payload = fallback()
-                if worker.stale:
-                    header = {**header, "drop": worker.stale}
-                message = pack(header, payload)
-            except BaseException as exc:
-                self._untake(worker, learning)
-                _unsent(exc)
-                raise
-            worker.stale = []
-            try:
-                # The request goes out now; the rest of the exchange runs in a task of its own
-                # (`_exchange`), which hands the reply to `answer` and gives the worker back when
-                # the worker is done: a caller that goes away (a WebSocket closed mid-frame) must
-                # not leave a reply unread on the worker's socket.
-                worker.write(message)
-                loop = asyncio.get_running_loop()
-                answer: asyncio.Future = loop.create_future()
-                answer.add_done_callback(_retrieve)
-                exchange = loop.create_task(self._exchange(worker, fallback, answer, learning))
-                exchange.add_done_callback(_retrieve)
-                if learning is not None:  # the step's time starts when the worker is free, as it
-                    await asyncio.shield(learning)  # did when this wait was in _idle_worker
-                async with asyncio.timeout(self.step_timeout_s):
-                    reply = await asyncio.shield(answer)
-            except WorkerDied:
-                self._replace(worker, "died during a frame")
-                raise ServiceError(
-                    "overloaded", "a worker process died; it is being replaced", retry_after_s=1
-                ) from None
-            except TimeoutError:
-                self._replace(worker, "step timeout")
-                raise ServiceError(
-                    "overloaded", f"frame took longer than {self.step_timeout_s} s", retry_after_s=1
-                ) from None
-            return (*reply, worker)
+            yield
         finally:
             self.inflight -= 1
             self.admission.leave()
+
+    async def _send(self, header: dict, payload: bytes, *, prefer, fallback, sticky: bool):
+        """`call` without the admission: the caller holds a slot."""
+        worker, learning = await self._idle_worker(prefer, sticky)
+        try:  # nothing has reached the worker yet: on any failure here it goes back as it was
+            if prefer is not None and worker is not prefer and fallback is not None:
+                header, payload = fallback()
+            if worker.stale:
+                header = {**header, "drop": worker.stale}
+            message = pack(header, payload)
+        except BaseException as exc:
+            self._untake(worker, learning)
+            _unsent(exc)
+            raise
+        worker.stale = []
+        try:
+            # The request goes out now; the rest of the exchange runs in a task of its own
+            # (`_exchange`), which hands the reply to `answer` and gives the worker back when
+            # the worker is done: a caller that goes away (a WebSocket closed mid-frame) must
+            # not leave a reply unread on the worker's socket.
+            worker.write(message)
+            loop = asyncio.get_running_loop()
+            answer: asyncio.Future = loop.create_future()
+            answer.add_done_callback(_retrieve)
+            exchange = loop.create_task(self._exchange(worker, fallback, answer, learning))
+            exchange.add_done_callback(_retrieve)
+            if learning is not None:  # the step's time starts when the worker is free, as it
+                await asyncio.shield(learning)  # did when this wait was in _idle_worker
+            async with asyncio.timeout(self.step_timeout_s):
+                reply = await asyncio.shield(answer)
+        except WorkerDied:
+            self._replace(worker, "died during a frame")
+            raise ServiceError(
+                "overloaded", "a worker process died; it is being replaced", retry_after_s=1
+            ) from None
+        except TimeoutError:
+            self._replace(worker, "step timeout")
+            raise ServiceError(
+                "overloaded", f"frame took longer than {self.step_timeout_s} s", retry_after_s=1
+            ) from None
+        return (*reply, worker)
 
     def _untake(self, worker: _Worker, learning: asyncio.Future | None) -> None:
         """Give back a worker `_idle_worker` handed out, before any request was written to it:
@@ -496,18 +507,20 @@ class WorkerPool:
         chunks = self._split(targets, held_targets, costs)
         keep = keep or []
         live = [t.tid for t in targets] + keep
-        requests = [
-            self._step_chunk(jpeg, worker, chunk, params, held_targets, live, wait=wait, sid=sid)
-            for worker, chunk in chunks
-        ]
         replies: list = []
-        if len(requests) == 1:  # the usual frame: awaited here, without a task for gather to run
-            try:
-                replies.append(await requests[0])
-            except Exception as exc:
-                replies.append(exc)
-        else:
-            replies = await asyncio.gather(*requests, return_exceptions=True)
+        # one slot for the whole frame: refused, none of its requests has reached a worker
+        async with self._admitted(wait):
+            requests = [
+                self._step_chunk(jpeg, worker, chunk, params, held_targets, live, sid=sid)
+                for worker, chunk in chunks
+            ]
+            if len(requests) == 1:  # the usual frame: awaited here, without a task for gather
+                try:
+                    replies.append(await requests[0])
+                except Exception as exc:
+                    replies.append(exc)
+            else:
+                replies = await asyncio.gather(*requests, return_exceptions=True)
         if sid is not None and not all(_was_unsent(reply) for reply in replies):
             # whatever was held is superseded by this frame; a frame none of whose requests
             # reached a worker (refused by admission) leaves the trackers where they are
@@ -598,9 +611,10 @@ class WorkerPool:
             for w, ts in plan
         ]
 
-    async def _step_chunk(self, jpeg, worker, chunk, params, held_targets, live, *, wait, sid):
+    async def _step_chunk(self, jpeg, worker, chunk, params, held_targets, live, *, sid):
         """One worker request for `chunk` (some targets of one frame), meant for `worker`:
-        (header, payload, worker it ran on). The targets `worker` holds go without their blobs."""
+        (header, payload, worker it ran on). The targets `worker` holds go without their blobs.
+        The frame's caller holds its admission slot."""
 
         def request(cached: dict[str, str]):
             blobs = [b"" if t.tid in cached else (t.state or b"") for t in chunk]
@@ -620,9 +634,8 @@ class WorkerPool:
         }
         # a pinned target's holder is waited for: its live tracker is the only current copy
         sticky = any(not t.current for t in chunk if t.tid in cached)
-        header, payload, ran_on = await self.call(
+        header, payload, ran_on = await self._send(
             *request(cached),
-            wait=wait,
             prefer=worker,
             fallback=(lambda: request({})) if cached else None,
             sticky=sticky,

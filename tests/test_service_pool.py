@@ -677,3 +677,47 @@ async def test_uncommitted_frames_are_remembered_for_a_bounded_number_of_session
         pool.committed(sid, 1)
     assert pool.held("a", 1) == {}
     assert set(pool.held("b", 1)) == {"t0"} and set(pool.held("c", 1)) == {"t0"}
+
+
+async def test_a_frame_is_admitted_whole_not_one_request_at_a_time(jpeg_sequence):
+    """`max_inflight` counts frames: a realtime frame whose targets are split over two idle
+    workers takes one admission slot, and is either refused before any of its requests reaches
+    a worker or runs whole. Admitted per request, the second request of such a frame was
+    refused while the first had already stepped its target's live tracker."""
+    from service.pool import TargetStep
+
+    seq = jpeg_sequence
+    boxes = [seq.first_box, (100.0, 90.0, 40.0, 40.0)]
+    configs = [{"preset": "baseline"}, {"preset": "baseline"}]
+    refs = _pure_boxes(seq, boxes, configs, 3)
+    pool = WorkerPool(
+        2, max_inflight=1, max_pixels=10**7, max_tasks_per_child=None, step_timeout_s=30.0, **QUEUE
+    )
+    await pool.start()
+    try:
+        tids, states, results = await _init_targets(pool, "w", seq.frames[0], boxes, configs)
+        got = {t: [r["box"]] for t, r in zip(tids, results)}
+        steps = [TargetStep(t, {"op": "update"}, states[t]) for t in tids]
+        # an idle pool: the frame's two requests run side by side on one slot
+        states, results, _ = await pool.step_frame(seq.frames[1], steps, {}, sid="w", ver=1)
+        pool.committed("w", 2)
+        assert pool.affinity_hits == 2, "both requests went to the workers holding their targets"
+        for t, r in zip(tids, results):
+            got[t].append(r["box"])
+        held = pool.held("w", 2)
+        # the only slot taken: the whole frame is refused, and no live tracker was stepped
+        slow = {"op": "init", "box": list(seq.first_box), "config": {"preset": "baseline"}, "delay_ms": 500}
+        busy = asyncio.create_task(pool.step(None, seq.frames[0], slow))
+        await asyncio.sleep(0.2)
+        steps = [TargetStep(t, {"op": "update"}, states[t]) for t in tids]
+        with pytest.raises(ServiceError) as err:
+            await pool.step_frame(seq.frames[2], steps, {}, sid="w", ver=2)
+        assert err.value.code == "overloaded"
+        assert pool.held("w", 2) == held
+        await busy
+        states, results, _ = await pool.step_frame(seq.frames[2], steps, {}, sid="w", ver=2)
+        for t, r in zip(tids, results):
+            got[t].append(r["box"])
+        assert [got[t] for t in tids] == refs, "the refused frame left both trackers where they were"
+    finally:
+        await pool.close()
