@@ -268,3 +268,21 @@ async def test_websocket_auth(keyed_url, jpeg_sequence):
         with pytest.raises(ConnectionClosed) as closed:
             await asyncio.wait_for(ws.recv(), 10)
         assert closed.value.rcvd.code == 1008
+
+
+@pytest.mark.parametrize(
+    ("code", "close"),
+    [
+        ("invalid_box", 1008),  # the client's request: do not send it again as it is
+        ("bad_request", 1008),
+        ("too_many_sessions", 1013),  # 429: later may work
+        ("overloaded", 1013),
+        ("state_store_unavailable", 1013),
+        ("internal", 1011),  # the server's own failure (api.md: unexpected server error, 1011)
+    ],
+)
+def test_a_failed_init_closes_with_the_code_its_problem_calls_for(code, close):
+    from api.ws.messages import init_refusal_close_code
+    from service.errors import ServiceError
+
+    assert init_refusal_close_code(ServiceError(code, "x")) == close

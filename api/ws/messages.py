@@ -18,6 +18,14 @@ FATAL_CLOSE_CODES = {
 }
 
 
+def init_refusal_close_code(err: ServiceError) -> int:
+    """The close code after a failed `init`'s error message: 1013 when a retry later may work
+    (429, 503), 1011 for the server's own failure (500), 1008 for the client's request."""
+    if err.status in (429, 503):
+        return CLOSE_TRY_AGAIN
+    return CLOSE_SERVER_ERROR if err.status >= 500 else CLOSE_POLICY
+
+
 def to_text(msg: dict) -> str:
     return orjson.dumps(msg).decode()
 

@@ -17,6 +17,7 @@ from api.ws.messages import (
     FATAL_CLOSE_CODES,
     error_message,
     hello_message,
+    init_refusal_close_code,
     service_error_message,
     to_text,
 )
@@ -90,8 +91,7 @@ async def inband_stream(ws: WebSocket):
     except ServiceError as err:
         ctx.metrics.errors.labels(err.code).inc()
         await ws.send_text(to_text(service_error_message(err, 0)))
-        retry_later = err.status in (429, 503)
-        return await safe_close(ws, CLOSE_TRY_AGAIN if retry_later else CLOSE_POLICY, err.code)
+        return await safe_close(ws, init_refusal_close_code(err), err.code)
     ctx.metrics.sessions_created.inc()
     ctx.metrics.observe_result(result, "ws")
     conn = StreamConnection(ctx, ws, rec.session_id, mode, owner)
