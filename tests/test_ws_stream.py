@@ -96,6 +96,55 @@ async def test_realtime_latest_frame_wins_and_drops_are_reported(slow_url, jpeg_
     assert info["version"] == 1 + len(results)
 
 
+@pytest.mark.slow
+async def test_realtime_burst_on_an_idle_stream_tracks_its_first_frame_and_reports_every_drop(
+    service_url, jpeg_sequence
+):
+    """API.md: a frame is replaced only "while a frame is being tracked". A burst sent to an idle
+    stream starts tracking its first frame at once, and with the client reading, every frame
+    superseded gets its `dropped` notice. Before, the whole burst reached the inbox before the
+    processor ran (frame 1 dropped on an idle stream) and before the sender ran (the outbox
+    filled up and notices were skipped)."""
+    seq = jpeg_sequence
+    sid = create_sid(service_url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    async with connect(ws_url(service_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
+        await recv_json(ws)  # hello
+        await asyncio.sleep(0.3)  # idle: nothing is being tracked
+        for i in range(1, 13):
+            await ws.send(frame_msg(i, seq.frames[i]))
+        messages = await collect_until(ws, 12)
+    results = [m["seq"] for m in messages if m["type"] == "result"]
+    dropped = [m["seq"] for m in messages if m["type"] == "dropped"]
+    assert results[0] == 1, messages
+    assert results[-1] == 12
+    assert sorted(results + dropped) == list(range(1, 13)), "every frame is a result or a notice"
+
+
+async def test_frames_dropped_before_a_replayed_frame_are_counted_by_the_next_result(
+    slow_url, jpeg_sequence
+):
+    """docs/api.md: the `dropped_since_last` counts are exact. Frames superseded while the
+    client resends the frame in flight (a retry) are counted by the next frame that commits,
+    not lost with the replay, which commits nothing."""
+    seq = jpeg_sequence
+    sid = create_sid(slow_url, seq.frames[0], seq.first_box, FAST_CONFIG)
+    async with connect(ws_url(slow_url, f"/v1/sessions/{sid}/stream"), compression=None) as ws:
+        await recv_json(ws)  # hello
+        await ws.send(frame_msg(1, seq.frames[1]))
+        await asyncio.sleep(0.1)  # frame 1 is being tracked (250 ms)
+        for i in (2, 3, 1):  # 2 is replaced by 3, 3 by the resent 1
+            await ws.send(frame_msg(i, seq.frames[i]))
+        first = [m for m in await collect_until(ws, 1) if m["type"] == "result"]
+        again = [m for m in await collect_until(ws, 1) if m["type"] == "result"]
+        assert first and again and again[0]["box"] == first[0]["box"]
+        await ws.send(frame_msg(4, seq.frames[4]))
+        messages = await collect_until(ws, 4)
+    result = next(m for m in messages if m["type"] == "result")
+    assert result["dropped_since_last"] == 2
+    info = httpx.get(f"{slow_url}/v1/sessions/{sid}").json()
+    assert info["counters"]["dropped"] == 2
+
+
 async def test_lossless_close_right_behind_a_waiting_frame_tracks_it_then_closes(slow_url, jpeg_sequence):
     """`close` sent while frame 1 is tracked and frame 2 waits in the one-slot inbox: frame 2
     is still tracked, then the stream closes 1000. (The inbox used to be an asyncio.Queue of one

@@ -206,6 +206,10 @@ class StreamConnection:
                     self.dropped_pending += 1
                     m.frames_dropped.labels("superseded").inc()
                     self.emit_if_room({"type": "dropped", "seq": replaced.seq, "reason": "superseded"})
+                # `receive()` hands out buffered messages without yielding: a burst would reach
+                # the inbox before the processor took its first frame (an idle stream dropping
+                # it) and before the sender sent any notice (the outbox filling up)
+                await asyncio.sleep(0)
             elif message.get("text") is not None:
                 try:
                     msg = orjson.loads(message["text"])
@@ -307,6 +311,8 @@ class StreamConnection:
                         dropped=dropped,
                         t_start=item.received,
                     )
+                    if replayed:  # nothing was committed: the next frame still has to count them
+                        self.dropped_pending += dropped
                 else:
                     result, replayed = await manager.reinit(
                         self.sid,
