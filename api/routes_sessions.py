@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import AsyncGenerator
+from contextlib import aclosing
 
 from fastapi import APIRouter, Depends, Query, Request
 from starlette.datastructures import UploadFile
-from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.responses import Response
 
 from api.context import AppContext, caller, get_ctx
@@ -156,6 +158,17 @@ def _check_content_length(request: Request, cap: int) -> None:
             raise ServiceError("payload_too_large", f"body is {n} bytes, limit {cap}")
 
 
+async def _capped_body(request: Request, cap: int) -> AsyncGenerator[bytes, None]:
+    """The request body's chunks, refused once they add up to more than `cap` bytes: a chunked
+    upload has no Content-Length to refuse it by before reading."""
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > cap:
+            raise ServiceError("payload_too_large", f"body exceeds {cap} bytes")
+        yield chunk
+
+
 async def read_jpeg_body(request: Request, cap: int) -> bytes:
     """Raw image/jpeg body, refused at the Content-Length or while streaming past `cap`."""
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -164,13 +177,8 @@ async def read_jpeg_body(request: Request, cap: int) -> bytes:
             "unsupported_media_type", f"frames are raw image/jpeg bodies, got {content_type or 'none'!r}"
         )
     _check_content_length(request, cap)
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > cap:
-            raise ServiceError("payload_too_large", f"body exceeds {cap} bytes")
-        chunks.append(chunk)
-    return b"".join(chunks)
+    async with aclosing(_capped_body(request, cap)) as body:
+        return b"".join([chunk async for chunk in body])
 
 
 async def read_form(request: Request, cap: int, *, max_files: int, max_part: int, max_fields: int = 8):
@@ -181,13 +189,19 @@ async def read_form(request: Request, cap: int, *, max_files: int, max_part: int
         raise ServiceError("unsupported_media_type", "send multipart/form-data with an `image` JPEG part")
     _check_content_length(request, cap)
     try:
-        return await request.form(
-            max_files=max_files, max_fields=max_files + max_fields, max_part_size=max_part
-        )
-    except StarletteHTTPException as exc:
-        if "maximum size" in str(exc.detail).lower():
-            raise ServiceError("payload_too_large", str(exc.detail)) from None
-        raise ServiceError("bad_request", f"unreadable multipart body: {exc.detail}") from None
+        async with aclosing(_capped_body(request, cap)) as body:
+            parser = MultiPartParser(
+                request.headers,
+                body,
+                max_files=max_files,
+                max_fields=max_files + max_fields,
+                max_part_size=max_part,
+            )
+            return await parser.parse()
+    except MultiPartException as exc:
+        if "maximum size" in exc.message.lower():
+            raise ServiceError("payload_too_large", exc.message) from None
+        raise ServiceError("bad_request", f"unreadable multipart body: {exc.message}") from None
 
 
 async def _image_part(form, name: str = "image") -> bytes:

@@ -129,8 +129,9 @@ def _tiff_orientation(tiff: bytes) -> int | None:
     return 0
 
 
-def check_frame_size(info: JpegInfo, expected: dict | None) -> None:
-    """409 frame_size_mismatch when the session's frame size is known and differs."""
+def check_frame_size(info: JpegInfo, expected: dict | None, **extra) -> None:
+    """409 frame_size_mismatch when the session's frame size is known and differs (`extra`: the
+    problem document's extension members, such as `session_id`)."""
     if expected is None:
         return
     if (info.width, info.height) != (expected["w"], expected["h"]):
@@ -138,4 +139,5 @@ def check_frame_size(info: JpegInfo, expected: dict | None) -> None:
             "frame_size_mismatch",
             f"frame is {info.width}x{info.height}, session frames are "
             f"{expected['w']}x{expected['h']}; re-init the target to change resolution",
+            **extra,
         )

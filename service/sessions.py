@@ -579,7 +579,7 @@ class SessionManager:
             # frames of the session's size.
             resize = changed is not None and len(targets) == 1
             if not resize:
-                check_frame_size(info, meta["frame_size"])
+                check_frame_size(info, meta["frame_size"], session_id=sid)
             ckpt = meta.get("checkpoint") if meta.get("durability") == CHECKPOINT else None
             now_ms = int(time.time() * 1000)
             # checkpoint: the full state goes with this commit when one is due, or when the

@@ -79,9 +79,10 @@ def test_demo_page_files_answer_get_and_head(service_url):
 def test_stale_frame_and_frame_size_mismatch(service_url, session, jpeg_sequence):
     assert frame(service_url, session, 5, jpeg_sequence.frames[1]).status_code == 200
     body = assert_problem(frame(service_url, session, 4, jpeg_sequence.frames[2]), 409, "stale_frame")
-    assert body["last_seq"] == 5
+    assert body["last_seq"] == 5 and body["session_id"] == session
     small = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
-    assert_problem(frame(service_url, session, 6, small), 409, "frame_size_mismatch")
+    body = assert_problem(frame(service_url, session, 6, small), 409, "frame_size_mismatch")
+    assert body["session_id"] == session  # api.md: problems carry the session where it is known
     # a rejected frame consumes no seq and changes nothing
     info = httpx.get(f"{service_url}/v1/sessions/{session}").json()
     assert info["last_seq"] == 5

@@ -111,6 +111,41 @@ def test_oversized_body_without_content_length(svc, session, jpeg_sequence):
     _still_tracks(svc.url, session, 2, jpeg_sequence.frames[2])
 
 
+def test_oversized_chunked_multipart_create_is_refused_while_streaming(svc, jpeg_sequence):
+    """A chunked multipart create whose image part never ends: like a raw frame, the 413 comes
+    back while we are still sending, not after the server has read (and spooled) the whole
+    body. Before, the multipart routes only checked Content-Length, so a chunked upload was
+    read to its end before its size was looked at."""
+    before = svc.metrics()["tracker_sessions_created_total"]
+    limit = 40 * 1024 * 1024
+    head = (
+        b"--xx\r\nContent-Disposition: form-data; name=\"box\"\r\n\r\n"
+        + box_text(jpeg_sequence.first_box).encode()
+        + b"\r\n--xx\r\nContent-Disposition: form-data; name=\"image\"; filename=\"f.jpg\"\r\n"
+        b"Content-Type: image/jpeg\r\n\r\n" + jpeg_sequence.frames[0]
+    )
+    sock = socket.create_connection(("127.0.0.1", svc.port), timeout=10)
+    sock.sendall(
+        b"POST /v1/sessions HTTP/1.1\r\nHost: t\r\nTransfer-Encoding: chunked\r\n"
+        b"Content-Type: multipart/form-data; boundary=xx\r\n\r\n"
+        + f"{len(head):x}\r\n".encode() + head + b"\r\n"
+    )
+    chunk = b"4000\r\n" + b"\0" * 0x4000 + b"\r\n"
+    sent, answer = 0, b""
+    with sock:
+        while sent < limit and b"\r\n\r\n" not in answer:
+            if select.select([sock], [], [], 0)[0]:
+                answer += sock.recv(65536)
+            sock.sendall(chunk)
+            sent += 0x4000
+        while b"}" not in answer:  # the rest of the problem document
+            answer += sock.recv(65536)
+    assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    assert b'"code":"payload_too_large"' in answer
+    assert sent < limit
+    assert svc.metrics()["tracker_sessions_created_total"] == before
+
+
 def test_oversized_multipart_create(svc, jpeg_sequence):
     before = svc.metrics()["tracker_sessions_created_total"]
     big = b"\xff\xd8" + b"\0" * (MAX_IMAGE_BYTES + 10)
