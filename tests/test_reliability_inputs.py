@@ -119,16 +119,18 @@ def test_oversized_chunked_multipart_create_is_refused_while_streaming(svc, jpeg
     before = svc.metrics()["tracker_sessions_created_total"]
     limit = 40 * 1024 * 1024
     head = (
-        b"--xx\r\nContent-Disposition: form-data; name=\"box\"\r\n\r\n"
+        b'--xx\r\nContent-Disposition: form-data; name="box"\r\n\r\n'
         + box_text(jpeg_sequence.first_box).encode()
-        + b"\r\n--xx\r\nContent-Disposition: form-data; name=\"image\"; filename=\"f.jpg\"\r\n"
+        + b'\r\n--xx\r\nContent-Disposition: form-data; name="image"; filename="f.jpg"\r\n'
         b"Content-Type: image/jpeg\r\n\r\n" + jpeg_sequence.frames[0]
     )
     sock = socket.create_connection(("127.0.0.1", svc.port), timeout=10)
     sock.sendall(
         b"POST /v1/sessions HTTP/1.1\r\nHost: t\r\nTransfer-Encoding: chunked\r\n"
         b"Content-Type: multipart/form-data; boundary=xx\r\n\r\n"
-        + f"{len(head):x}\r\n".encode() + head + b"\r\n"
+        + f"{len(head):x}\r\n".encode()
+        + head
+        + b"\r\n"
     )
     chunk = b"4000\r\n" + b"\0" * 0x4000 + b"\r\n"
     sent, answer = 0, b""

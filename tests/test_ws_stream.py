@@ -120,9 +120,7 @@ async def test_realtime_burst_on_an_idle_stream_tracks_its_first_frame_and_repor
     assert sorted(results + dropped) == list(range(1, 13)), "every frame is a result or a notice"
 
 
-async def test_frames_dropped_before_a_replayed_frame_are_counted_by_the_next_result(
-    slow_url, jpeg_sequence
-):
+async def test_frames_dropped_before_a_replayed_frame_are_counted_by_the_next_result(slow_url, jpeg_sequence):
     """docs/api.md: the `dropped_since_last` counts are exact. Frames superseded while the
     client resends the frame in flight (a retry) are counted by the next frame that commits,
     not lost with the replay, which commits nothing."""
