@@ -222,10 +222,11 @@ class TrackerConfig(BaseModel):
         if not isinstance(data, dict):
             return data
         preset = data.get("preset", "full")
-        defaults = PRESETS.get(preset)
-        if defaults is None:
-            return data  # the Literal check reports the bad preset name
-        return {**defaults, **data}
+        if not isinstance(preset, str) or preset not in PRESETS:
+            # said here, once: otherwise every field the preset would have filled is reported
+            # missing as well, burying the one mistake under twenty
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r:.40}")
+        return {**PRESETS[preset], **data}
 
     @model_validator(mode="after")
     def _check_consistency(self):

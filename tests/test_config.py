@@ -72,3 +72,12 @@ def test_config_is_immutable():
     cfg = TrackerConfig(preset="baseline")
     with pytest.raises(ValidationError):
         cfg.learning_rate = 0.5
+
+
+@pytest.mark.parametrize("preset", ["bogus", "", ["full"], 3])
+def test_an_unknown_preset_is_one_error_naming_the_presets(preset):
+    """Not twenty: before, every field the preset would have filled was reported missing too."""
+    with pytest.raises(ValidationError) as err:
+        TrackerConfig(preset=preset)
+    assert err.value.error_count() == 1
+    assert "preset must be one of baseline, sr, bs, full, deep, full-deep" in str(err.value)
