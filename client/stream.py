@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -395,14 +396,23 @@ def _closed_error(exc: ConnectionClosed) -> TrackerClientError:
 
 
 class TrackerStream:
-    """Blocking twin of AsyncTrackerStream: same methods, run on a private event loop."""
+    """Blocking twin of AsyncTrackerStream: same methods, run on a private event loop.
+
+    The loop runs on a thread of its own for the stream's life, not only during a call: the
+    WebSocket's keepalive (answering the server's pings) must go on while the caller is busy
+    elsewhere, or the server closes an idle stream after its ping interval and timeout."""
 
     def __init__(self, base_url: str, api_key: str | None = None, **kwargs):
         self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="tracker-stream", daemon=True)
+        self._thread.start()
         self._inner = AsyncTrackerStream(base_url, api_key, **kwargs)
 
     def _run(self, coro):
-        return self._loop.run_until_complete(coro)
+        if self._loop.is_closed():
+            coro.close()
+            raise RuntimeError("the stream is closed")
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result()
 
     @property
     def session(self) -> SessionBook:
@@ -456,8 +466,13 @@ class TrackerStream:
         return self._run(self._inner.track(frame))
 
     def close(self) -> None:
-        if not self._loop.is_closed():
+        if self._loop.is_closed():
+            return
+        try:
             self._run(self._inner.close())
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join()
             self._loop.close()
 
     def __enter__(self) -> TrackerStream:

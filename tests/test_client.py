@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import httpx
 import pytest
 
@@ -205,6 +207,19 @@ def test_sync_stream(service_url, jpeg_sequence):
         results = [stream.track(f) for f in seq.frames[1:6]]
         assert first.state == "initialized" and [r.seq for r in results] == [1, 2, 3, 4, 5]
         assert all(_inside(r.box, seq.width, seq.height) for r in results)
+
+
+def test_an_idle_blocking_stream_keeps_answering_the_servers_pings(service_factory, jpeg_sequence):
+    """The blocking stream's loop runs between calls too. Before, it ran only during a call,
+    so the server's pings went unanswered while the caller was elsewhere and the server closed
+    the stream (1011 keepalive ping timeout) after its ping interval and timeout."""
+    seq = jpeg_sequence
+    url = service_factory({"TRACKER_REDIS_URL": "", "TRACKER_WS_PING_INTERVAL_S": "0.3"}).url
+    with TrackerStream(url, mode="lossless") as stream:
+        stream.start(seq.frames[0], seq.first_box)
+        time.sleep(2.0)  # several ping intervals and timeouts, with no call in progress
+        result = stream.track(seq.frames[1])
+        assert result.seq == 1 and not result.recreated
 
 
 def test_stream_open_to_unknown_session_is_a_typed_error(service_url):
