@@ -25,7 +25,9 @@ class AsyncTrackerClient(RestClientBase):
             **self.retry.tenacity_options(request.call, idempotent=request.idempotent)
         ):
             with attempt:
-                return await self._send_once(request, self.retry.attempt_timeout(started, self.timeout))
+                return await self._send_once(
+                    request, self.retry.attempt_timeout(started, self.timeout, idempotent=request.idempotent)
+                )
         raise AssertionError("tenacity neither returned nor raised")  # unreachable: reraise=True
 
     async def _send_once(self, request: Request, timeout: float | None = None) -> Any:

@@ -41,7 +41,9 @@ class RetryNotice:
     error: BaseException
 
     def __str__(self) -> str:
-        return f"{self.call}: {self.error}; retrying in {self.delay_s:.1f} s (attempt {self.attempt + 1})"
+        error = str(self.error)  # transport errors already start with the call
+        what = error if error.startswith(self.call) else f"{self.call}: {error}"
+        return f"{what}; retrying in {self.delay_s:.1f} s (attempt {self.attempt + 1})"
 
 
 @dataclass(frozen=True)
@@ -68,8 +70,13 @@ class RetryPolicy:
         retry_after = getattr(exc, "retry_after_s", None) or 0.0
         return retry_after + random.uniform(0.0, ceiling)
 
-    def attempt_timeout(self, started: float, timeout: float) -> float:
-        """The HTTP timeout for a try starting now: the client's, cut to what the deadline leaves."""
+    def attempt_timeout(self, started: float, timeout: float, *, idempotent: bool = True) -> float:
+        """The HTTP timeout for a try starting now: the client's, cut to what the deadline leaves
+        for a call that may be sent again. A call that may not (a create) keeps the client's
+        whole timeout: given up on while the server works on it, it would leave a session behind
+        that nobody knows of (it counts against the quotas until its TTL)."""
+        if not idempotent:
+            return timeout
         return max(0.1, min(timeout, self.deadline_s - (time.monotonic() - started)))
 
     def tenacity_options(self, call: str, *, idempotent: bool) -> dict[str, Any]:

@@ -23,7 +23,9 @@ class TrackerClient(RestClientBase):
         started = time.monotonic()
         for attempt in Retrying(**self.retry.tenacity_options(request.call, idempotent=request.idempotent)):
             with attempt:
-                return self._send_once(request, self.retry.attempt_timeout(started, self.timeout))
+                return self._send_once(
+                    request, self.retry.attempt_timeout(started, self.timeout, idempotent=request.idempotent)
+                )
         raise AssertionError("tenacity neither returned nor raised")  # unreachable: reraise=True
 
     def _send_once(self, request: Request, timeout: float | None = None) -> Any:

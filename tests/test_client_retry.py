@@ -196,3 +196,16 @@ def test_cli_shows_that_it_retries(jpeg_sequence, tmp_path):
     assert first_line.startswith("astabscf-track: POST /v1/sessions: 429 too_many_sessions"), first_line
     assert "retrying in" in first_line and "(attempt 2)" in first_line
     assert len(out.strip().splitlines()) == 1 + 3  # header + one row per frame
+
+
+def test_a_create_slower_than_the_deadline_is_waited_for_not_abandoned(svc, jpeg_sequence):
+    """The deadline bounds the retries. A create is never sent twice, so its one try keeps the
+    client's whole HTTP timeout: cut to the deadline, it gave up while the server was still
+    creating (every step takes DELAY_MS here), leaving a session nobody knew of."""
+    seq = jpeg_sequence
+    with TrackerClient(svc.url, retry=RetryPolicy(deadline_s=0.2)) as client:
+        t0 = time.monotonic()
+        result = client.create_session(seq.frames[0], seq.first_box, FAST_CONFIG)
+        assert time.monotonic() - t0 > DELAY_MS / 1000.0
+        assert result.state == "initialized" and client.session_id
+        client.delete()
