@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any, Protocol
 
+from .errors import TrackerClientError
 from .frames import Frame, FrameSource
 from .images import encode_array
 from .retry import NO_RETRY, RetryNotice, RetryPolicy
@@ -38,6 +39,11 @@ class Backend(Protocol):
     def init(self, frame: Frame, boxes: list[tuple[float, ...]], labels: list[str | None]) -> list[dict]: ...
     def update(self, frame: Frame) -> list[dict[str, Any]]: ...
     def close(self) -> None: ...
+
+
+class RunStopped(RuntimeError):
+    """A run that stopped before its last frame; says at which frame, and where the frames
+    tracked before it were saved."""
 
 
 def _row(index: int, box, confidence: float, state: str, target: str = "t0", label=None) -> dict[str, Any]:
@@ -129,9 +135,14 @@ class RestBackend:
         return _rows(frame.index, self.client.track(_jpeg(frame)))
 
     def close(self) -> None:
+        """Best effort: the boxes are already saved, and a session not deleted expires by its
+        TTL. One try, no retries, and a failure is a warning, never the run's error."""
         try:
             if self.client.session_id:
+                self.client.retry = NO_RETRY
                 self.client.delete()
+        except TrackerClientError as exc:
+            print(f"astabscf-track: warning: could not delete the session ({exc})", file=sys.stderr)
         finally:
             self.client.close()
 
@@ -168,6 +179,16 @@ def parse_box(text: str) -> tuple[float, float, float, float]:
     if w <= 0 or h <= 0:
         raise argparse.ArgumentTypeError("box width and height must be positive")
     return x, y, w, h
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -219,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-retry", action="store_true", help="with a server: fail on the first refusal, no retries"
     )
-    parser.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    parser.add_argument("--max-frames", type=_positive_int, default=None, help="stop after this many frames")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -227,7 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
 def tracker_config(args: argparse.Namespace) -> dict[str, Any]:
     config: dict[str, Any] = {}
     if args.config:
-        loaded = json.loads(args.config)
+        try:
+            loaded = json.loads(args.config)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--config is not JSON: {exc}") from None
         if not isinstance(loaded, dict):
             raise ValueError("--config must be a JSON object")
         config.update(loaded)
@@ -252,6 +276,8 @@ def retry_policy(args: argparse.Namespace) -> RetryPolicy:
 def make_backend(args: argparse.Namespace) -> Backend:
     config = tracker_config(args)
     if args.local:
+        if args.ws:
+            raise ValueError("--ws streams to a server; it has no meaning with --local")
         return LocalBackend(config)
     server = args.server or DEFAULT_SERVER
     backend = StreamBackend if args.ws else RestBackend
@@ -352,12 +378,16 @@ def run(args: argparse.Namespace) -> int:
     if len(labels) > len(boxes):
         raise ValueError(f"{len(labels)} --label for {len(boxes)} --box")
     labels += [None] * (len(boxes) - len(labels))
-    several = len(boxes) > 1
+    several = len(boxes) > 1 or labels[0] is not None  # a label is worth its column
+    if args.out is not None and args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a folder; give a .csv or .json file")
     source = FrameSource(args.source, args.max_frames)
     backend = make_backend(args)
     video = AnnotatedVideo(args.video_out, source.fps) if args.video_out else None
     rows: list[dict[str, Any]] = []
     started = time.perf_counter()
+    frame = None
+    stopped: BaseException | None = None
     try:
         with tqdm(
             total=source.count,
@@ -374,14 +404,12 @@ def run(args: argparse.Namespace) -> int:
                 if got:
                     bar.set_postfix(state=got[0]["state"], conf=f"{got[0]['confidence']:.2f}", refresh=False)
                 bar.update(1)
+    except (Exception, KeyboardInterrupt) as exc:
+        stopped = exc  # the frames tracked so far are still saved below
     finally:
-        backend.close()
         if video is not None:
             video.close()
     elapsed = time.perf_counter() - started
-    if not rows:
-        print(f"{args.source}: no frames", file=sys.stderr)
-        return 1
     frames_tracked = len({r["frame"] for r in rows})
     fps = frames_tracked / elapsed if elapsed > 0 else 0.0
     meta = {
@@ -391,9 +419,23 @@ def run(args: argparse.Namespace) -> int:
         **({"first_boxes": [list(b) for b in boxes], "labels": labels} if several else {}),
         "frames_tracked": frames_tracked,
         "fps": round(fps, 2),
+        **({"complete": False, "stopped_at_frame": frame.index if frame else 0} if stopped else {}),
     }
-    if args.out:
-        write_boxes(args.out, rows, meta, several)
+    try:
+        if args.out and rows:
+            write_boxes(args.out, rows, meta, several)
+    finally:
+        backend.close()
+    if stopped is not None:
+        where = f"frame {frame.index}" + (f" ({frame.name})" if frame.name else "") if frame else "the start"
+        saved = f"; the {frames_tracked} frames before it are in {args.out}" if args.out and rows else ""
+        if isinstance(stopped, KeyboardInterrupt):
+            print(f"astabscf-track: interrupted at {where}{saved}", file=sys.stderr)
+            return 130
+        raise RunStopped(f"{where}: {stopped}{saved}") from stopped
+    if not rows:
+        print(f"{args.source}: no frames", file=sys.stderr)
+        return 1
     last = rows[-1]
     print(
         f"{frames_tracked} frames in {elapsed:.1f} s ({fps:.1f} fps) via {backend.name}; last box "
@@ -412,12 +454,13 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .errors import TrackerClientError
-
     try:
         return run(args)
-    except (TrackerClientError, ValueError, FileNotFoundError, RuntimeError) as exc:
-        print(f"astabscf-track: {exc}", file=sys.stderr)
+    except (TrackerClientError, ValueError, OSError, RuntimeError) as exc:
+        hint = ""
+        if getattr(exc.__cause__, "status", None) == 401 or getattr(exc, "status", None) == 401:
+            hint = " (give the service's API key with --api-key or $ASTABSCF_API_KEY)"
+        print(f"astabscf-track: {exc}{hint}", file=sys.stderr)
         return 2
 
 

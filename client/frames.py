@@ -16,6 +16,7 @@ class Frame:
     index: int
     image: np.ndarray  # HxWx3 BGR, as cv2 decodes it
     jpeg: bytes | None = None  # the original bytes when the source already is a JPEG file
+    name: str | None = None  # the image file's name (folders), for messages about this frame
 
 
 class FrameSource:
@@ -64,7 +65,7 @@ class FrameSource:
             if image is None:
                 raise ValueError(f"cannot decode {path}")
             is_jpeg = data.startswith(b"\xff\xd8")
-            yield Frame(index, image, data if is_jpeg else None)
+            yield Frame(index, image, data if is_jpeg else None, path.name)
 
     def _video_frames(self) -> Iterator[Frame]:
         import cv2

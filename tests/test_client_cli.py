@@ -177,10 +177,20 @@ def test_video_and_folder_sources_agree_locally(video_file, jpeg_sequence, tmp_p
     assert all(-float(r["w"]) < float(r["x"]) < jpeg_sequence.width for r in rows)
 
 
-def test_command_line_errors_exit_non_zero(frame_folder, tmp_path):
+def test_command_line_errors_exit_non_zero(frame_folder, tmp_path, capsys):
     with pytest.raises(SystemExit) as bad_box:
         main([str(frame_folder), "--box", "1,2,3"])
     assert bad_box.value.code == 2
+    with pytest.raises(SystemExit) as bad_count:
+        main([str(frame_folder), "--box", "1,2,3,4", "--max-frames", "-1"])
+    assert bad_count.value.code == 2
+    # checked before any frame is tracked, each with a message that names the option
+    assert main([str(frame_folder), "--box", "1,2,3,4", "--local", "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert main([str(frame_folder), "--box", "1,2,3,4", "--local", "--ws"]) == 2
+    assert "--ws" in capsys.readouterr().err
+    assert main([str(frame_folder), "--box", "1,2,3,4", "--local", "--config", "notjson"]) == 2
+    assert "--config is not JSON" in capsys.readouterr().err
     assert main([str(tmp_path / "missing.avi"), "--box", "1,2,3,4", "--local"]) == 2
     assert (
         main([str(frame_folder), "--box", "10,10,20,20", "--server", "http://127.0.0.1:9", "--no-progress"])
@@ -248,3 +258,36 @@ def test_several_boxes_one_row_per_target_per_frame_local_and_server(
     video = cv2.VideoCapture(str(tmp_path / "multi.mp4"))
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == N_FRAMES
     video.release()
+
+
+def test_a_run_stopped_by_a_bad_frame_keeps_the_frames_before_it(service_url, jpeg_sequence, tmp_path, capsys):
+    """A frame the server refuses (here one of another size) ends the run with exit 2 and a
+    message naming that frame and its file; the frames tracked before it are written to --out,
+    marked incomplete. Before, one failure threw every result away."""
+    import cv2
+    import numpy as np
+
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for i, jpeg in enumerate(jpeg_sequence.frames[:3]):
+        (folder / f"{i + 1:04d}.jpg").write_bytes(jpeg)
+    other = cv2.imencode(".jpg", np.full((120, 160, 3), 90, np.uint8))[1].tobytes()
+    (folder / "0004.jpg").write_bytes(other)
+    (folder / "0005.jpg").write_bytes(jpeg_sequence.frames[3])
+    out = tmp_path / "boxes.json"
+    args = [str(folder), "--box", _box_arg(jpeg_sequence), "--server", service_url, "--preset", PRESET]
+    assert main([*args, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "frame 3 (0004.jpg)" in err and "frame_size_mismatch" in err and str(out) in err
+    saved = json.loads(out.read_text())
+    assert saved["complete"] is False and saved["stopped_at_frame"] == 3
+    assert [f["frame"] for f in saved["frames"]] == [0, 1, 2]
+
+
+def test_one_labelled_box_keeps_its_label_in_the_output(local_rows, frame_folder, jpeg_sequence, tmp_path):
+    out = tmp_path / "labelled.csv"
+    args = [str(frame_folder), "--box", _box_arg(jpeg_sequence), "--label", "person", "--local"]
+    assert main([*args, "--preset", PRESET, "--max-frames", "3", "--out", str(out), "--no-progress"]) == 0
+    rows = _read_csv(out)
+    assert [r["label"] for r in rows] == ["person"] * 3 and [r["target"] for r in rows] == ["t0"] * 3
+    assert _boxes(rows) == _boxes(local_rows[:3])
