@@ -79,6 +79,14 @@ def auth_headers(api_key: str | None) -> dict[str, str]:
     return headers
 
 
+def check_targets(call: str, box, boxes, labels) -> None:
+    """A new session's targets: one `box` or several `boxes` (with optional `labels`)."""
+    if (box is None) == (boxes is None):
+        raise ValueError(f"{call} needs either box or boxes")
+    if labels is not None and boxes is None:
+        raise ValueError("labels go with boxes")
+
+
 def session_form(
     image: ImageLike,
     box,
@@ -106,8 +114,10 @@ def check_response(response: httpx.Response) -> Any:
     if response.status_code >= 400:
         try:
             body = response.json()
-        except ValueError:
-            body = {"detail": response.text[:500]}
+        except ValueError:  # not the service's problem+json: a proxy's page, most likely
+            kind = response.headers.get("content-type", "").split(";")[0] or "no content type"
+            text = response.text if kind.startswith("text/plain") else f"a {kind} body, not problem+json"
+            body = {"detail": f"{response.reason_phrase}: {' '.join(text.split())[:300]}"}
         raise error_from_problem(response.status_code, body, response.headers.get("retry-after"))
     if response.status_code == 204 or not response.content:
         return None

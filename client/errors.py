@@ -48,6 +48,11 @@ class TrackerAPIError(TrackerClientError):
         self.retry_after_s = retry_after_s  # the server's Retry-After, seconds (429, 503, 409 busy)
         super().__init__(f"{status} {code}: {detail}" if detail else f"{status} {code}")
 
+    def __reduce__(self):
+        # rebuilt from its fields (pickle would call __init__ with the message alone): errors
+        # raised in a process pool's worker reach the parent as what they are
+        return (type(self), (self.status, self.code, self.detail, self.problem, self.retry_after_s))
+
 
 class BadRequestError(TrackerAPIError):
     """400, or one of the 422 validation codes: the request itself is wrong."""
@@ -57,7 +62,12 @@ class AuthError(TrackerAPIError):
     """401 unauthenticated / 403 forbidden."""
 
 
-class SessionNotFoundError(TrackerAPIError):
+class NotFoundError(TrackerAPIError):
+    """404: target_not_found (no such target in the session), not_found (no such path: a wrong
+    base URL), and the session's own `SessionNotFoundError`."""
+
+
+class SessionNotFoundError(NotFoundError):
     """404 session_not_found: unknown id, or the store lost the session."""
 
 
@@ -85,19 +95,49 @@ class UnavailableError(TrackerAPIError):
     """503 overloaded / state_store_unavailable; worth a retry later."""
 
 
+class FrameDroppedError(TrackerAPIError):
+    """Realtime stream: the frame `track()` waited for was dropped instead of tracked; `reason`
+    is the server's (superseded, overloaded, session_busy, rate_limited)."""
+
+    def __init__(self, seq: int, reason: str):
+        super().__init__(
+            0, "dropped", f"frame {seq} was dropped by the server ({reason})", {"seq": seq, "reason": reason}
+        )
+        self.seq = seq
+        self.reason = reason
+
+    def __reduce__(self):
+        return (type(self), (self.seq, self.reason))
+
+
+class ServerError(TrackerAPIError):
+    """500 internal: the server's own failure (its detail names an incident)."""
+
+
+class GatewayError(TrackerAPIError):
+    """502 / 504 from a proxy in front of the service (no replica answered, or not in time).
+    The request may or may not have reached a replica: only calls that may be repeated are
+    retried."""
+
+
 _BY_STATUS: dict[int, type[TrackerAPIError]] = {
     400: BadRequestError,
     401: AuthError,
     403: AuthError,
-    404: SessionNotFoundError,
+    404: NotFoundError,
     409: ConflictError,
     410: SessionGoneError,
     413: PayloadTooLargeError,
     415: UnsupportedMediaTypeError,
     422: BadRequestError,
     429: RateLimitedError,
+    500: ServerError,
+    502: GatewayError,
     503: UnavailableError,
+    504: GatewayError,
 }
+# Where the code says more than the status.
+_BY_CODE: dict[str, type[TrackerAPIError]] = {"session_not_found": SessionNotFoundError}
 
 # Codes that mean "this session is no longer on the server": the client re-creates it.
 SESSION_LOST_CODES = frozenset({"session_not_found", "session_expired", "session_deleted"})
@@ -123,7 +163,7 @@ def error_from_problem(status: int, body: Any, retry_after: str | None = None) -
     problem = body if isinstance(body, dict) else {}
     code = str(problem.get("code") or f"http_{status}")
     detail = str(problem.get("detail") or problem.get("title") or "")
-    cls = _BY_STATUS.get(status, TrackerAPIError)
+    cls = _BY_CODE.get(code) or _BY_STATUS.get(status, TrackerAPIError)
     return cls(status, code, detail, problem, parse_retry_after(retry_after))
 
 
@@ -132,16 +172,21 @@ def error_from_ws_message(message: dict[str, Any]) -> TrackerAPIError:
     typed error."""
     code = str(message.get("code") or "error")
     status = _STATUS_BY_CODE.get(code, 0)
-    cls = _BY_STATUS.get(status, TrackerAPIError)
+    cls = _BY_CODE.get(code) or _BY_STATUS.get(status, TrackerAPIError)
     detail = str(message.get("detail") or "")
     return cls(status, code, detail, message, parse_retry_after(message.get("retry_after_s")))
 
 
+# Every problem code of docs/api.md with its HTTP status (a test holds it to the service's own
+# table), for WebSocket errors, which carry the code alone.
 _STATUS_BY_CODE = {
     "bad_request": 400,
     "unauthenticated": 401,
     "forbidden": 403,
     "session_not_found": 404,
+    "not_found": 404,
+    "target_not_found": 404,
+    "method_not_allowed": 405,
     "stale_frame": 409,
     "session_busy": 409,
     "frame_size_mismatch": 409,
@@ -153,8 +198,11 @@ _STATUS_BY_CODE = {
     "image_too_large": 422,
     "invalid_box": 422,
     "invalid_config": 422,
+    "too_many_targets": 422,
     "too_many_sessions": 429,
+    "session_quota_exceeded": 429,
     "rate_limited": 429,
+    "internal": 500,
     "overloaded": 503,
     "state_store_unavailable": 503,
 }

@@ -11,7 +11,7 @@ from typing import Any, NamedTuple
 
 import httpx
 
-from ._common import SessionBook, auth_headers, check_response, read_created, session_form
+from ._common import SessionBook, auth_headers, check_response, check_targets, read_created, session_form
 from .errors import SESSION_LOST_CODES, TrackerAPIError, TransportError
 from .images import ImageLike
 from .models import Box, FrameResult
@@ -74,6 +74,7 @@ class RestClientBase:
     def _create_request(
         image: ImageLike, box: Box | None, config: dict[str, Any] | None, boxes=None, labels=None
     ) -> Request:
+        check_targets("create_session", box, boxes, labels)
         files, data = session_form(image, box, config, boxes=boxes, labels=labels)
         # not idempotent: after a broken connection the session may exist already
         return Request("POST", "/v1/sessions", {"files": files, "data": data}, idempotent=False)

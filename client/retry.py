@@ -7,7 +7,9 @@ What is retried:
 - a connection that broke after the request went out (reset, read timeout) only for idempotent
   calls: a frame push or re-init (the same `seq` again is answered from the stored result, never
   tracked twice) and GETs. A create is not retried then: the server may have created the
-  session, and a second create would make a second one.
+  session, and a second create would make a second one;
+- `502` / `504` from a proxy in front of the service (no replica answered, or not in time): as
+  a broken connection, idempotent calls only.
 
 How long between tries: never sooner than the server's Retry-After, plus full jitter over an
 exponential ceiling (uniform in [0, min(max_backoff_s, backoff_s * 2**(n-1))] before try n+1),
@@ -26,7 +28,7 @@ from typing import Any
 
 from tenacity import RetryCallState, retry_if_exception, stop_after_attempt, stop_before_delay
 
-from .errors import RateLimitedError, TrackerClientError, TransportError, UnavailableError
+from .errors import GatewayError, RateLimitedError, TrackerClientError, TransportError, UnavailableError
 
 log = logging.getLogger("client.retry")
 
@@ -62,6 +64,8 @@ class RetryPolicy:
             return True
         if isinstance(exc, TransportError):
             return idempotent or not exc.request_sent
+        if isinstance(exc, GatewayError):  # a proxy found no replica: as a broken connection
+            return idempotent
         return False
 
     def delay_s(self, attempt: int, exc: BaseException | None) -> float:

@@ -32,11 +32,14 @@ from tenacity import AsyncRetrying
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
 
-from ._common import SessionBook, auth_headers, websocket_url
+from ._common import SessionBook, auth_headers, check_targets, websocket_url
 from .errors import (
     KNOWN_CODES,
     SESSION_LOST_CODES,
+    FrameDroppedError,
+    PayloadTooLargeError,
     ProtocolError,
+    ServerError,
     SessionGoneError,
     SessionNotFoundError,
     TrackerAPIError,
@@ -155,10 +158,7 @@ class AsyncTrackerStream:
     ) -> FrameResult:
         """Open /v1/stream and create the session in-band with one target (`box`) or several
         (`boxes`, optional `labels`); returns the init frame's result."""
-        if (box is None) == (boxes is None):
-            raise ValueError("start needs either box or boxes")
-        if labels is not None and boxes is None:
-            raise ValueError("labels go with boxes")
+        check_targets("start", box, boxes, labels)
         jpeg = to_jpeg(image)
         return await self._retrying(
             "stream init", lambda: self._start(jpeg, box, config, recreated=False, boxes=boxes, labels=labels)
@@ -338,7 +338,7 @@ class AsyncTrackerStream:
             if isinstance(event, FrameError) and (seq is None or event.seq in (None, seq)):
                 raise event.error
             if isinstance(event, DroppedFrame) and event.seq == seq:
-                raise TrackerAPIError(0, "dropped", f"frame {seq} was dropped by the server")
+                raise FrameDroppedError(event.seq, event.reason)
 
     async def track(self, frame: ImageLike) -> FrameResult:
         """Send one frame and wait for its result (request/response use of the stream). In
@@ -390,6 +390,10 @@ def _closed_error(exc: ConnectionClosed) -> TrackerClientError:
         return SessionGoneError(410, "session_expired", reason)
     if reason in KNOWN_CODES:  # the service puts the problem code in the close reason
         return error_from_ws_message({"code": reason, "detail": f"stream closed with {code}"})
+    if code == 1009:  # a message over the server's limit, as REST's 413
+        return PayloadTooLargeError(413, "payload_too_large", reason or "message too big")
+    if code == 1011:  # the server's own failure, as REST's 500
+        return ServerError(500, "internal", reason or "stream closed with 1011")
     if code is not None and code not in (1000, 1001, 1005, 1006):
         return TrackerAPIError(code, f"ws_close_{code}", reason)
     return TransportError(f"stream closed ({code}) {reason}".strip())

@@ -273,3 +273,23 @@ def test_recreates_after_redis_lost_the_session(service_factory, redis_url, redi
         assert result.recreated and result.state == "initialized"
         assert result.box == pytest.approx(last.box, abs=1e-3)
         assert client.track(seq.frames[5]).seq == 1
+
+
+def test_an_unknown_target_is_not_a_lost_session(service_url, jpeg_sequence):
+    """404 target_not_found leaves the session as it was: not a SessionNotFoundError (which
+    tells a caller to re-create the session), over REST and over the stream alike."""
+    from client import FrameError, NotFoundError
+
+    seq = jpeg_sequence
+    with TrackerClient(service_url) as client:
+        client.create_session(seq.frames[0], seq.first_box)
+        with pytest.raises(NotFoundError) as rest:
+            client.remove_target("t9")
+        assert not isinstance(rest.value, SessionNotFoundError) and rest.value.code == "target_not_found"
+        assert client.track(seq.frames[1]).seq == 1
+    with TrackerStream(service_url, mode="lossless") as stream:
+        stream.start(seq.frames[0], seq.first_box)
+        stream.send_remove_target("t9")
+        event = stream.receive()
+        assert isinstance(event, FrameError) and type(event.error) is NotFoundError
+        assert event.error.status == 404

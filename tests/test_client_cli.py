@@ -260,7 +260,9 @@ def test_several_boxes_one_row_per_target_per_frame_local_and_server(
     video.release()
 
 
-def test_a_run_stopped_by_a_bad_frame_keeps_the_frames_before_it(service_url, jpeg_sequence, tmp_path, capsys):
+def test_a_run_stopped_by_a_bad_frame_keeps_the_frames_before_it(
+    service_url, jpeg_sequence, tmp_path, capsys
+):
     """A frame the server refuses (here one of another size) ends the run with exit 2 and a
     message naming that frame and its file; the frames tracked before it are written to --out,
     marked incomplete. Before, one failure threw every result away."""

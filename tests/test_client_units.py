@@ -13,7 +13,13 @@ from client.errors import (
     AuthError,
     BadRequestError,
     ConflictError,
+    FrameDroppedError,
+    GatewayError,
+    NotFoundError,
+    PayloadTooLargeError,
     ProtocolError,
+    RateLimitedError,
+    ServerError,
     SessionGoneError,
     SessionNotFoundError,
     TrackerAPIError,
@@ -67,8 +73,91 @@ def test_problem_json_maps_to_typed_errors(status, code, cls):
 
 
 def test_problem_without_code_still_gives_a_typed_error():
-    error = error_from_problem(502, "<html>bad gateway</html>")
-    assert type(error) is TrackerAPIError and error.code == "http_502"
+    error = error_from_problem(418, "<html>teapot</html>")
+    assert type(error) is TrackerAPIError and error.code == "http_418"
+
+
+@pytest.mark.parametrize(
+    "status,code,cls",
+    [
+        (404, "target_not_found", NotFoundError),  # not the session's: it is still there
+        (404, "not_found", NotFoundError),  # no such path (a wrong base URL)
+        (422, "too_many_targets", BadRequestError),
+        (429, "session_quota_exceeded", RateLimitedError),
+        (500, "internal", ServerError),
+    ],
+)
+def test_every_code_maps_the_same_over_rest_and_websocket(status, code, cls):
+    rest = error_from_problem(status, {"code": code, "detail": "why"})
+    ws = error_from_ws_message({"type": "error", "code": code, "detail": "why"})
+    assert type(rest) is type(ws) is cls and rest.status == ws.status == status
+
+
+def test_the_clients_code_table_is_the_services():
+    """WebSocket errors carry the code alone; the client's code -> status table must know every
+    code the service sends, with the service's status (before, five were missing and came out
+    as status 0)."""
+    from client.errors import _STATUS_BY_CODE
+    from service.errors import PROBLEM_CODES
+
+    assert {code: status for code, (status, _) in PROBLEM_CODES.items()}.items() <= _STATUS_BY_CODE.items()
+
+
+def test_a_proxys_502_page_is_a_gateway_error_retried_only_when_the_call_may_be_repeated():
+    import httpx
+
+    from client._common import check_response
+    from client.retry import RetryPolicy
+
+    page = "<html><body><h1>502 Bad Gateway</h1><hr><center>nginx</center></body></html>"
+    response = httpx.Response(502, text=page, headers={"content-type": "text/html"})
+    with pytest.raises(GatewayError) as err:
+        check_response(response)
+    assert "<" not in err.value.detail and "Bad Gateway" in err.value.detail
+    assert RetryPolicy.retryable(err.value, idempotent=True)
+    assert not RetryPolicy.retryable(err.value, idempotent=False)  # a create may have happened
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        TrackerAPIError(400, "bad_request", "why", {"code": "bad_request"}, 2.0),
+        AuthError(401, "unauthenticated", "no key"),
+        SessionNotFoundError(404, "session_not_found", "gone"),
+        FrameDroppedError(7, "rate_limited"),
+    ],
+)
+def test_errors_survive_pickling_as_a_process_pool_sends_them(error):
+    import pickle
+
+    again = pickle.loads(pickle.dumps(error))
+    assert type(again) is type(error) and str(again) == str(error)
+    assert (again.status, again.code, again.detail, again.problem) == (
+        error.status,
+        error.code,
+        error.detail,
+        error.problem,
+    )
+
+
+def test_stream_close_codes_map_to_the_rest_errors_of_the_same_problem():
+    from websockets.exceptions import ConnectionClosedError
+    from websockets.frames import Close
+
+    from client.stream import _closed_error
+
+    too_big = _closed_error(ConnectionClosedError(Close(1009, "message too big"), None))
+    assert isinstance(too_big, PayloadTooLargeError) and too_big.status == 413
+    broken = _closed_error(ConnectionClosedError(Close(1011, "internal error"), None))
+    assert isinstance(broken, ServerError) and broken.status == 500
+
+
+@pytest.mark.parametrize("targets", [{}, {"box": (1, 2, 3, 4), "boxes": [(1, 2, 3, 4)]}])
+def test_create_session_needs_exactly_one_of_box_and_boxes(targets):
+    from client import TrackerClient
+
+    with TrackerClient("http://127.0.0.1:9") as client, pytest.raises(ValueError, match="box or boxes"):
+        client.create_session(np.zeros((32, 32, 3), np.uint8), **targets)
 
 
 def test_ws_error_message_maps_by_code():
