@@ -458,8 +458,11 @@ def main(argv: list[str] | None = None) -> int:
         return run(args)
     except (TrackerClientError, ValueError, OSError, RuntimeError) as exc:
         hint = ""
-        if getattr(exc.__cause__, "status", None) == 401 or getattr(exc, "status", None) == 401:
+        cause = exc.__cause__ if isinstance(exc, RunStopped) else exc
+        if getattr(cause, "status", None) == 401:
             hint = " (give the service's API key with --api-key or $ASTABSCF_API_KEY)"
+        elif getattr(cause, "retry_after_s", None):  # refused for longer than --retry-deadline
+            hint = f" (the server says to try again in {cause.retry_after_s:.0f} s)"
         print(f"astabscf-track: {exc}{hint}", file=sys.stderr)
         return 2
 

@@ -293,3 +293,12 @@ def test_one_labelled_box_keeps_its_label_in_the_output(local_rows, frame_folder
     rows = _read_csv(out)
     assert [r["label"] for r in rows] == ["person"] * 3 and [r["target"] for r in rows] == ["t0"] * 3
     assert _boxes(rows) == _boxes(local_rows[:3])
+
+
+def test_a_missing_api_key_says_how_to_give_one(service_factory, frame_folder, jpeg_sequence, capsys):
+    url = service_factory({"TRACKER_REDIS_URL": "", "TRACKER_API_KEYS": "key-one"}).url
+    args = [str(frame_folder), "--box", _box_arg(jpeg_sequence), "--server", url, "--no-progress"]
+    assert main([*args, "--max-frames", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "401 unauthenticated" in err and "--api-key" in err
+    assert main([*args, "--max-frames", "2", "--api-key", "key-one", "--preset", PRESET]) == 0
