@@ -616,3 +616,102 @@ async def test_per_key_quota_counts_sessions_not_targets_and_target_commits_slid
         await create("m3")
     assert err.value.code == "session_quota_exceeded"
     assert (await store.read("m1")).states == {"a": b"a0", "b": b"b1", "d": b"d0"}
+
+
+# ------------------------------------------------------------------ a write Redis applied, sent again
+# A pipeline is sent a second time after Redis ran the first (the lean pipeline re-sends when a
+# pooled connection dies before the reply; redis-py retries after a timeout): the same keys, the
+# same blob ids. Each script must treat its own earlier run as what it is, never as a rival's.
+
+
+async def test_a_commit_applied_then_sent_again_leaves_the_session_intact(redis_target):
+    """Refused the second time (its lease is gone), the commit used to delete the blobs as a
+    losing writer's, which were the ones its first run had just stored: the session then read
+    as expired for good and still held its place."""
+    store = _redis_store(*redis_target)
+    try:
+        await _create(store)
+        token, rec = await store.acquire_read("s1", 5000)
+        args = {"token": token, "ver": rec.ver, "seq": 1, "states": {"t0": b"state-1"}, "last": {"seq": 1}}
+        assert await store.commit("s1", ttl_ms=TTL_MS, **args) == 2
+        with pytest.raises(ServiceError) as again:
+            await store.commit("s1", ttl_ms=TTL_MS, **args)  # the same request, once more
+        assert again.value.code == "session_busy"
+        store._cache.clear()  # read what Redis has, not this replica's copy
+        got = await store.read("s1")
+        assert (got.ver, got.seq, got.states) == (2, 1, {"t0": b"state-1"})
+    finally:
+        await store.close()
+
+
+async def test_a_commit_whose_blob_redis_did_not_store_changes_nothing(redis_target, monkeypatch):
+    """A blob's SET refused (Redis at maxmemory, noeviction: -OOM) while the script still runs:
+    503, and the session keeps its last state. Before, the script deleted the old blob and
+    pointed the record at the blob that was never stored."""
+    store = _redis_store(*redis_target)
+    try:
+        await _create(store)
+        send = store._set_then_script
+
+        async def sets_refused(blobs, ttl_ms, script, keys, args, extra=()):
+            return await send({}, ttl_ms, script, keys, args, extra)
+
+        monkeypatch.setattr(store, "_set_then_script", sets_refused)
+        with pytest.raises(ServiceError) as err:
+            await store.commit(
+                "s1", token=None, ver=1, seq=1, states={"t0": b"state-1"}, last={"seq": 1}, ttl_ms=TTL_MS
+            )
+        assert err.value.code == "state_store_unavailable"
+        store._cache.clear()
+        got = await store.read("s1")
+        assert (got.ver, got.seq, got.states) == (1, 0, {"t0": b"\x00state-0"})
+    finally:
+        await store.close()
+
+
+async def test_a_lease_taken_then_asked_for_again_with_its_token_is_granted(redis_target, monkeypatch):
+    """The retry of an acquire whose first run took the lease finds the lock holding its own
+    token. Before, it answered "held by someone else", and the session stayed locked by a lease
+    nobody held for the whole lease time."""
+    import service.stores.redis as redis_store
+
+    store = _redis_store(*redis_target)
+    try:
+        await _create(store)
+        monkeypatch.setattr(redis_store.secrets, "token_hex", lambda n=16: "f" * (2 * n))
+        first = await store.acquire_read("s1", 5000)
+        retried = await store.acquire_read("s1", 5000)  # the same call's second run
+        assert first is not None and retried is not None and retried[0] == first[0]
+        monkeypatch.undo()
+        assert await store.acquire_read("s1", 5000) is None  # another caller still waits
+    finally:
+        await store.close()
+
+
+async def test_a_place_reserved_then_asked_for_again_is_the_same_place(redis_target):
+    """The retry of a create's reservation finds its session in the index and takes no second
+    place. Before, with a per-key quota of 1 the retry was refused (the first run's place
+    counted), and the phantom place blocked the key for the session's TTL."""
+    store = _redis_store(*redis_target)
+    try:
+        now = int(time.time() * 1000)
+        args = ["s1", now, TTL_MS, 100, 1]
+        keys = [store._index, store._owner_index("key-x")]
+        assert await store._call(store._reserve(keys=keys, args=args)) == 1
+        assert await store._call(store._reserve(keys=keys, args=args)) == 1  # the retry
+        assert await store._call(store._reserve(keys=keys, args=["s2", now, TTL_MS, 100, 1])) == -1
+    finally:
+        await store.close()
+
+
+async def test_a_delete_without_a_tombstone_grace_removes_the_session(open_test_store):
+    """TRACKER_TOMBSTONE_GRACE_S=0 is allowed: the session goes, nothing is counted, and its id
+    answers 404 at once. Before, Redis refused the tombstone's `PX 0` half way through the
+    delete: 503, and the session stayed counted."""
+    store = open_test_store(tombstone_grace_ms=0)
+    await _create(store)
+    await store.delete("s1")
+    assert await store.count() == 0
+    with pytest.raises(ServiceError) as err:
+        await store.read("s1")
+    assert err.value.code == "session_not_found"

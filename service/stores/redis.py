@@ -76,6 +76,9 @@ INDEX_SLIDE_LEAD_MS = 1000
 _RESERVE = """
 local expires = tonumber(ARGV[2]) + tonumber(ARGV[3])
 local per_owner = tonumber(ARGV[5])
+-- sid already has its place: this call's first run took it (a retry after a lost reply);
+-- session ids are fresh random ones, never reserved twice otherwise
+if redis.call('ZSCORE', KEYS[1], ARGV[1]) then return 1 end
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[2])
 if redis.call('ZCARD', KEYS[1]) >= tonumber(ARGV[4]) then return 0 end
 if per_owner > 0 then
@@ -101,20 +104,31 @@ return 1
 # dropped, ttl_ms, grace_ms, blobs (JSON target id -> new blob id, '' = keep the stored one;
 # targets left out are removed), blob key prefix, processed increment. Every key it touches
 # (the old blobs too: blob key prefix) carries the session's {sid} tag.
-# Every check comes before the first write, so a refused commit changes nothing.
+# Every check comes before the first write to the session, so a refused commit changes nothing
+# but its own new blobs, which it deletes: only those the hash does not name. A commit Redis
+# already applied can arrive a second time (a pipeline re-sent after a lost reply, redis-py's
+# retry after a timeout: same keys, same blob ids); refused then, it must not delete the blobs
+# its first run stored. A blob key whose SET was refused (-OOM) is missing: -5, before any write.
 _COMMIT = """
 local holder = redis.call('GET', KEYS[2])
-if ARGV[1] == '' then
-  if holder then return -1 end
-elseif holder ~= ARGV[1] then return -1 end
 local f = redis.call('HMGET', KEYS[1], 'ver', 'blobs')
-if not f[1] then return -2 end
-if tonumber(f[1]) ~= tonumber(ARGV[2]) then return -3 end
+local function refuse(code)
+  local named = {}
+  if f[2] then for _, id in pairs(cjson.decode(f[2])) do named[ARGV[10] .. id] = true end end
+  for i = 4, #KEYS do if not named[KEYS[i]] then redis.call('DEL', KEYS[i]) end end
+  return code
+end
+if ARGV[1] == '' then
+  if holder then return refuse(-1) end
+elseif holder ~= ARGV[1] then return refuse(-1) end
+if not f[1] then return refuse(-2) end
+if tonumber(f[1]) ~= tonumber(ARGV[2]) then return refuse(-3) end
+for i = 4, #KEYS do if redis.call('EXISTS', KEYS[i]) == 0 then return refuse(-5) end end
 local old = cjson.decode(f[2])
 local new = cjson.decode(ARGV[9])
 for tid, id in pairs(new) do
   if id == '' then
-    if not old[tid] then return -4 end
+    if not old[tid] then return refuse(-4) end
     new[tid] = old[tid]
   end
 end
@@ -168,7 +182,10 @@ _ACQUIRE_READ = (
     _RECORD
     + """
 if redis.call('EXISTS', KEYS[1]) == 0 then return {false, redis.call('GET', KEYS[2])} end
-if not redis.call('SET', KEYS[3], ARGV[1], 'NX', 'PX', ARGV[2]) then return {0} end
+if not redis.call('SET', KEYS[3], ARGV[1], 'NX', 'PX', ARGV[2]) then
+  -- the same token: this call's first run took the lease (a retry after a lost reply)
+  if redis.call('GET', KEYS[3]) ~= ARGV[1] then return {0} end
+end
 return record(KEYS[1], ARGV[3], ARGV[4])
 """
 )
@@ -185,7 +202,8 @@ local blobs = redis.call('HGET', KEYS[1], 'blobs')
 if not blobs then return 0 end
 for _, id in pairs(cjson.decode(blobs)) do redis.call('DEL', ARGV[2] .. id) end
 redis.call('DEL', KEYS[1], KEYS[2])
-redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[1])
+-- a grace of 0 keeps no tombstone (PX 0 is an error, and the delete would stop half way)
+if tonumber(ARGV[1]) > 0 then redis.call('SET', KEYS[3], 'deleted', 'PX', ARGV[1]) else redis.call('DEL', KEYS[3]) end
 return 1
 """
 
@@ -521,8 +539,8 @@ class RedisStore:
         )
         if slide_indexes:  # noted once Redis has them (the ZADDs run whatever the script says)
             self._note_slid(sid, score)
-        if result < 0 and blobs:
-            await self._call(self.redis.delete(*blobs))  # the losing writer's blobs
+        if result == -5:  # a blob's SET was refused (Redis out of memory): nothing was applied
+            raise ServiceError("state_store_unavailable", "Redis did not store a state blob", retry_after_s=1)
         if result == -1:
             raise ServiceError("session_busy", "lease lost before commit; result discarded", session_id=sid)
         if result == -2:
