@@ -522,6 +522,15 @@ class SessionManager:
 
     def _keep_local(self, rec: SessionRecord, sid: str) -> None:
         put_recent(self._local, sid, rec, LOCAL_RECORDS)
+        # Records of sessions that have expired since (each holds a whole tracker state) go
+        # now, not after 4096 newer ones: the least recently committed come first, so the scan
+        # stops at the first live one, and each record is dropped once.
+        now_ms = time.time() * 1000.0
+        while self._local:
+            oldest = next(iter(self._local.values()))
+            if oldest.expires_at_ms > now_ms:
+                break
+            self._local.popitem(last=False)
 
     async def _apply_once(
         self, sid, seq, jpeg, *, owner, change: TargetChange | None, wait, dropped, t_start, local=True
@@ -722,8 +731,10 @@ class SessionManager:
                 continue
             try:
                 flushed += await self._flush(sid, ver)
-            except ServiceError:
-                pass  # gone, busy or the store is down: nothing more to save
+            except ServiceError as err:  # busy or the store is down: the next round tries again
+                if err.code in ("session_not_found", "session_expired"):  # gone: nothing to save
+                    self._dirty.pop(sid, None)
+                    self._local.pop(sid, None)
         return flushed
 
     async def _flush(self, sid: str, ver: int) -> int:
@@ -798,7 +809,14 @@ class SessionManager:
                 )
             left = [t for t in targets if t["target_id"] != target_id]
             states = {t["target_id"]: None for t in left}
-            new_ver = await self._commit_unstepped(sid, token, rec, states, {**rec.meta, "targets": left})
+            meta = {**rec.meta, "targets": left}
+            ckpt = meta.get("checkpoint")
+            if ckpt is not None:  # checkpoint_seq is the oldest of the live targets' stored states
+                meta["checkpoint"] = {
+                    **ckpt,
+                    "seqs": {k: v for k, v in ckpt["seqs"].items() if k != target_id},
+                }
+            new_ver = await self._commit_unstepped(sid, token, rec, states, meta)
             committed = True
             if sid in self._dirty:
                 self._dirty[sid] = (new_ver, self._dirty[sid][1])

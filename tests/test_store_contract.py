@@ -715,3 +715,28 @@ async def test_a_delete_without_a_tombstone_grace_removes_the_session(open_test_
     with pytest.raises(ServiceError) as err:
         await store.read("s1")
     assert err.value.code == "session_not_found"
+
+
+async def test_a_live_session_stays_counted_in_its_keys_quota_when_the_owner_memo_lost_it(redis_target):
+    """The store remembers each session's owner for the commits that slide the owner's index.
+    A long-lived session whose entry the memo dropped (a thousand newer sessions on the replica)
+    must still be counted: the commit asks the record. Before, only the global index slid, the
+    owner's entry expired under the live session, and the key got a second session past its
+    quota of one."""
+    store = _redis_store(*redis_target)
+    try:
+        meta = {"frame_size": {"w": 4, "h": 3}, "owner": "key-x"}
+        common = {"last": {"seq": 0}, "seq": 0, "ttl_ms": 1000, "max_sessions": 100, "max_per_owner": 1}
+        await store.create("long", meta=meta, states={"t0": b"s"}, **common)
+        store._owners.clear()  # what a thousand newer sessions do to the memo
+        ver = 1
+        for i in range(6):  # 1.8 s of traffic, past the first TTL: each commit slides it
+            ver = await store.commit(
+                "long", token=None, ver=ver, seq=i + 1, states={"t0": None}, last={"seq": i + 1}, ttl_ms=1000
+            )
+            await asyncio.sleep(0.3)
+        with pytest.raises(ServiceError) as err:
+            await store.create("second", meta=meta, states={"t0": b"s"}, **common)
+        assert err.value.code == "session_quota_exceeded"
+    finally:
+        await store.close()

@@ -304,11 +304,19 @@ class RedisStore:
     def _note_slid(self, sid: str, score: int) -> None:
         put_recent(self._slid, sid, score, max(self._cache_entries, 1024))
 
+    async def _stored_owner(self, sid: str) -> str:
+        """The owner the session's record names ("" for none), remembered. A commit that slides
+        the indexes must slide the owner's too, or the key's quota would stop counting a live
+        session once its entry there expired."""
+        meta = await self._call(self.redis.hget(self._keys(sid)[0], "meta"))
+        if not meta:
+            return ""  # gone: the commit's script says so
+        self._note_owner(sid, json.loads(meta))
+        return self._owners.get(sid, "")
+
     def _note_owner(self, sid: str, meta: dict) -> None:
-        owner = meta.get("owner")
-        if owner is None:
-            return
-        put_recent(self._owners, sid, owner, max(self._cache_entries, 1024))
+        """Remember the session's owner ("" for none, so that no commit asks Redis again)."""
+        put_recent(self._owners, sid, meta.get("owner") or "", max(self._cache_entries, 1024))
 
     async def _call(self, coro):
         """Run one Redis operation; turn every transport failure into a 503."""
@@ -512,9 +520,11 @@ class RedisStore:
         slide_indexes: list[tuple] = []
         score = 0
         if expires_ms > self._slid.get(sid, 0):
+            if owner is None:  # the memo dropped it (a thousand newer sessions): ask the record
+                owner = await self._stored_owner(sid)
             score = expires_ms + min(INDEX_SLIDE_LEAD_MS, ttl_ms // 10)
             slide_indexes.append(("ZADD", self._index, "XX", "GT", score, sid))
-            if owner is not None:
+            if owner:
                 slide_indexes.append(("ZADD", self._owner_index(owner), "XX", "GT", score, sid))
 
         result = await self._set_then_script(
@@ -580,7 +590,7 @@ class RedisStore:
         async with self.redis.pipeline(transaction=False) as pipe:
             pipe.zrem(self._index, sid)
             owner = self._owners.pop(sid, None)
-            if owner is not None:
+            if owner:
                 pipe.zrem(self._owner_index(owner), sid)
             await self._call(pipe.execute())
 
