@@ -199,13 +199,17 @@ def test_sequence_with_nan_rows_loads_but_a_nan_first_row_is_refused(tmp_path):
 
 
 def test_result_file_round_trip(tmp_path):
-    boxes = np.round(_random_boxes(20, seed=4), 4)
+    """Every box reads back as exactly the double that was written, so scores computed from the
+    files equal the run's (a rounded file moved thresholds: an error of exactly 1 px came back
+    as 1.0000000012)."""
+    boxes = _random_boxes(20, seed=4)
     boxes[3] = [10, 20, 30, 40]
+    boxes[4] = [100.5 + 1e-12, 0.1 + 0.2, -0.0, 7.25]
     path = tmp_path / "tracker" / "Seq.txt"
     otb.write_results(path, boxes)
     lines = path.read_text().splitlines()
     assert len(lines) == 20 and lines[3] == "10,20,30,40"
-    np.testing.assert_allclose(otb.read_boxes(path), boxes, atol=1e-9)
+    assert np.array_equal(otb.read_boxes(path), boxes)
 
 
 def _make_sequence(root: Path, name: str, n_images: int, gt_rows: np.ndarray) -> None:

@@ -100,11 +100,14 @@ def write_results(path: str | Path, boxes_one_based: np.ndarray) -> None:
 
 
 def _format_number(value: float) -> str:
-    # Four decimals keep sub-pixel outputs while integer boxes (OpenCV peers) stay short.
+    # The shortest text that reads back as the same double (integer boxes, the OpenCV peers',
+    # stay short): a file re-scored gives the run's numbers exactly. Rounded to four decimals,
+    # a centre error of exactly 1 px read back as 1.0000000012 and failed its threshold.
     if not np.isfinite(value):
         return "nan"
-    text = f"{value:.4f}".rstrip("0").rstrip(".")
-    return "0" if text in ("-0", "") else text
+    if value == int(value):
+        return str(int(value))
+    return repr(float(value))
 
 
 def load_manifest(path: str | Path | None) -> dict[str, dict]:
