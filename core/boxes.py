@@ -1,7 +1,7 @@
 """The one rule for a target box, shared by the tracker and the service.
 
 A box is four finite numbers (x, y, w, h), with w and h of at least one pixel, that overlaps the
-frame. `parse_box` checks the numbers; `check_box` adds the frame.
+frame and is no larger than it. `parse_box` checks the numbers; `check_box` adds the frame.
 """
 
 from __future__ import annotations
@@ -31,9 +31,13 @@ def parse_box(box) -> Box:
 
 
 def check_box(box, frame_hw: tuple[int, int]) -> Box:
-    """`parse_box`, and the box must overlap the H x W frame."""
+    """`parse_box`, and the box must overlap the H x W frame and be no larger than it. (The
+    search window is five box sides: a box far larger than the frame cost gigabytes and tens of
+    seconds per frame, or failed to allocate.)"""
     x, y, w, h = parse_box(box)
     frame_h, frame_w = frame_hw
     if x >= frame_w or y >= frame_h or x + w <= 0 or y + h <= 0:
         raise InvalidBoxError(f"box {[x, y, w, h]} lies outside the {frame_w}x{frame_h} frame")
+    if w > frame_w or h > frame_h:
+        raise InvalidBoxError(f"box {w}x{h} is larger than the {frame_w}x{frame_h} frame")
     return x, y, w, h

@@ -51,6 +51,18 @@ from core.result import Box, TrackResult, TrackState
 from core.scalars import TrackerScalars, initial_scalars
 
 PSR_EXCLUDE = 5  # sidelobe excludes +-5 cells around the peak (an 11 x 11 window)
+
+
+def _best_scale(values: np.ndarray) -> int:
+    """The scale whose refined peak is highest; among equal peaks, the one nearest the centre
+    (no change of scale). `argmax` alone takes the first, the smallest scale: on frames with
+    nothing to respond to (black, constant) every peak is 0, and the box shrank by 2 % a frame
+    to below a pixel, for good."""
+    top = np.flatnonzero(values == values.max())
+    centre = len(values) // 2
+    return int(top[np.argmin(np.abs(top - centre))])
+
+
 _NO_SCALE_CHANGE = np.ones(1)  # re-detection candidates keep the scale
 
 
@@ -338,7 +350,7 @@ class Tracker:
         if cfg.scale_filter and len(scales) > 1:
             r_hat, r = self._respond(arrays["g_scale"], x)
             _, _, values = refine_peaks(r_hat, r, cfg.newton_iterations)
-            best = int(np.argmax(values))
+            best = _best_scale(values)
             centre = len(scales) // 2
             r_hat, r = self._respond(detector, x[centre : centre + 1], deep_r_hat, weight)
             dys, dxs, _ = refine_peaks(r_hat, r, cfg.newton_iterations)
@@ -364,7 +376,7 @@ class Tracker:
                     response_hat=r_hat[0],
                 )
             dys, dxs, values = refine_peaks(r_hat, r, cfg.newton_iterations)
-            best = int(np.argmax(values))
+            best = _best_scale(values)
             dy, dx, response = float(dys[best]), float(dxs[best]), r[best]
             measured = best
         return Detection(

@@ -162,3 +162,30 @@ def test_diagnostics_are_recorded_only_when_asked():
     assert d["hc_weight"].shape == (grid.crop_h, grid.crop_w)
     assert d["hc_mask"].shape == (grid.crop_h, grid.crop_w)
     assert np.all((d["hc_attention_share"] >= 0) & (d["hc_attention_share"] <= 1))
+
+
+@pytest.mark.parametrize("preset", ["baseline", "full"])
+def test_frames_with_nothing_to_respond_to_do_not_shrink_the_box(preset):
+    """On a black frame every scale's peak is 0. The tie went to the smallest scale, and the
+    box shrank by 2 % a frame to below a pixel and stayed there when the scene came back."""
+    frame, box = Scene(seed=3).frame((120.0, 90.0))
+    tracker = Tracker(TrackerConfig(preset=preset))
+    tracker.init(frame, box)
+    black = np.zeros_like(frame)
+    for _ in range(60):
+        result = tracker.update(black)
+    assert result.box[2:] == pytest.approx(box[2:], rel=1e-6)
+
+
+@pytest.mark.parametrize("box", [(0.0, 0.0, 500.0, 50.0), (-9000.0, -9000.0, 10000.0, 10000.0)])
+def test_a_box_larger_than_the_frame_is_refused(box):
+    """Its search window (five box sides) cost gigabytes and tens of seconds, or failed to
+    allocate, before the first frame was tracked."""
+    from core.errors import InvalidBoxError
+
+    frame = np.zeros((240, 320, 3), np.uint8)
+    with pytest.raises(InvalidBoxError, match="larger than the 320x240 frame"):
+        Tracker(TrackerConfig(preset="baseline")).init(frame, box)
+    Tracker(TrackerConfig(preset="baseline")).init(
+        frame, (0.0, 0.0, 320.0, 240.0)
+    )  # the frame itself is a box
