@@ -230,6 +230,12 @@ class TrackerConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check_consistency(self):
+        if set(self.features) == {"ic"}:
+            # intensity channels stand in for ColorNames on grey video and are dropped on colour
+            # video, where such a tracker would have no feature at all
+            raise ValueError(
+                'features ["ic"] alone leave nothing to track colour video with; add hog, cn or gray'
+            )
         if self.psr_full <= self.psr_floor:
             raise ValueError("psr_full must be greater than psr_floor")
         if self.recover_confidence < self.min_confidence:

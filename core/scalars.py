@@ -15,6 +15,8 @@ from core.errors import StateFormatError
 from core.result import TrackState
 
 MAX_GRID = 512  # a state naming a bigger grid is refused before it allocates anything
+MAX_CELL = 8  # TrackerConfig's bound on cell_size
+MAX_FRAME_SIDE = 1 << 16
 
 
 @dataclass
@@ -79,6 +81,22 @@ class TrackerScalars:
         sizes = (self.base_h, self.base_w, self.scale, self.init_scale, self.scale_min, self.scale_max)
         if min(sizes) <= 0:
             raise StateFormatError("state sizes and scales must be positive")
+        # Ranges every state this code writes keeps (positions are clamped to the frame after
+        # the first frame, a box is no larger than its frame, the scale stays in its limits):
+        # outside them a restored tracker would index out of the frame or sample a window of
+        # gigabytes, so the state is refused instead.
+        h, w = self.frame_h, self.frame_w
+        top = max(self.scale, self.init_scale, self.scale_max)
+        if not (
+            max(h, w) <= MAX_FRAME_SIDE
+            and self.cell <= MAX_CELL
+            and all(-w <= x <= 2 * w for x in (self.pos_x, self.anchor_x))
+            and all(-h <= y <= 2 * h for y in (self.pos_y, self.anchor_y))
+            and self.base_h * top <= 2 * h + 2
+            and self.base_w * top <= 2 * w + 2
+            and self.window_px * top <= 12 * max(h, w) + 64  # search_area_scale <= 10
+        ):
+            raise StateFormatError("state position, size or scale is out of its range")
 
 
 def _checked(name: str, kind: str, value):

@@ -29,6 +29,10 @@ FORMAT_VERSION = 2
 # Only plain numeric dtypes may travel; object/structured dtypes could smuggle anything.
 ALLOWED_DTYPES = frozenset({"<f4", "<f8", "<c8", "<c16", "<i4", "<i8", "<u4", "|u1", "|b1"})
 MAX_HEADER_BYTES = 1 << 20
+# The tracker's arrays have at most 4 dimensions and no side past a few thousand; anything beyond
+# these is not a state this code wrote (numpy refuses more than 64 dimensions with a ValueError).
+MAX_ARRAY_DIMS = 8
+MAX_ARRAY_SIDE = 1 << 20
 
 
 def _canonical_dtype(arr: np.ndarray) -> np.dtype:
@@ -68,8 +72,10 @@ def decode(blob: bytes) -> tuple[dict, dict[str, np.ndarray]]:
         raise StateFormatError(f"state header length {head_len} does not fit the blob")
     try:
         header = json.loads(blob[4 : 4 + head_len].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise StateFormatError(f"state header is not valid JSON: {exc}") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        # ValueError: JSON errors, and integers past Python's digit limit; RecursionError: deep
+        # nesting. A hostile header is a format error like any other, never a crash.
+        raise StateFormatError(f"state header is not valid JSON: {type(exc).__name__}: {exc}"[:300]) from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise StateFormatError("not an astabscf-state blob")
     if header.get("v") != FORMAT_VERSION:
@@ -95,9 +101,10 @@ def _read_array(name: str, entry, payload: memoryview) -> np.ndarray:
         raise StateFormatError(f"array {name!r}: dtype {dtype_str!r} not allowed")
     if not (
         isinstance(shape, list)
-        and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+        and len(shape) <= MAX_ARRAY_DIMS
+        and all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= MAX_ARRAY_SIDE for d in shape)
     ):
-        raise StateFormatError(f"array {name!r}: bad shape {shape!r}")
+        raise StateFormatError(f"array {name!r}: bad shape {shape!r:.80}")
     for value in (offset, nbytes):
         if not isinstance(value, int) or isinstance(value, bool) or value < 0:
             raise StateFormatError(f"array {name!r}: bad offset/size")

@@ -81,3 +81,11 @@ def test_an_unknown_preset_is_one_error_naming_the_presets(preset):
         TrackerConfig(preset=preset)
     assert err.value.error_count() == 1
     assert "preset must be one of baseline, sr, bs, full, deep, full-deep" in str(err.value)
+
+
+def test_intensity_channels_alone_are_refused():
+    """They replace ColorNames on grey video and are dropped on colour video, where a tracker
+    with only them had no feature left (init failed with an internal error)."""
+    with pytest.raises(ValidationError, match="nothing to track colour video"):
+        TrackerConfig(preset="baseline", features=["ic"])
+    assert TrackerConfig(preset="baseline", features=["hog", "ic"]).features == ["hog", "ic"]

@@ -233,3 +233,19 @@ def test_full_deep_on_a_grey_clip():
     for frame in frames[1:]:
         r = tracker.update(frame)
     assert iou(r.box, boxes[-1]) > 0.5
+
+
+def test_more_pca_channels_than_the_layer_has_is_a_config_error():
+    """A PCA cannot make more channels than the layer gives it (block4 has 40). Before, the
+    tracker ran with 40 and wrote a state that no tracker of its config could read back."""
+    from core.deep import DeepConfigError
+
+    config = TrackerConfig(preset="deep", deep_channels=64)
+    _require_models(config)
+    frames, boxes = moving_object_clip(n_frames=2)
+    with pytest.raises(DeepConfigError, match="exceeds the 40 channels"):
+        Tracker(config).init(frames[0], boxes[0])
+    tracker = Tracker(TrackerConfig(preset="deep", deep_channels=40))
+    tracker.init(frames[0], boxes[0])
+    tracker.update(frames[1])
+    Tracker.from_state(tracker.state_bytes())

@@ -20,6 +20,7 @@ import numpy as np
 
 from core.blocks.base import REAL, ArrayShapes, FeatureBlock
 from core.config import TrackerConfig
+from core.deep.errors import DeepConfigError
 from core.features.patch import sample_patch
 from core.filters.bacf import Grid, rfft2
 from core.filters.solver import inner
@@ -53,6 +54,13 @@ class DeepBlock(FeatureBlock):
         self.layer = config.deep_layer or extractor.spec.outputs[-1].name
         out = extractor.spec.output(self.layer)
         self.channels_in = out.channels
+        if config.deep_channels is not None and config.deep_channels > out.channels:
+            # a PCA cannot make more channels than it is given: the tracker would run with the
+            # layer's, and write a state that no tracker of this config can read back
+            raise DeepConfigError(
+                f"deep_channels {config.deep_channels} exceeds the {out.channels} channels of "
+                f"{extractor.spec.name} {self.layer}"
+            )
         n = config.deep_cells
         self.patch_px = n * out.stride
         self.hc_grid = hc_grid
