@@ -18,8 +18,9 @@ class TrackState(StrEnum):
     REINITIALIZED = "reinitialized"  # the frame a new box was given on (same session)
     TRACKING = "tracking"  # a confident response
     UNCERTAIN = "uncertain"  # low confidence for at most max_uncertain_frames frames
-    LOST = "lost"  # low confidence for longer; the box is still the search's best guess (the model
-    # stays the last confident frame's, and `full` re-detects around the last confident position)
+    LOST = "lost"  # low confidence for longer; the box is still the search's best guess, held
+    # where it was on frames with no peak at all (the model stays the last confident frame's, and
+    # `full` re-detects around the last confident position)
 
     @property
     def confident(self) -> bool:

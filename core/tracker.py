@@ -467,11 +467,19 @@ class Tracker:
         # BACF rounds the displacement to whole pixels
         step_px = hc.cell_px * det.translation_scale
         move_y, move_x = round(det.dy * step_px), round(det.dx * step_px)
+        held = psr < cfg.psr_floor and not redetected
+        if held:
+            # No peak to follow (confidence 0: a black or constant frame, say): the box stays
+            # where it was instead of sliding with the noise of a flat response. On the 26 dev
+            # sequences this is 22 frames of one `deep` pass, with the target lost anyway
+            # (BENCHMARKS); `baseline`, `full` and `full-deep` give the same boxes.
+            move_y = move_x = 0
+            det = replace(det, center=(s.pos_y, s.pos_x), scale_factor=1.0)
         s.pos_y = float(min(max(det.center[0] + move_y, 0.0), s.frame_h - 1.0))
         s.pos_x = float(min(max(det.center[1] + move_x, 0.0), s.frame_w - 1.0))
         factor = det.scale_factor
         scale_sample = scale_steps = None
-        if self.scale_filter is not None and not redetected:
+        if self.scale_filter is not None and not redetected and not held:
             scale_sample = self.scale_filter.sample(image, (s.pos_y, s.pos_x), s.scale)
             scale_steps = self.scale_filter.detect(self._arrays, scale_sample)
             factor = self.scale_filter.step**scale_steps

@@ -189,3 +189,23 @@ def test_a_box_larger_than_the_frame_is_refused(box):
     Tracker(TrackerConfig(preset="baseline")).init(
         frame, (0.0, 0.0, 320.0, 240.0)
     )  # the frame itself is a box
+
+
+@pytest.mark.parametrize("preset", ["baseline", "full", "deep", "full-deep"])
+def test_a_flat_response_leaves_the_box_where_it_was(preset):
+    """A constant frame gives no peak (PSR below the confidence floor): the box stays put. Before,
+    it slid with the flat response's noise, the deep presets by about 45 px a frame, off the
+    frame at confidence 0."""
+    from core.deep import BUILD_COMMAND, available
+
+    config = TrackerConfig(preset=preset)
+    if config.deep_backbone is not None and config.deep_backbone not in available():
+        pytest.skip(f"deep model {config.deep_backbone} not built; run `{BUILD_COMMAND}`")
+    frame, box = Scene(seed=5).frame((120.0, 90.0))
+    tracker = Tracker(config)
+    tracker.init(frame, box)
+    grey = np.full_like(frame, 128)
+    for _ in range(20):
+        result = tracker.update(grey)
+        assert result.confidence == 0.0
+    assert result.box == pytest.approx(box, abs=1e-6)
