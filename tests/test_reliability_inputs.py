@@ -81,18 +81,12 @@ def test_oversized_body_with_content_length(svc, session, jpeg_sequence):
     _still_tracks(svc.url, session, 2, jpeg_sequence.frames[2])
 
 
-def test_oversized_body_without_content_length(svc, session, jpeg_sequence):
-    """Chunked upload: no Content-Length to check, so the cap applies while streaming. The body
-    is endless; the 413 must come back while we are still sending (after the cap plus what the
-    kernel buffers hold), and the server must not keep what it reads."""
-    rss_before = svc.process_rss_kib()["api"]
-    limit = 40 * 1024 * 1024
-    sock = socket.create_connection(("127.0.0.1", svc.port), timeout=10)
-    sock.sendall(
-        f"POST /v1/sessions/{session}/frames?seq=2 HTTP/1.1\r\nHost: t\r\n"
-        "Content-Type: image/jpeg\r\nTransfer-Encoding: chunked\r\n\r\n"
-        "2\r\n\xff\xd8\r\n".encode("latin-1")
-    )
+def _assert_refused_while_streaming(port: int, start: bytes, limit: int = 40 * 1024 * 1024) -> None:
+    """Send `start` (a chunked request's head and first chunks), then endless 16 KiB chunks:
+    the server's 413 `payload_too_large` must come back before `limit` bytes have been sent
+    (the cap plus what the kernel buffers hold)."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=10)
+    sock.sendall(start)
     chunk = b"4000\r\n" + b"\0" * 0x4000 + b"\r\n"
     sent, answer = 0, b""
     with sock:
@@ -106,6 +100,19 @@ def test_oversized_body_without_content_length(svc, session, jpeg_sequence):
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert b'"code":"payload_too_large"' in answer
     assert sent < limit
+
+
+def test_oversized_body_without_content_length(svc, session, jpeg_sequence):
+    """Chunked upload: no Content-Length to check, so the cap applies while streaming. The body
+    is endless; the 413 must come back while we are still sending (after the cap plus what the
+    kernel buffers hold), and the server must not keep what it reads."""
+    rss_before = svc.process_rss_kib()["api"]
+    _assert_refused_while_streaming(
+        svc.port,
+        f"POST /v1/sessions/{session}/frames?seq=2 HTTP/1.1\r\nHost: t\r\n"
+        "Content-Type: image/jpeg\r\nTransfer-Encoding: chunked\r\n\r\n"
+        "2\r\n\xff\xd8\r\n".encode("latin-1"),
+    )
     assert svc.process_rss_kib()["api"] - rss_before < 20_000  # KiB: nothing was kept
     _unchanged(svc.url, session)
     _still_tracks(svc.url, session, 2, jpeg_sequence.frames[2])
@@ -117,34 +124,20 @@ def test_oversized_chunked_multipart_create_is_refused_while_streaming(svc, jpeg
     body. Before, the multipart routes only checked Content-Length, so a chunked upload was
     read to its end before its size was looked at."""
     before = svc.metrics()["tracker_sessions_created_total"]
-    limit = 40 * 1024 * 1024
     head = (
         b'--xx\r\nContent-Disposition: form-data; name="box"\r\n\r\n'
         + box_text(jpeg_sequence.first_box).encode()
         + b'\r\n--xx\r\nContent-Disposition: form-data; name="image"; filename="f.jpg"\r\n'
         b"Content-Type: image/jpeg\r\n\r\n" + jpeg_sequence.frames[0]
     )
-    sock = socket.create_connection(("127.0.0.1", svc.port), timeout=10)
-    sock.sendall(
+    _assert_refused_while_streaming(
+        svc.port,
         b"POST /v1/sessions HTTP/1.1\r\nHost: t\r\nTransfer-Encoding: chunked\r\n"
         b"Content-Type: multipart/form-data; boundary=xx\r\n\r\n"
         + f"{len(head):x}\r\n".encode()
         + head
-        + b"\r\n"
+        + b"\r\n",
     )
-    chunk = b"4000\r\n" + b"\0" * 0x4000 + b"\r\n"
-    sent, answer = 0, b""
-    with sock:
-        while sent < limit and b"\r\n\r\n" not in answer:
-            if select.select([sock], [], [], 0)[0]:
-                answer += sock.recv(65536)
-            sock.sendall(chunk)
-            sent += 0x4000
-        while b"}" not in answer:  # the rest of the problem document
-            answer += sock.recv(65536)
-    assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
-    assert b'"code":"payload_too_large"' in answer
-    assert sent < limit
     assert svc.metrics()["tracker_sessions_created_total"] == before
 
 
