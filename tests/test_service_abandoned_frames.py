@@ -8,10 +8,10 @@ from __future__ import annotations
 import asyncio
 
 from api.settings import Settings
-from service.pool import WorkerPool
 from service.sessions import SessionManager
 from service.stores.memory import MemoryStore
 
+from helpers.pools import one_worker_pool
 from helpers.reference import library_boxes
 
 CONFIG = {"preset": "baseline"}
@@ -22,12 +22,7 @@ async def test_an_abandoned_frame_is_committed_and_the_session_carries_on_from_i
     frames = seq.frames[:7]
     expected = library_boxes(frames, seq.first_box, CONFIG)
     settings = Settings()
-    pool = WorkerPool(
-        1, max_inflight=2, max_pixels=settings.max_pixels, max_tasks_per_child=None,
-        step_timeout_s=10.0, queue_max=8, queue_wait_s=5.0,
-    )  # fmt: skip
-    await pool.start()
-    try:
+    async with one_worker_pool(settings) as pool:
         manager = SessionManager(MemoryStore(tombstone_grace_ms=1000), pool, settings.session_limits())
         rec, _ = await manager.create(
             frames[0], list(seq.first_box), CONFIG, owner=None, durability="checkpoint"
@@ -63,5 +58,3 @@ async def test_an_abandoned_frame_is_committed_and_the_session_carries_on_from_i
         info = await manager.info(sid, owner=None)
         assert (info["last_seq"], info["checkpoint_seq"]) == (6, 6)
         assert boxes == expected[1:6]
-    finally:
-        await pool.close()

@@ -10,24 +10,19 @@ import asyncio
 import pytest
 
 from api.settings import Settings
-from service.pool import WorkerPool
 from service.sessions import SessionManager
 from service.stores.memory import MemoryStore
 from service.stores.redis import RedisStore
+
+from helpers.pools import one_worker_pool
 
 CONFIG = {"preset": "baseline"}
 
 
 @pytest.fixture
 async def pool():
-    settings = Settings()
-    p = WorkerPool(
-        1, max_inflight=2, max_pixels=settings.max_pixels, max_tasks_per_child=None,
-        step_timeout_s=10.0, queue_max=8, queue_wait_s=5.0,
-    )  # fmt: skip
-    await p.start()
-    yield p
-    await p.close()
+    async with one_worker_pool() as p:
+        yield p
 
 
 def _redis(url: str, prefix: str) -> RedisStore:
