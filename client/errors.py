@@ -163,8 +163,7 @@ def error_from_problem(status: int, body: Any, retry_after: str | None = None) -
     problem = body if isinstance(body, dict) else {}
     code = str(problem.get("code") or f"http_{status}")
     detail = str(problem.get("detail") or problem.get("title") or "")
-    cls = _BY_CODE.get(code) or _BY_STATUS.get(status, TrackerAPIError)
-    return cls(status, code, detail, problem, parse_retry_after(retry_after))
+    return _error_class(status, code)(status, code, detail, problem, parse_retry_after(retry_after))
 
 
 def error_from_ws_message(message: dict[str, Any]) -> TrackerAPIError:
@@ -172,9 +171,15 @@ def error_from_ws_message(message: dict[str, Any]) -> TrackerAPIError:
     typed error."""
     code = str(message.get("code") or "error")
     status = _STATUS_BY_CODE.get(code, 0)
-    cls = _BY_CODE.get(code) or _BY_STATUS.get(status, TrackerAPIError)
     detail = str(message.get("detail") or "")
-    return cls(status, code, detail, message, parse_retry_after(message.get("retry_after_s")))
+    return _error_class(status, code)(
+        status, code, detail, message, parse_retry_after(message.get("retry_after_s"))
+    )
+
+
+def _error_class(status: int, code: str) -> type[TrackerAPIError]:
+    """The typed error of a problem: by its code where the code says more, else by its status."""
+    return _BY_CODE.get(code) or _BY_STATUS.get(status, TrackerAPIError)
 
 
 # Every problem code of docs/api.md with its HTTP status (a test holds it to the service's own
